@@ -1,0 +1,27 @@
+"""Run every benchmark: `python -m bench [--quick] [NAME ...]`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from bench import env_bench
+
+BENCHMARKS = {"env_step": env_bench.run}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
+    parser.add_argument("names", nargs="*", choices=[[], *BENCHMARKS], metavar="NAME",
+                        help=f"benchmarks to run (default: all of {', '.join(BENCHMARKS)})")
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions")
+    args = parser.parse_args(argv)
+    for name in args.names or list(BENCHMARKS):
+        result = BENCHMARKS[name](quick=args.quick)
+        print(json.dumps({"name": name, **result}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

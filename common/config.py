@@ -1,0 +1,136 @@
+"""The training configuration: one frozen dataclass, presets as TOML files.
+
+Every field says where its default comes from: the paper's section, SPEC.md, or "our choice".
+A preset file (`common/presets/NAME.toml`) or a user's `--config FILE` may set any field;
+an unknown field or a value of the wrong type is a `ValueError` (exit code 2 at the CLI).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+PRESET_DIR = Path(__file__).with_name("presets")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters shared by the learner and the actors."""
+
+    # --- DQN (paper §III-F, SPEC §2)
+    gamma: float = 0.99
+    """Discount factor. Our choice (SPEC §2)."""
+    batch_size: int = 32
+    """Mini-batch size. Our choice (SPEC §2)."""
+    lr: float = 1e-4
+    """Adam learning rate. Our choice."""
+    update_every: int = 50
+    """One mini-batch update per this many env steps, counted over all actors (paper §III-F)."""
+    target_every: int = 500
+    """Copy the value network into the target network every this many env steps (paper §III-F)."""
+    replay_capacity: int = 50_000
+    """Replay buffer size in transitions; frames are stored once. Our choice."""
+    learning_starts: int = 500
+    """No update before the replay holds this many transitions. Our choice."""
+    double_dqn: bool = False
+    """Double DQN target (van Hasselt 2016). Off in the paper."""
+    huber: bool = False
+    """Huber (smooth L1) instead of the squared TD error of eq. (5). Off in the paper."""
+    n_step: int = 1
+    """n-step returns. 1 in the paper."""
+    grad_clip: float = 0.0
+    """Clip the gradient norm to this value; 0 disables. Our choice."""
+
+    # --- exploration (paper §III-C)
+    eps_start: float = 0.1
+    """Initial ε (paper §III-C)."""
+    eps_end: float = 0.001
+    """Final ε (paper §III-C)."""
+    eps_decay_steps: int = 20_000
+    """Env steps (all actors) over which ε decays linearly from start to end. Our choice."""
+    per_actor_eps: bool = False
+    """Ape-X per-actor ε_i = ε^(1 + 7 i / (N - 1)) instead of one shared schedule (SPEC §2)."""
+
+    # --- service (SPEC §3)
+    flights: int = 500
+    """Stop training after this many training flights (paper §IV-C: 500)."""
+    checkpoint_every: int = 100
+    """Write a checkpoint every this many training flights (paper §IV-A)."""
+    publish_every: int = 10
+    """Publish the weights every this many updates. Our choice."""
+    transition_batch: int = 16
+    """An actor sends its transitions in batches of at most this many (also at episode end)."""
+    max_weights_lag_s: float = 30.0
+    """An actor warns when it has not seen a new weights version for this long. Our choice."""
+
+    # --- environment (SPEC §1)
+    camera: str = "default"
+    """Depth camera mode: "default" renders 256x144 and resizes (the paper), "fast" 80x80."""
+    max_steps: int = 150
+    """Episode step limit (truncation). Our choice (SPEC §1)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
+            raise ValueError("need 0 <= eps_end <= eps_start <= 1")
+        for name in ("batch_size", "update_every", "target_every", "replay_capacity",
+                     "n_step", "flights", "checkpoint_every", "publish_every",
+                     "transition_batch", "max_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if self.camera not in ("default", "fast"):
+            raise ValueError(f"camera must be 'default' or 'fast', not {self.camera!r}")
+
+    def epsilon(self, env_steps: int, actor_index: int = 0, num_actors: int = 1) -> float:
+        """ε after `env_steps` env steps over all actors (linear decay, paper §III-C)."""
+        frac = min(1.0, env_steps / self.eps_decay_steps)
+        eps = self.eps_start + frac * (self.eps_end - self.eps_start)
+        if self.per_actor_eps and num_actors > 1:
+            eps = eps ** (1 + 7 * actor_index / (num_actors - 1))
+        return eps
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
+        for key, value in data.items():
+            want = type(getattr(cls(), key))
+            if want is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if type(value) is not want:
+                raise ValueError(f"config field {key!r} must be {want.__name__}, got {value!r}")
+            data = {**data, key: value}
+        return cls(**data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def load_config(preset: str | None = None, path: str | Path | None = None) -> TrainConfig:
+    """The preset `preset` (default `paper`), overridden by the TOML file `path` if given."""
+    name = preset or "paper"
+    preset_file = PRESET_DIR / f"{name}.toml"
+    if not preset_file.is_file():
+        raise ValueError(f"unknown preset {name!r} (known: {', '.join(preset_names())})")
+    data = _read_toml(preset_file)
+    if path is not None:
+        data.update(_read_toml(Path(path)))
+    return TrainConfig.from_dict(data)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except OSError as e:
+        raise ValueError(f"cannot read config {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"config {path} is not valid TOML: {e}") from None
