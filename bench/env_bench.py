@@ -2,8 +2,9 @@
 
 Figure: `QuadNavEnv.step` throughput with the default 256x144 camera, flying the navigator alone
 on test-split layouts, resets (layout rebuild + first render) included, as an actor sees it.
-Floor: on the same layouts, the work no env can skip per step: one 256x144 depth render, the
-metric conversion + INTER_AREA resize, and the 120 physics substeps of one 0.5 s decision.
+Floor: at the same layouts and camera poses (the same seeds, replayed), the work no env can
+skip per step: one 256x144 depth render, the metric conversion + INTER_AREA resize, and the 120
+physics substeps of one 0.5 s decision.
 `ratio` = env time per step / floor time per step (1.0 = no overhead; target <= 1.3).
 """
 
@@ -16,7 +17,7 @@ import pybullet as p
 
 from common.actions import FORWARD
 from common.camera import FRAME_SIZE
-from common.env import SUBSTEPS, QuadNavEnv
+from common.env import CAMERA_OFFSET, SUBSTEPS, QuadNavEnv
 
 
 def run(quick: bool = False) -> dict[str, float | str]:
@@ -43,17 +44,23 @@ def _time_env(env: QuadNavEnv, steps: int) -> float:
 
 
 def _time_floor(env: QuadNavEnv, steps: int) -> float:
+    """The floor's work at exactly the poses and layouts the env flew (same seeds)."""
     env.reset(seed=1)
-    eye, forward, up = (0.3, env.state.position[1], 2.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)
-    elapsed, done = 0.0, 0
-    while done < steps:
-        for _ in range(min(20, steps - done)):  # about one flight per layout, like the env
-            start = time.perf_counter()
-            depth = env.camera.render_metric(eye, forward, up)
-            cv2.resize(depth, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
-            for _ in range(SUBSTEPS):
-                p.stepSimulation(physicsClientId=env.client)
-            elapsed += time.perf_counter() - start
-            done += 1
-        env.reset()
+    elapsed = 0.0
+    for _ in range(steps):
+        pos, rot = env._observe_pose()
+        forward, up = (rot[0], rot[3], rot[6]), (rot[2], rot[5], rot[8])
+        eye = tuple(pos[i] + CAMERA_OFFSET * forward[i] for i in range(3))
+        saved = p.saveState(physicsClientId=env.client)
+        start = time.perf_counter()
+        depth = env.camera.render_metric(eye, forward, up)
+        cv2.resize(depth, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
+        for _ in range(SUBSTEPS):
+            p.stepSimulation(physicsClientId=env.client)
+        elapsed += time.perf_counter() - start
+        p.restoreState(saved, physicsClientId=env.client)
+        p.removeState(saved, physicsClientId=env.client)
+        _, _, terminated, truncated, _ = env.step(FORWARD)  # untimed: move on like the env
+        if terminated or truncated:
+            env.reset()
     return elapsed / steps
