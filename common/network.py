@@ -1,0 +1,124 @@
+"""The Q-network of paper §III-B, exactly as SPEC §2 fixes it, and its wire helpers.
+
+Input: the 4-frame depth stack (B, 4, 80, 80), float in [0, 1] or the env's raw uint8.
+Three blocks conv (stride 2, TF "same" padding) -> ReLU -> max-pool (kernel 2, "same" padding);
+the paper's printed strides do not give its 1600 flat features, so SPEC §2 picks pool strides
+2, 1, 1: 80 -conv-> 40 -pool-> 20 -conv-> 10 -pool-> 10 -conv-> 5 -pool-> 5; 5 * 5 * 64 = 1600.
+Then FC 512 -> ReLU -> FC 13 (one Q-value per action, SPEC §1).
+
+PyTorch's `padding="same"` refuses stride 2, so padding is explicit and TF-style: the output
+size is ceil(n / stride) and an odd total pad puts the extra pixel on the right/bottom.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+#: Flattened size after the three conv/pool blocks (paper §III-B: "1600 nodes").
+FLAT_FEATURES = 1600
+#: Q-values out, one per action of the env's action table (SPEC §1: 12 + go forward).
+NUM_ACTIONS = 13
+#: Frames in a stacked observation and their side (paper §III-B: 80x80x4).
+STACK = 4
+FRAME_SIZE = 80
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """(before, after) padding of TF "SAME": output ceil(size / stride), extra pad after."""
+    out = math.ceil(size / stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> torch.Tensor:
+    """Pad the last two dims of `x` (N, C, H, W) so a `kernel`/`stride` op gives TF "SAME"."""
+    top, bottom = same_padding(x.shape[-2], kernel, stride)
+    left, right = same_padding(x.shape[-1], kernel, stride)
+    if top == bottom == left == right == 0:
+        return x
+    return F.pad(x, (left, right, top, bottom), value=value)
+
+
+class QNetwork(nn.Module):
+    """Depth-stack -> 13 Q-values (paper §III-B, SPEC §2). 904,365 parameters."""
+
+    #: (conv kernel, conv stride, pool stride) per block; pool kernel is always 2 (SPEC §2).
+    BLOCKS = ((8, 2, 2), (4, 2, 1), (3, 2, 1))
+    POOL_KERNEL = 2
+
+    def __init__(self, num_actions: int = NUM_ACTIONS) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(STACK, 32, kernel_size=8, stride=2)
+        self.conv2 = nn.Conv2d(32, 64, kernel_size=4, stride=2)
+        self.conv3 = nn.Conv2d(64, 64, kernel_size=3, stride=2)
+        self.fc1 = nn.Linear(FLAT_FEATURES, 512)
+        self.fc2 = nn.Linear(512, num_actions)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """The flattened conv/pool output, (B, 1600); uint8 input is scaled by 1/255."""
+        if x.dtype == torch.uint8:
+            x = x.to(self.conv1.weight.dtype) / 255.0
+        else:
+            x = x.to(self.conv1.weight.dtype)
+        for conv, (kernel, stride, pool_stride) in zip(
+            (self.conv1, self.conv2, self.conv3), self.BLOCKS, strict=True
+        ):
+            x = F.relu(conv(pad_same(x, kernel, stride)))
+            # -inf padding: a padded cell must never win the max (TF semantics).
+            x = pad_same(x, self.POOL_KERNEL, pool_stride, value=-math.inf)
+            x = F.max_pool2d(x, self.POOL_KERNEL, pool_stride)
+        return torch.flatten(x, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Q(s, .) for a batch of stacks (B, 4, 80, 80), float in [0, 1] or uint8."""
+        return self.fc2(F.relu(self.fc1(self.features(x))))
+
+
+def named_arrays(model: nn.Module) -> dict[str, np.ndarray]:
+    """The state_dict as contiguous float32 numpy copies: what the wire carries (SPEC §3)."""
+    return {
+        name: tensor.detach().to("cpu", torch.float32).numpy().copy()
+        for name, tensor in model.state_dict().items()
+    }
+
+
+def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray]) -> None:
+    """Load wire weights into `model`; all checked before anything is written.
+
+    Raises `ValueError` naming the tensor for a missing or unexpected name or a wrong shape,
+    so a bad weights message is dropped instead of half-loaded (SPEC §3, validation).
+    """
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(arrays))
+    extra = sorted(set(arrays) - set(expected))
+    if missing:
+        raise ValueError(f"weights lack tensor(s): {', '.join(missing)}")
+    if extra:
+        raise ValueError(f"unexpected weight tensor(s): {', '.join(extra)}")
+    for name, ref in expected.items():
+        shape = tuple(np.shape(arrays[name]))
+        if shape != tuple(ref.shape):
+            raise ValueError(f"tensor {name}: shape {shape}, expected {tuple(ref.shape)}")
+    # np.array copies: wire arrays are often read-only views of the received bytes.
+    state = {
+        name: torch.from_numpy(np.array(arrays[name], dtype=np.float32)).to(ref.dtype)
+        for name, ref in expected.items()
+    }
+    model.load_state_dict(state, strict=True)
+
+
+def greedy_actions(model: nn.Module, obs: np.ndarray) -> np.ndarray:
+    """argmax_a Q(obs, a) for uint8 stacks (B, 4, 80, 80) -> int64 (B,) (paper §III-C)."""
+    if obs.dtype != np.uint8 or obs.ndim != 4:
+        raise ValueError(f"obs must be uint8 (B, 4, 80, 80), got {obs.dtype} {obs.shape}")
+    if not obs.flags.writeable:  # torch.from_numpy warns on read-only arrays
+        obs = obs.copy()
+    device = next(model.parameters()).device
+    with torch.inference_mode():
+        q = model(torch.from_numpy(obs).to(device))
+        return q.argmax(dim=1).cpu().numpy().astype(np.int64)

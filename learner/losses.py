@@ -1,0 +1,111 @@
+"""The DQN maths as pure functions of tensors (STYLE §2), unit-tested on hand-made batches.
+
+Paper §III-F, eq. (5): loss = (y - Q(s, a))^2 with y = R + gamma * max_a' Q_target(s', a'),
+or y = R at a terminal state. Options of the `improved` preset (SPEC §2): Double DQN targets
+(van Hasselt et al. 2016), the Huber loss, n-step returns (the discount is then gamma^k per
+sample, k the steps actually summed, so the replay computes it and the loss just uses it).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from common.config import TrainConfig
+from learner.replay import Batch, TorchBatch
+
+
+def td_targets(
+    reward: torch.Tensor,
+    discount: torch.Tensor,
+    done: torch.Tensor,
+    next_q_target: torch.Tensor,
+    next_q_online: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """y = r + discount * (1 - done) * Q_target(s', a*), shape (B,).
+
+    a* = argmax_a Q_target(s', a) (paper eq. 5), or argmax_a Q_online(s', a) when
+    `next_q_online` is given (Double DQN). `done` is 1.0 only for termination: a truncated
+    episode bootstraps (SPEC §1), so the replay stores done = 0 for it. `discount` is the
+    per-sample gamma^k of an n-step return.
+    """
+    batch = reward.shape[0]
+    if next_q_target.ndim != 2 or next_q_target.shape[0] != batch:
+        raise ValueError(f"next_q_target must be (B={batch}, A), got {tuple(next_q_target.shape)}")
+    for name, t in (("reward", reward), ("discount", discount), ("done", done)):
+        if t.shape != (batch,):
+            raise ValueError(f"{name} must be ({batch},), got {tuple(t.shape)}")
+    if next_q_online is None:
+        next_value = next_q_target.max(dim=1).values
+    else:
+        if next_q_online.shape != next_q_target.shape:
+            raise ValueError(
+                f"next_q_online {tuple(next_q_online.shape)} != "
+                f"next_q_target {tuple(next_q_target.shape)}"
+            )
+        best = next_q_online.argmax(dim=1, keepdim=True)
+        next_value = next_q_target.gather(1, best).squeeze(1)
+    return reward + discount * (1.0 - done) * next_value
+
+
+def td_loss(
+    q_values: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor, huber: bool = False
+) -> torch.Tensor:
+    """Mean over the batch of (y - Q(s, a))^2 (paper eq. 5), or of smooth-L1 (beta 1) if `huber`.
+
+    The targets are detached: DQN is a semi-gradient method, y is a constant.
+    """
+    if q_values.ndim != 2 or actions.shape != (q_values.shape[0],):
+        raise ValueError(
+            f"q_values (B, A) and actions (B,) expected, got {tuple(q_values.shape)} and "
+            f"{tuple(actions.shape)}"
+        )
+    if targets.shape != actions.shape:
+        raise ValueError(f"targets must be {tuple(actions.shape)}, got {tuple(targets.shape)}")
+    q_taken = q_values.gather(1, actions.long().unsqueeze(1)).squeeze(1)
+    targets = targets.detach().to(q_taken.dtype)
+    if huber:
+        return F.smooth_l1_loss(q_taken, targets, beta=1.0)
+    return F.mse_loss(q_taken, targets)
+
+
+def train_step(
+    online: nn.Module,
+    target: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: Batch | TorchBatch,
+    cfg: TrainConfig,
+) -> dict[str, float]:
+    """One mini-batch update of `online` (paper §III-F); `target` is only read.
+
+    Uses `cfg.double_dqn`, `cfg.huber` and `cfg.grad_clip` (> 0: clip the gradient norm).
+    gamma and n_step are already in the batch (`discounts`), set by the replay buffer.
+    Returns `loss`, `q_mean` (mean Q(s, a) of the taken actions, as CleanRL logs) and
+    `grad_norm` (before clipping).
+    """
+    device = next(online.parameters()).device
+    if isinstance(batch, Batch):
+        batch = batch.to_torch(device)
+    else:
+        batch = TorchBatch(*(t.to(device) for t in batch))
+    with torch.no_grad():
+        next_q_target = target(batch.next_obs)
+        next_q_online = online(batch.next_obs) if cfg.double_dqn else None
+        targets = td_targets(
+            batch.rewards, batch.discounts, batch.dones, next_q_target, next_q_online
+        )
+    q_values = online(batch.obs)
+    loss = td_loss(q_values, batch.actions, targets, huber=cfg.huber)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    # max_norm=inf only measures the norm (the clip coefficient clamps to 1).
+    max_norm = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
+    grad_norm = torch.nn.utils.clip_grad_norm_(online.parameters(), max_norm)
+    optimizer.step()
+    q_taken = q_values.detach().gather(1, batch.actions.long().unsqueeze(1))
+    return {
+        "loss": float(loss.item()),
+        "q_mean": float(q_taken.mean().item()),
+        "grad_norm": float(grad_norm.item()),
+    }

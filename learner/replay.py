@@ -1,0 +1,296 @@
+"""The learner's experience replay (paper §III-F): bounded, preallocated, frames stored once.
+
+Actors send each new 80x80 frame once (SPEC §3); this buffer keeps every frame once in a ring
+and each transition keeps the ring slots of its obs and next_obs stacks, so a stack is rebuilt
+by indexing instead of being stored twice per transition (8x less memory than (obs, next_obs)).
+Transitions of several actors ("streams") arrive interleaved; each stream has its own open
+episode, whose frame queue starts as the first frame repeated `stack` times (paper §III-B).
+
+n-step returns are formed per stream at insertion; at episode end the remaining partial ones
+are flushed with k < n. Termination stores done = 1; truncation stores done = 0 with the final
+observation as next_obs, so the learner bootstraps through the step limit (SPEC §1).
+
+Memory, all allocated in `__init__` and never grown: a ring of
+`capacity + capacity // 4 + frame_slack` frames of 80 * 80 = 6400 bytes, plus 53 bytes of
+metadata per transition (2 x stack int32 slots, int64 sequence, int32 action, float32 reward,
+float32 discount, uint8 done) - about 8053 bytes per transition (for stack 4, 80x80), plus
+frame_slack * 6400 bytes. The transition ring evicts the oldest transition; when the frame
+ring overwrites a frame (short episodes use more than 1.25 frames per transition), every
+transition that used it stops being sampleable: validity is "oldest frame still in the ring".
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+#: The preallocated arrays (attributes `_NAME`), as saved by `ReplayBuffer.state_dict`.
+_ARRAYS = tuple("frames obs_slots next_slots first_seq actions rewards discounts dones".split())
+#: What a snapshot must match to be loaded.
+_LAYOUT = ("capacity", "frame_capacity", "n_step", "gamma", "stack")
+
+
+class Batch(NamedTuple):
+    """A uniform mini-batch, numpy (the replay's output)."""
+
+    obs: np.ndarray  #: uint8 (B, stack, H, W)
+    actions: np.ndarray  #: int64 (B,)
+    rewards: np.ndarray  #: float32 (B,), sum_{i<k} gamma^i r_{t+i}
+    next_obs: np.ndarray  #: uint8 (B, stack, H, W), the observation k steps later
+    dones: np.ndarray  #: float32 (B,), 1 = terminated within the k steps (not truncation)
+    discounts: np.ndarray  #: float32 (B,), gamma^k, k = steps actually summed
+
+    def to_torch(self, device: torch.device | str = "cpu") -> TorchBatch:
+        """The same fields as tensors on `device`; obs stay uint8 (the network scales them)."""
+        return TorchBatch(*(torch.from_numpy(a).to(device) for a in self))
+
+
+class TorchBatch(NamedTuple):
+    """`Batch` as torch tensors (same fields, same dtypes)."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_obs: torch.Tensor
+    dones: torch.Tensor
+    discounts: torch.Tensor
+
+
+class StaleEpisodeError(ValueError):
+    """A stream's open episode needs frames the ring already overwrote (a stalled actor)."""
+
+
+@dataclass
+class _Pending:
+    """A transition waiting for its n steps: its obs stack and action."""
+
+    obs_slots: tuple[int, ...]
+    first_seq: int  # global write number of the oldest frame of obs
+    action: int
+
+
+@dataclass
+class _Episode:
+    """One stream's open episode: its frame queue (slot, seq) and pending transitions."""
+
+    window: deque[tuple[int, int]]
+    pending: deque[_Pending] = field(default_factory=deque)
+    rewards: deque[float] = field(default_factory=deque)  # rewards[i] belongs to pending[i]
+
+
+class ReplayBuffer:
+    """Uniform replay over transitions from several interleaved streams (see module doc).
+
+    Thread-safe: every public method holds one lock, so an ingest thread may `add` while a
+    training thread samples (SPEC §3, "ingests in its own thread").
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        *,
+        n_step: int = 1,
+        gamma: float = 0.99,
+        stack: int = 4,
+        frame_shape: tuple[int, int] = (80, 80),
+        seed: int = 0,
+        frame_slack: int = 256,
+    ) -> None:
+        if capacity < 1 or n_step < 1 or stack < 1 or frame_slack < 0:
+            raise ValueError("need capacity, n_step, stack >= 1 and frame_slack >= 0")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        self.capacity, self.n_step, self.gamma, self.stack = capacity, n_step, gamma, stack
+        self.frame_shape = tuple(frame_shape)
+        # Slack covers the frames of open episodes not yet referenced by a stored transition.
+        self.frame_capacity = capacity + capacity // 4 + frame_slack
+        self._frames = np.zeros((self.frame_capacity, *self.frame_shape), np.uint8)
+        self._obs_slots = np.zeros((capacity, stack), np.int32)
+        self._next_slots = np.zeros((capacity, stack), np.int32)
+        self._first_seq = np.full(capacity, -1, np.int64)  # -1: empty slot, never valid
+        self._actions = np.zeros(capacity, np.int32)
+        self._rewards = np.zeros(capacity, np.float32)
+        self._discounts = np.zeros(capacity, np.float32)
+        self._dones = np.zeros(capacity, np.uint8)
+        self._frames_written = 0  # global sequence number of the next frame
+        self._next_index = 0  # transition ring write position
+        self._size = 0  # transition slots filled (valid or not)
+        self._episodes: dict[int, _Episode] = {}
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+
+    # --- ingest
+
+    def start_episode(self, stream: int, first_frame: np.ndarray) -> None:
+        """Open `stream`'s episode; an episode still open on it is discarded first."""
+        self._check_frame(first_frame)
+        with self._lock:
+            self._episodes.pop(stream, None)
+            slot, seq = self._write_frame(first_frame)
+            self._episodes[stream] = _Episode(window=deque([(slot, seq)] * self.stack))
+
+    def add(
+        self,
+        stream: int,
+        action: int,
+        reward: float,
+        next_frame: np.ndarray,
+        terminated: bool,
+        truncated: bool,
+    ) -> None:
+        """One env step of `stream`: the observation after it is the stream's last frames.
+
+        Raises `ValueError` when the stream has no open episode (never started, discarded,
+        or ended), and `StaleEpisodeError` (a `ValueError`; the episode is then discarded)
+        when the stream stalled so long that the ring overwrote frames its episode needs.
+        """
+        self._check_frame(next_frame)  # before any state changes: a bad frame changes nothing
+        with self._lock:
+            ep = self._episodes.get(stream)
+            if ep is None:
+                raise ValueError(f"stream {stream} has no open episode")
+            oldest = ep.pending[0].first_seq if ep.pending else ep.window[0][1]
+            if oldest <= self._frames_written - self.frame_capacity:
+                del self._episodes[stream]
+                raise StaleEpisodeError(f"stream {stream}: episode older than the frame ring")
+            obs_slots = tuple(slot for slot, _ in ep.window)
+            ep.pending.append(_Pending(obs_slots, ep.window[0][1], int(action)))
+            ep.rewards.append(float(reward))
+            ep.window.append(self._write_frame(next_frame))
+            ep.window.popleft()
+            if terminated or truncated:
+                while ep.pending:
+                    self._emit(ep, done=bool(terminated))
+                del self._episodes[stream]
+            elif len(ep.pending) == self.n_step:
+                self._emit(ep, done=False)
+
+    def discard_episode(self, stream: int) -> None:
+        """Forget `stream`'s open episode (its transitions were lost); stored ones stay."""
+        with self._lock:
+            self._episodes.pop(stream, None)
+
+    def _check_frame(self, frame: np.ndarray) -> None:
+        if frame.shape != self.frame_shape or frame.dtype != np.uint8:
+            raise ValueError(
+                f"frame must be uint8 {self.frame_shape}, got {frame.dtype} {frame.shape}"
+            )
+
+    def _write_frame(self, frame: np.ndarray) -> tuple[int, int]:
+        seq = self._frames_written
+        slot = seq % self.frame_capacity
+        self._frames[slot] = frame
+        self._frames_written += 1
+        return slot, seq
+
+    def _emit(self, ep: _Episode, done: bool) -> None:
+        """Store the oldest pending transition with k = len(pending) steps summed."""
+        k = len(ep.pending)
+        pending = ep.pending.popleft()
+        ret = sum(self.gamma**i * r for i, r in enumerate(ep.rewards))
+        ep.rewards.popleft()
+        i = self._next_index
+        self._obs_slots[i] = pending.obs_slots
+        self._next_slots[i] = [slot for slot, _ in ep.window]
+        self._first_seq[i] = pending.first_seq
+        self._actions[i] = pending.action
+        self._rewards[i] = ret
+        self._discounts[i] = self.gamma**k
+        self._dones[i] = done
+        self._next_index = (i + 1) % self.capacity
+        self._size = min(self._size + 1, self.capacity)
+
+    # --- sampling
+
+    def _live_from(self) -> int:
+        """Sequence number of the oldest frame still in the ring."""
+        return max(0, self._frames_written - self.frame_capacity)
+
+    def __len__(self) -> int:
+        """Sampleable transitions: stored, and all their frames still in the ring."""
+        with self._lock:
+            return int(np.count_nonzero(self._first_seq >= self._live_from()))
+
+    @property
+    def frames_stored(self) -> int:
+        """Frames held in the ring (at most `frame_capacity`)."""
+        with self._lock:
+            return min(self._frames_written, self.frame_capacity)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the preallocated arrays (constant for the buffer's life)."""
+        return sum(getattr(self, f"_{name}").nbytes for name in _ARRAYS)
+
+    def sample(self, batch_size: int) -> Batch:
+        """`batch_size` transitions drawn uniformly, with replacement, from the valid ones."""
+        with self._lock:
+            live_from = self._live_from()
+            if self._size == 0 or not np.any(self._first_seq >= live_from):
+                raise ValueError("cannot sample from an empty replay buffer")
+            idx = self._rng.integers(0, self._size, batch_size)
+            # Rejection keeps the draw uniform over valid transitions; they are nearly all.
+            for _ in range(16):
+                bad = self._first_seq[idx] < live_from
+                if not bad.any():
+                    break
+                idx[bad] = self._rng.integers(0, self._size, int(bad.sum()))
+            else:
+                bad = self._first_seq[idx] < live_from
+                valid = np.flatnonzero(self._first_seq >= live_from)
+                idx[bad] = self._rng.choice(valid, int(bad.sum()))
+            return Batch(
+                obs=self._frames[self._obs_slots[idx]],
+                actions=self._actions[idx].astype(np.int64),
+                rewards=self._rewards[idx],
+                next_obs=self._frames[self._next_slots[idx]],
+                dones=self._dones[idx].astype(np.float32),
+                discounts=self._discounts[idx],
+            )
+
+    # --- snapshot (--resume, SPEC §3)
+
+    def state_dict(self) -> dict[str, Any]:
+        """A snapshot of tensors, ints, floats, lists and dicts: `torch.load(weights_only=True)`
+        can read it. Copies the arrays (consistent while ingest goes on). Open episodes are not
+        saved: after a restart the actors' episodes are unknown, so every stream starts over.
+        """
+        with self._lock:
+            state: dict[str, Any] = {
+                name: torch.from_numpy(getattr(self, f"_{name}").copy()) for name in _ARRAYS
+            }
+            state.update({name: getattr(self, name) for name in _LAYOUT})
+            state["frame_shape"] = list(self.frame_shape)
+            state["frames_written"] = self._frames_written
+            state["next_index"] = self._next_index
+            state["size"] = self._size
+            state["rng"] = self._rng.bit_generator.state
+            return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a `state_dict()`; `ValueError` if it was made with another layout."""
+        with self._lock:
+            for name in _LAYOUT:
+                if state.get(name) != getattr(self, name):
+                    raise ValueError(
+                        f"replay snapshot has {name}={state.get(name)!r}, "
+                        f"this buffer {getattr(self, name)!r}"
+                    )
+            if tuple(state.get("frame_shape", ())) != self.frame_shape:
+                raise ValueError(f"replay snapshot frame_shape {state.get('frame_shape')!r}")
+            for name in _ARRAYS:
+                mine = getattr(self, f"_{name}")
+                theirs = state[name].numpy() if torch.is_tensor(state[name]) else state[name]
+                if theirs.shape != mine.shape or theirs.dtype != mine.dtype:
+                    raise ValueError(f"replay snapshot array {name}: {theirs.dtype} {theirs.shape}")
+                mine[...] = theirs
+            self._frames_written = int(state["frames_written"])
+            self._next_index = int(state["next_index"])
+            self._size = int(state["size"])
+            self._rng.bit_generator.state = state["rng"]
+            self._episodes.clear()

@@ -1,0 +1,109 @@
+"""The TD target and loss on hand-made batches whose answers are worked out in the comments."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import TrainConfig
+from common.network import QNetwork
+from learner.losses import td_loss, td_targets, train_step
+from learner.replay import Batch
+
+# Two samples, three actions.
+Q = torch.tensor([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+ACTIONS = torch.tensor([2, 0])  # Q(s, a) = [3, 4]
+REWARDS = torch.tensor([1.0, -1.0])
+DISCOUNTS = torch.tensor([0.9, 0.9])  # gamma = 0.9, k = 1
+NOT_DONE = torch.tensor([0.0, 0.0])
+NEXT_Q_TARGET = torch.tensor([[0.5, 2.0, 1.0], [3.0, 1.0, 0.0]])  # max = [2, 3]
+
+
+def test_plain_dqn_target_and_loss() -> None:
+    # y0 = 1 + 0.9 * 2 = 2.8, y1 = -1 + 0.9 * 3 = 1.7
+    y = td_targets(REWARDS, DISCOUNTS, NOT_DONE, NEXT_Q_TARGET)
+    torch.testing.assert_close(y, torch.tensor([2.8, 1.7]))
+    # errors 2.8 - 3 = -0.2, 1.7 - 4 = -2.3; mean of squares (0.04 + 5.29) / 2 = 2.665
+    assert td_loss(Q, ACTIONS, y).item() == pytest.approx(2.665)
+
+
+def test_terminal_sample_does_not_bootstrap() -> None:
+    # y0 = 1 (terminated), y1 = 1.7; errors -2, -2.3; (4 + 5.29) / 2 = 4.645
+    y = td_targets(REWARDS, DISCOUNTS, torch.tensor([1.0, 0.0]), NEXT_Q_TARGET)
+    torch.testing.assert_close(y, torch.tensor([1.0, 1.7]))
+    assert td_loss(Q, ACTIONS, y).item() == pytest.approx(4.645)
+
+
+def test_double_dqn_uses_online_argmax() -> None:
+    next_q_online = torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])  # argmax = [2, 1]
+    # Q_target(s', [2, 1]) = [1.0, 1.0]: y0 = 1 + 0.9 = 1.9, y1 = -1 + 0.9 = -0.1
+    y = td_targets(REWARDS, DISCOUNTS, NOT_DONE, NEXT_Q_TARGET, next_q_online)
+    torch.testing.assert_close(y, torch.tensor([1.9, -0.1]))
+    # errors 1.9 - 3 = -1.1, -0.1 - 4 = -4.1; (1.21 + 16.81) / 2 = 9.01
+    assert td_loss(Q, ACTIONS, y).item() == pytest.approx(9.01)
+
+
+def test_huber_loss() -> None:
+    y = torch.tensor([2.8, 1.7])  # errors -0.2 and -2.3, as in the plain case
+    # smooth L1 (beta 1): 0.5 * 0.2^2 = 0.02; 2.3 - 0.5 = 1.8; mean 0.91
+    assert td_loss(Q, ACTIONS, y, huber=True).item() == pytest.approx(0.91)
+
+
+def test_n_step_discount_is_per_sample() -> None:
+    discounts = torch.tensor([0.9**3, 0.9**2])  # k = 3 and a flushed k = 2
+    # y0 = 1 + 0.729 * 2 = 2.458, y1 = -1 + 0.81 * 3 = 1.43
+    y = td_targets(REWARDS, discounts, NOT_DONE, NEXT_Q_TARGET)
+    torch.testing.assert_close(y, torch.tensor([2.458, 1.43]))
+
+
+def test_loss_gradient_flows_only_through_q() -> None:
+    q = Q.clone().requires_grad_(True)
+    y = torch.tensor([2.8, 1.7], requires_grad=True)
+    td_loss(q, ACTIONS, y).backward()
+    # d/dQ(s,a) of mean (y - Q)^2 = -(y - Q) = [0.2, 2.3] on the taken actions only
+    torch.testing.assert_close(q.grad, torch.tensor([[0.0, 0.0, 0.2], [2.3, 0.0, 0.0]]))
+    assert y.grad is None
+
+
+def test_shape_mismatch_is_rejected() -> None:
+    with pytest.raises(ValueError):
+        td_targets(REWARDS, DISCOUNTS[:1], NOT_DONE, NEXT_Q_TARGET)
+    with pytest.raises(ValueError):
+        td_loss(Q, ACTIONS, torch.zeros(3))
+
+
+def _fixed_batch(size: int = 8) -> Batch:
+    rng = np.random.default_rng(0)
+    return Batch(
+        obs=rng.integers(0, 256, (size, 4, 80, 80), dtype=np.uint8),
+        actions=rng.integers(0, 13, size).astype(np.int64),
+        rewards=rng.normal(size=size).astype(np.float32),
+        next_obs=rng.integers(0, 256, (size, 4, 80, 80), dtype=np.uint8),
+        dones=np.array([1, 0] * (size // 2), np.float32),
+        discounts=np.full(size, 0.99, np.float32),
+    )
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [TrainConfig(), TrainConfig(double_dqn=True, huber=True, grad_clip=10.0)],
+    ids=["paper", "improved"],
+)
+def test_train_step_reduces_loss_and_leaves_target_alone(cfg: TrainConfig) -> None:
+    torch.manual_seed(0)
+    online = QNetwork()
+    target = copy.deepcopy(online)
+    target_before = {k: v.clone() for k, v in target.state_dict().items()}
+    optimizer = torch.optim.Adam(online.parameters(), lr=1e-3)
+    batch = _fixed_batch()
+    first = train_step(online, target, optimizer, batch, cfg)
+    assert set(first) >= {"loss", "q_mean", "grad_norm"}
+    for _ in range(30):
+        last = train_step(online, target, optimizer, batch.to_torch(), cfg)
+    assert last["loss"] < 0.5 * first["loss"]
+    for name, tensor in target.state_dict().items():
+        assert torch.equal(tensor, target_before[name]), name
+    assert all(p.grad is None for p in target.parameters())
