@@ -1,0 +1,334 @@
+"""The wire format (common/wire.py): round trips, and every malformed message rejected with the
+reason receivers count (SPEC §3 validation, §7 "garbage, truncated, oversized ...")."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import struct
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import keys, wire
+from common.wire import WireError
+
+F = wire.FRAME_BYTES
+DELETE = object()
+
+
+def make_batch(n: int = 4, *, first: bool = True, done: str | None = None, seed: int = 0,
+               actor: int = 2, seq: int = 10) -> wire.TransitionBatch:
+    rng = np.random.default_rng(seed)
+    terminated = np.zeros(n, bool)
+    truncated = np.zeros(n, bool)
+    if done == "terminated":
+        terminated[-1] = True
+    elif done == "truncated":
+        truncated[-1] = True
+    return wire.TransitionBatch(
+        actor=actor, seq=seq, episode=3,
+        first_frame=rng.integers(0, 256, (80, 80), dtype=np.uint8) if first else None,
+        frames=rng.integers(0, 256, (n, 80, 80), dtype=np.uint8),
+        actions=rng.integers(0, wire.NUM_ACTIONS, n), rewards=rng.normal(size=n),
+        terminated=terminated, truncated=truncated)
+
+
+def make_weights(version: int = 7) -> wire.Weights:
+    rng = np.random.default_rng(1)
+    return wire.Weights(version=version, env_steps=1234, epsilon=0.05, tensors={
+        "conv1.weight": rng.normal(size=(32, 4, 8, 8)).astype(np.float32),
+        "conv1.bias": rng.normal(size=32).astype(np.float32),
+        "scalar": np.float32(1.5)})
+
+
+def assert_batches_equal(a: wire.TransitionBatch, b: wire.TransitionBatch) -> None:
+    assert (a.actor, a.seq, a.episode) == (b.actor, b.seq, b.episode)
+    assert (a.first_frame is None) == (b.first_frame is None)
+    if a.first_frame is not None:
+        np.testing.assert_array_equal(a.first_frame, b.first_frame)
+    for name in ("frames", "actions", "rewards", "terminated", "truncated"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+def repack(data: bytes, **changes: object) -> bytes:
+    """`data` re-encoded with top-level fields changed (`DELETE` removes one)."""
+    m = msgpack.unpackb(data, raw=False)
+    for k, v in changes.items():
+        if v is DELETE:
+            del m[k]
+        else:
+            m[k] = v
+    return msgpack.packb(m, use_bin_type=True)
+
+
+def reason_of(decode, data: bytes, **kwargs: object) -> str:
+    with pytest.raises(WireError) as info:
+        decode(data, **kwargs)
+    assert info.value.reason in wire.REASONS
+    return info.value.reason
+
+
+# --- round trips
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, wire.MAX_BATCH), first=st.booleans(),
+       done=st.sampled_from([None, "terminated", "truncated"]), seed=st.integers(0, 2**32 - 1),
+       actor=st.integers(0, 2**31), seq=st.integers(0, wire.MAX_INT),
+       rewards=st.lists(st.floats(-1e6, 1e6, width=32), min_size=64, max_size=64))
+def test_transitions_round_trip(n, first, done, seed, actor, seq, rewards):
+    batch = make_batch(n, first=first, done=done, seed=seed, actor=actor, seq=seq)
+    batch = wire.TransitionBatch(**{**batch.__dict__, "rewards": np.array(rewards[:n])})
+    data = wire.encode(batch)
+    assert len(data) <= wire.MAX_BYTES["transitions"]
+    back = wire.decode_transitions(data)
+    assert_batches_equal(batch, back)
+    assert len(back) == n and back.done == (done is not None)
+    assert not back.frames.flags.writeable  # a view over the payload, not a copy
+
+
+def test_each_frame_travels_once():
+    """16 transitions cost 16 frames plus a small header, not (obs, next_obs) stacks."""
+    size = len(wire.encode(make_batch(16, first=False)))
+    assert 16 * F < size < 16 * F + 16 * 8 + 200
+
+
+def test_episode_round_trip():
+    ep = wire.EpisodeSummary(actor=1, episode=9, steps=150, episode_return=-12.5, collided=False,
+                             reached_goal=False, truncated=True, transitions_sent=4000,
+                             weights_version=-1, epsilon=0.1, steps_per_s=35.2)
+    assert wire.decode_episode(wire.encode(ep)) == ep
+
+
+def test_weights_round_trip():
+    w = make_weights()
+    back = wire.decode_weights(wire.encode(w), expected_shapes=w.shapes())
+    assert (back.version, back.env_steps, back.epsilon) == (7, 1234, 0.05)
+    assert list(back.tensors) == list(w.tensors)  # order kept: it is the checksum's order
+    for name, t in w.tensors.items():
+        assert back.tensors[name].dtype == np.float32
+        np.testing.assert_array_equal(back.tensors[name], t)
+        assert back.tensors[name].flags.writeable  # torch.from_numpy needs it
+
+
+def test_checkpoint_and_eval_report_round_trip():
+    ck = wire.CheckpointAnnouncement(path="runs/a/ckpt-000100.pt", flights=100,
+                                     env_steps=9000, weights_version=180)
+    assert wire.decode_checkpoint(wire.encode(ck)) == ck
+    rep = wire.EvalReport(checkpoint="runs/a/ckpt-000100.pt", flights_trained=100,
+                          metrics={"eval/success_rate": 0.4, "eval/flights": 50})
+    back = wire.decode_eval_report(wire.encode(rep))
+    assert back == rep and isinstance(back.metrics["eval/flights"], float)
+
+
+def test_a_stranger_can_decode_from_the_docstring():
+    """A message built by hand from the module docstring alone decodes (the format is the doc)."""
+    frames = bytes(range(256)) * 50  # two frames of 6400 bytes
+    raw = {"v": 1, "kind": "transitions", "actor": 4, "seq": 0, "episode": 0,
+           "first_frame": b"\x07" * F, "frames": frames, "actions": bytes([12, 0]),
+           "rewards": struct.pack("<2f", 0.5, -50.0), "terminated": b"\x00\x01",
+           "truncated": b"\x00\x00"}
+    b = wire.decode_transitions(msgpack.packb(raw, use_bin_type=True))
+    assert b.actions.tolist() == [12, 0] and b.rewards.tolist() == [0.5, -50.0]
+    assert b.terminated.tolist() == [False, True] and b.frames[1, 0, 0] == frames[F]
+    # The checksum, as documented: per tensor u32 name length, name, u32 ndim, u64 dims, data.
+    data = struct.pack("<6f", *range(6))
+    h = hashlib.blake2b(digest_size=16)
+    h.update(struct.pack("<I", 1) + b"w" + struct.pack("<IQQ", 2, 2, 3) + data)
+    raw = {"v": 1, "kind": "weights", "version": 0, "env_steps": 0, "epsilon": 1,
+           "tensors": [{"name": "w", "shape": [2, 3], "data": data}], "checksum": h.digest()}
+    w = wire.decode_weights(msgpack.packb(raw, use_bin_type=True), {"w": (2, 3)})
+    assert w.tensors["w"].tolist() == [[0, 1, 2], [3, 4, 5]]
+
+
+# --- rejections
+
+GOOD = wire.encode(make_batch(4, done="truncated"))
+GOOD_EP = wire.encode(wire.EpisodeSummary(1, 1, 1, 0.0, False, False, False, 1, 0, 0.1, 1.0))
+
+
+@pytest.mark.parametrize("data, reason", [
+    (b"", "garbage"),
+    (b"\xc1\x00\x01", "garbage"),  # 0xc1 is never valid msgpack
+    (GOOD[: len(GOOD) // 2], "garbage"),  # truncated
+    (GOOD + b"\x00", "garbage"),  # trailing bytes
+    (msgpack.packb({1: 2}), "garbage"),  # non-string map keys
+    (msgpack.packb([1, 2, 3]), "schema"),  # top level not a map
+    (msgpack.packb("transitions"), "schema"),
+    (b"\x00" * (wire.MAX_BYTES["transitions"] + 1), "oversized"),  # checked before unpacking
+    (repack(GOOD, v=2), "version"),
+    (repack(GOOD, v=0), "version"),
+    (repack(GOOD, v=DELETE), "schema"),
+    (repack(GOOD, v="1"), "schema"),
+    (repack(GOOD, v=True), "schema"),
+    (repack(GOOD, kind="weights"), "kind"),
+    (repack(GOOD, kind=DELETE), "kind"),
+    (GOOD_EP, "kind"),
+    (repack(GOOD, rewards=DELETE), "schema"),  # missing field
+    (repack(GOOD, extra=1), "schema"),  # unknown field
+    (repack(GOOD, actor="2"), "schema"),
+    (repack(GOOD, actor=True), "schema"),
+    (repack(GOOD, actor=-1), "value"),
+    (repack(GOOD, seq=2**64 - 1), "value"),
+    (repack(GOOD, seq=1.0), "schema"),
+    (repack(GOOD, frames="pixels"), "schema"),
+    (repack(GOOD, frames=[0] * 4), "schema"),
+    (repack(GOOD, frames=b"\x00" * (4 * F - 1)), "shape"),
+    (repack(GOOD, frames=b"\x00" * (5 * F)), "shape"),
+    (repack(GOOD, first_frame=b"\x00" * (F + 1)), "shape"),
+    (repack(GOOD, first_frame=0), "schema"),
+    (repack(GOOD, rewards=b"\x00" * 12), "shape"),
+    (repack(GOOD, terminated=b"\x00" * 5), "shape"),
+    (repack(GOOD, actions=b"\x00\x01\x02\x0d"), "value"),  # 13 is out of range
+    (repack(GOOD, actions=b"\x00\x01\x02\xff"), "value"),
+    (repack(GOOD, rewards=struct.pack("<4f", 0, 0, 0, math.nan)), "value"),
+    (repack(GOOD, rewards=struct.pack("<4f", 0, math.inf, 0, 0)), "value"),
+    (repack(GOOD, rewards=struct.pack("<4f", 0, 0, -math.inf, 0)), "value"),
+    (repack(GOOD, terminated=b"\x00\x00\x00\x02"), "value"),
+    (repack(GOOD, terminated=b"\x00\x01\x00\x00"), "value"),  # done before the last step
+    (repack(GOOD, truncated=b"\x01\x00\x00\x01"), "value"),
+    (repack(GOOD, frames=b"", actions=b"", rewards=b"", terminated=b"", truncated=b""), "shape"),
+    (repack(GOOD, frames=b"\x00" * 65 * F, actions=b"\x00" * 65, rewards=b"\x00" * 260,
+            terminated=b"\x00" * 65, truncated=b"\x00" * 65), "shape"),
+])
+def test_bad_transitions_rejected(data, reason):
+    assert reason_of(wire.decode_transitions, data) == reason
+
+
+GOOD_W = wire.encode(make_weights())
+
+
+def _tensors(**changes: object) -> list[dict]:
+    tensors = msgpack.unpackb(GOOD_W, raw=False)["tensors"]
+    tensors[0].update(changes)
+    return tensors
+
+
+def _with_checksum(tensors: list[dict]) -> bytes:
+    raw = [(t["name"], tuple(t["shape"]), t["data"]) for t in tensors]
+    return repack(GOOD_W, tensors=tensors, checksum=wire._checksum(raw))
+
+
+def _flip_byte(tensors: list[dict]) -> list[dict]:
+    data = bytearray(tensors[1]["data"])
+    data[0] ^= 0x01
+    tensors[1]["data"] = bytes(data)
+    return tensors
+
+
+@pytest.mark.parametrize("data, expected, reason", [
+    (GOOD_W[:-3], None, "garbage"),
+    (b"\x00" * (wire.MAX_BYTES["weights"] + 1), None, "oversized"),
+    (repack(GOOD_W, v=3), None, "version"),
+    (GOOD, None, "kind"),
+    (repack(GOOD_W, checksum=b"\x00" * 16), None, "checksum"),
+    (repack(GOOD_W, checksum=b"\x00" * 15), None, "shape"),
+    (repack(GOOD_W, tensors=_flip_byte(_tensors())), None, "checksum"),
+    (repack(GOOD_W, tensors=_tensors(name="conv1.bias")), None, "schema"),  # duplicate name
+    (repack(GOOD_W, tensors=_tensors(shape=[32, 4, 8, 7])), None, "shape"),  # data length
+    (repack(GOOD_W, tensors=_tensors(shape="32")), None, "schema"),
+    (repack(GOOD_W, tensors=_tensors(extra=0)), None, "schema"),
+    (repack(GOOD_W, tensors={"a": 1}), None, "schema"),
+    (_with_checksum(_tensors(data=struct.pack("<f", math.nan) * 8192)), None, "value"),
+    (repack(GOOD_W, epsilon=1.5), None, "value"),
+    (repack(GOOD_W, version=-1), None, "value"),
+    (GOOD_W, {"conv1.weight": (32, 4, 8, 8), "conv1.bias": (31,), "scalar": ()}, "shape"),
+    (GOOD_W, {"conv1.weight": (32, 4, 8, 8), "conv1.bias": (32,)}, "shape"),  # extra tensor
+    (GOOD_W, {"conv1.weight": (32, 4, 8, 8), "conv1.bias": (32,), "scalar": (),
+              "fc.weight": (3,)}, "shape"),  # missing tensor
+])
+def test_bad_weights_rejected(data, expected, reason):
+    assert reason_of(wire.decode_weights, data, expected_shapes=expected) == reason
+
+
+GOOD_CK = wire.encode(wire.CheckpointAnnouncement("ck.pt", 1, 2, 3))
+GOOD_EV = wire.encode(wire.EvalReport("ck.pt", 100, {"eval/success": 0.5}))
+
+
+@pytest.mark.parametrize("decode, data, reason", [
+    (wire.decode_episode, repack(GOOD_EP, weights_version=-2), "value"),
+    (wire.decode_episode, repack(GOOD_EP, collided=1), "schema"),
+    (wire.decode_episode, repack(GOOD_EP, epsilon=math.nan), "value"),
+    (wire.decode_episode, repack(GOOD_EP, episode_return=math.inf), "value"),
+    (wire.decode_episode, repack(GOOD_EP, steps_per_s=-1.0), "value"),
+    (wire.decode_episode, repack(GOOD_EP, steps=DELETE), "schema"),
+    (wire.decode_episode, b"\x00" * (64 << 10 | 1), "oversized"),
+    (wire.decode_checkpoint, repack(GOOD_CK, path=""), "value"),
+    (wire.decode_checkpoint, repack(GOOD_CK, path=b"ck.pt"), "schema"),
+    (wire.decode_checkpoint, repack(GOOD_CK, flights=-5), "value"),
+    (wire.decode_checkpoint, GOOD_EV, "kind"),
+    (wire.decode_eval_report, repack(GOOD_EV, metrics={"x": math.inf}), "value"),
+    (wire.decode_eval_report, repack(GOOD_EV, metrics={"x": "high"}), "schema"),
+    (wire.decode_eval_report, repack(GOOD_EV, metrics={b"x": 1.0}), "schema"),
+    (wire.decode_eval_report, repack(GOOD_EV, metrics=[1.0]), "schema"),
+])
+def test_bad_small_messages_rejected(decode, data, reason):
+    assert reason_of(decode, data) == reason
+
+
+def test_senders_bugs_are_caught_at_construction():
+    with pytest.raises(WireError, match="uint8"):
+        make_batch(2).__class__(**{**make_batch(2).__dict__, "frames": np.zeros((2, 80, 80))})
+    with pytest.raises(WireError, match="shape"):
+        wire.TransitionBatch(0, 0, 0, None, np.zeros((2, 80, 81), np.uint8), [0, 0], [0, 0],
+                             [False, False], [False, False])
+    with pytest.raises(WireError, match="non-finite"):
+        wire.TransitionBatch(0, 0, 0, None, np.zeros((1, 80, 80), np.uint8), [0], [1e39],
+                             [False], [False])  # finite in float64, inf in float32
+    with pytest.raises(WireError, match="NaN"):
+        wire.Weights(0, {"w": np.array([np.nan])}, 0, 0.1)
+    with pytest.raises(TypeError):
+        wire.encode({"v": 1})
+
+
+def test_wire_error_is_a_value_error_with_reason():
+    err = WireError("shape", "frames too short")
+    assert isinstance(err, ValueError) and str(err) == "shape: frames too short"
+
+
+# --- keys (SPEC §3: one place for the key space)
+
+def test_key_space():
+    assert keys.transitions("quadnav", 3) == "quadnav/transitions/3"
+    assert keys.all_transitions("a/b") == "a/b/transitions/*"
+    assert keys.episodes("q", 0) == "q/episodes/0" and keys.all_episodes("q") == "q/episodes/*"
+    assert keys.weights("q") == "q/weights" and keys.weights_latest("q") == "q/weights/latest"
+    assert keys.checkpoints("q") == "q/checkpoints" and keys.eval_reports("q") == "q/eval_reports"
+    assert keys.alive_actor("q", 5) == "q/alive/actor/5"
+    assert keys.all_alive_actors("q") == "q/alive/actor/*"
+    assert {keys.alive_learner("q"), keys.alive_evaluator("q")} == {"q/alive/learner",
+                                                                    "q/alive/evaluator"}
+
+
+@pytest.mark.parametrize("ns", ["", "a//b", "/a", "a/", "a*", "a/**", "a$b", "a#", "a?b",
+                                "a b", "é", None, 3])
+def test_bad_namespaces_rejected(ns):
+    with pytest.raises(ValueError):
+        keys.transitions(ns, 0)
+
+
+@pytest.mark.parametrize("key, actor", [
+    ("quadnav/transitions/0", 0), ("a/b/episodes/12", 12), ("ns/alive/actor/7", 7),
+    ("transitions/transitions/3", 3)])
+def test_actor_id_from_key(key, actor):
+    assert keys.actor_id_from_key(key) == actor
+
+
+@pytest.mark.parametrize("key", [
+    "quadnav/transitions/", "quadnav/transitions/-1", "quadnav/transitions/01",
+    "quadnav/transitions/+1", "quadnav/transitions/ 1", "quadnav/weights/1", "transitions/1",
+    "ns/actor/1", "q/transitions/1/x", "q*/transitions/1", "q/transitions/١"])
+def test_actor_id_from_bad_key(key):
+    with pytest.raises(ValueError):
+        keys.actor_id_from_key(key)
+
+
+@pytest.mark.parametrize("actor", [-1, True, 1.0, "1"])
+def test_bad_actor_ids_rejected(actor):
+    with pytest.raises(ValueError):
+        keys.transitions("q", actor)
