@@ -1,0 +1,214 @@
+"""The actor (SPEC §3): env + navigator + ε-greedy copy of the DQN, publishing transitions.
+
+An actor flies training-split flights. Each env step's new 80x80 frame travels once, in small
+batches of one episode (`common.wire.TransitionBatch`) published with backpressure
+(`block=True`: Zenoh `CongestionControl.BLOCK`), each transition numbered so the learner can
+count any loss. Weights arrive by push (`ns/weights`) and, at start and whenever no new version
+came for `max_weights_lag_s`, by pull (`ns/weights/latest`), like Acme's `VariableClient`.
+The actor never waits for the learner once it has weights: when the learner restarts it keeps
+flying with the weights it has (what it sends meanwhile is counted lost by the new learner),
+and Zenoh reconnects by itself.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from common import keys, wire
+from common.config import TrainConfig
+from common.contracts import Closeable, Transport
+from common.env import QuadNavEnv
+from common.network import QNetwork, greedy_actions, load_named_arrays
+
+log = logging.getLogger("quadnav.actor")
+
+
+@dataclass
+class ActorStats:
+    transitions_sent: int = 0
+    episodes: int = 0
+    weights_version: int = -1
+    weights_rejected: int = 0
+    env_steps: int = 0
+
+
+class Actor:
+    """See the module docstring. `start()`, `wait_for_weights(stop)`, `run(stop)`, `close()`."""
+
+    def __init__(self, cfg: TrainConfig, transport: Transport, actor_id: int, *,
+                 namespace: str = keys.DEFAULT_NAMESPACE, seed: int = 0,
+                 num_actors: int = 1) -> None:
+        self.cfg, self.transport, self.id = cfg, transport, actor_id
+        self.ns = keys.check_namespace(namespace)
+        self.num_actors = num_actors
+        self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps)
+        self.model = QNetwork().eval()
+        self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
+        self.stats = ActorStats()
+        self._rng = np.random.default_rng([seed, actor_id])
+        self._env_seed = int(self._rng.integers(2**31))
+        self._base_epsilon = cfg.eps_start
+        self._applied_env_steps = 0
+        self._incoming: wire.Weights | None = None
+        self._incoming_lock = threading.Lock()
+        self._weights_at = time.monotonic()
+        self._handles: list[Closeable] = []
+        self._seq = 0
+        self._episode = 0
+        self._batch: list[tuple[np.ndarray, int, float, bool, bool]] = []
+        self._first_frame: np.ndarray | None = None
+        self._started_at = time.monotonic()
+
+    # --- life cycle ----------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._handles += [
+            self.transport.subscribe(keys.weights(self.ns), self._on_weights),
+            self.transport.declare_token(keys.alive_actor(self.ns, self.id)),
+        ]
+
+    def wait_for_weights(self, stop: threading.Event) -> bool:
+        """Pull the latest weights until some arrive (True) or `stop` is set (False)."""
+        next_note = time.monotonic() + 5.0
+        while not stop.is_set():
+            self._pull_weights(timeout=1.0)
+            if self._apply_weights():
+                return True
+            if time.monotonic() >= next_note:
+                log.info("actor %d: waiting for the learner's weights", self.id)
+                next_note = time.monotonic() + 5.0
+            stop.wait(0.2)
+        return False
+
+    def run(self, stop: threading.Event, max_episodes: int | None = None) -> None:
+        """Fly until `stop` is set (or `max_episodes` flights); then flush what is pending."""
+        obs, _ = self.env.reset(seed=self._env_seed)
+        self._begin_episode(obs)
+        episode_return, steps = 0.0, 0
+        while not stop.is_set():
+            self._apply_weights()
+            if time.monotonic() - self._weights_at > self.cfg.max_weights_lag_s:
+                self._pull_weights(timeout=0.5)
+                self._weights_at = time.monotonic()  # try again after another period
+            action = self._act(obs)
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            episode_return, steps = episode_return + reward, steps + 1
+            self.stats.env_steps += 1
+            self._batch.append((obs[-1], action, reward, terminated, truncated))
+            if terminated or truncated or len(self._batch) >= self.cfg.transition_batch:
+                self._flush()
+            if terminated or truncated:
+                self._summarise(steps, episode_return, info, truncated)
+                if max_episodes is not None and self.stats.episodes >= max_episodes:
+                    break
+                obs, _ = self.env.reset()
+                self._begin_episode(obs)
+                episode_return, steps = 0.0, 0
+        self._flush()
+
+    def close(self) -> None:
+        for h in reversed(self._handles):
+            h.close()
+        self._handles.clear()
+        self.env.close()
+
+    # --- acting --------------------------------------------------------------------------
+
+    def epsilon(self) -> float:
+        """The learner's ε (paper §III-C schedule), or this actor's Ape-X ε_i."""
+        eps = self._base_epsilon
+        if self.cfg.per_actor_eps and self.num_actors > 1:
+            eps = eps ** (1 + 7 * self.id / (self.num_actors - 1))
+        return eps
+
+    def _act(self, obs: np.ndarray) -> int:
+        if self._rng.random() < self.epsilon():
+            return int(self._rng.integers(self.env.action_space.n))
+        return int(greedy_actions(self.model, obs[None])[0])
+
+    # --- publishing ----------------------------------------------------------------------
+
+    def _begin_episode(self, obs: np.ndarray) -> None:
+        self._first_frame = obs[-1]
+        self._batch.clear()
+
+    def _flush(self) -> None:
+        if not self._batch:
+            return
+        frames, actions, rewards, terminated, truncated = zip(*self._batch, strict=True)
+        batch = wire.TransitionBatch(
+            actor=self.id, seq=self._seq, episode=self._episode, first_frame=self._first_frame,
+            frames=np.stack(frames), actions=np.array(actions, np.uint8),
+            rewards=np.array(rewards, np.float32), terminated=np.array(terminated),
+            truncated=np.array(truncated))
+        self.transport.publish(keys.transitions(self.ns, self.id), wire.encode(batch),
+                               block=True)
+        n = len(self._batch)
+        self._seq += n
+        self.stats.transitions_sent += n
+        self._first_frame = None
+        self._batch.clear()
+        if batch.done:
+            self._episode += 1
+
+    def _summarise(self, steps: int, episode_return: float, info: dict,
+                   truncated: bool) -> None:
+        self.stats.episodes += 1
+        elapsed = max(time.monotonic() - self._started_at, 1e-9)
+        summary = wire.EpisodeSummary(
+            actor=self.id, episode=self.stats.episodes - 1, steps=steps,
+            episode_return=float(episode_return), collided=bool(info["collided"]),
+            reached_goal=bool(info["reached_goal"]), truncated=bool(truncated),
+            transitions_sent=self.stats.transitions_sent,
+            weights_version=self.stats.weights_version, epsilon=float(self.epsilon()),
+            steps_per_s=self.stats.env_steps / elapsed)
+        self.transport.publish(keys.episodes(self.ns, self.id), wire.encode(summary),
+                               block=True)
+
+    # --- weights -------------------------------------------------------------------------
+
+    def _on_weights(self, key: str, payload: bytes) -> None:
+        """Transport thread: validate and keep the newest version for the acting loop."""
+        try:
+            weights = wire.decode_weights(payload, self.shapes)
+        except wire.WireError as e:
+            self.stats.weights_rejected += 1
+            if self.stats.weights_rejected <= 5 or self.stats.weights_rejected % 1000 == 0:
+                log.warning("actor %d: rejected weights on %s: %s", self.id, key, e)
+            return
+        with self._incoming_lock:
+            current = self._incoming
+            if current is None or weights.version > current.version:
+                self._incoming = weights
+
+    def _pull_weights(self, timeout: float) -> None:
+        payload = self.transport.query(keys.weights_latest(self.ns), timeout=timeout)
+        if payload is not None:
+            self._on_weights(keys.weights_latest(self.ns), payload)
+
+    def _apply_weights(self) -> bool:
+        """Load the newest received version if it is new to us (True if one was loaded).
+
+        Newer means a higher version, or an older env-step count: a learner started afresh
+        (not resumed) numbers its versions from 1 again.
+        """
+        with self._incoming_lock:
+            weights, self._incoming = self._incoming, None
+        if weights is None:
+            return False
+        fresh_run = weights.env_steps < self._applied_env_steps
+        if weights.version <= self.stats.weights_version and not fresh_run:
+            return False
+        with torch.no_grad():
+            load_named_arrays(self.model, weights.tensors)
+        self.stats.weights_version = weights.version
+        self._applied_env_steps = weights.env_steps
+        self._base_epsilon = weights.epsilon
+        self._weights_at = time.monotonic()
+        return True

@@ -1,0 +1,60 @@
+"""`actor`: one actor process (SPEC §3, §5).
+
+    actor --id 0 --connect tcp/LEARNER:7447 [--preset paper]
+
+Flies until SIGINT/SIGTERM (or `--episodes N`), then prints one JSON line with what it sent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import torch
+
+from actors.actor import Actor
+from common import cli
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="actor", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--id", type=int, required=True, metavar="N",
+                        help="this actor's id (unique in the cluster, 0..)")
+    parser.add_argument("--num-actors", type=int, default=1,
+                        help="actors in the cluster (for per-actor ε, preset option)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of flights and ε-greedy")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="stop after this many flights (default: run until stopped)")
+    cli.add_common_args(parser)
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    cli.setup_logging(args.log_level, f"actor-{args.id}")
+
+    def body() -> int:
+        if args.id < 0:
+            raise cli.UserError("--id must be >= 0")
+        cfg = cli.train_config(args)
+        torch.set_num_threads(1)  # one core per actor; the env is single-threaded too
+        stop = cli.stop_on_signals()
+        with cli.open_transport(args) as transport:
+            actor = Actor(cfg, transport, args.id, namespace=args.namespace, seed=args.seed,
+                          num_actors=args.num_actors)
+            try:
+                actor.start()
+                if actor.wait_for_weights(stop):
+                    actor.run(stop, max_episodes=args.episodes)
+            finally:
+                actor.close()
+        print(json.dumps({"actor": args.id, **dataclasses.asdict(actor.stats)}), flush=True)
+        return 0
+
+    cli.run_main("actor", body)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""What every process's command line shares (SPEC §5): config, namespace, Zenoh endpoints.
+
+`learner`, `actor` (and later `evaluator`) all take `--preset NAME` / `--config FILE`,
+`--namespace`, `--listen ENDPOINT`, `--connect ENDPOINT` (repeatable) and `--zenoh-config FILE`
+(a Zenoh JSON5 file for anything else: TLS, auth, router). A user's mistake (bad config,
+unreadable file) exits 2 with one line on stderr, never a traceback (SPEC §5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from typing import NoReturn
+
+from common import keys
+from common.config import TrainConfig, load_config, preset_names
+
+
+class UserError(Exception):
+    """A mistake in what the user gave us: reported in one line, exit code 2."""
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("configuration")
+    g.add_argument("--preset", default="paper", choices=preset_names(),
+                   help="training preset (default: paper, the paper's settings)")
+    g.add_argument("--config", metavar="FILE",
+                   help="TOML file overriding fields of the preset (see common/config.py)")
+    z = parser.add_argument_group("network (Zenoh)")
+    z.add_argument("--namespace", default=keys.DEFAULT_NAMESPACE,
+                   help="key prefix; clusters with different namespaces never see each "
+                        "other's data (default: quadnav)")
+    z.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/learner-host:7447 "
+                        "(repeatable)")
+    z.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 config (TLS, auth, router mode, ...); --listen and "
+                        "--connect override its endpoints")
+    parser.add_argument("--log-level", default="INFO",
+                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    try:
+        return load_config(args.preset, args.config)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
+def open_transport(args: argparse.Namespace):  # -> ZenohTransport
+    from common.zenoh_transport import ZenohTransport, make_zenoh_config
+
+    try:
+        keys.check_namespace(args.namespace)
+        config = make_zenoh_config(listen=args.listen, connect=args.connect,
+                                   config_file=args.zenoh_config)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    try:
+        return ZenohTransport.open(config)
+    except ConnectionError as e:  # e.g. the listen address is in use
+        raise UserError(str(e)) from None
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so a process can finish cleanly (checkpoint...)."""
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        logging.getLogger("quadnav").info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def setup_logging(level: str, name: str) -> None:
+    logging.basicConfig(level=level, stream=sys.stderr,
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+
+
+def run_main(prog: str, body: Callable[[], int]) -> NoReturn:
+    """Run a process's main: a `UserError` (or `ValueError` from a config) exits 2."""
+    try:
+        code = body()
+    except UserError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        code = 2
+    sys.exit(code)

@@ -1,0 +1,121 @@
+"""The whole actor/learner loop inside one process, over the in-memory transport."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+
+import numpy as np
+import pytest
+from conftest import wait_for
+
+from actors.actor import Actor
+from common import keys, wire
+from common.config import load_config
+from common.transport import InMemoryBus, InMemoryTransport
+from learner import checkpoint as ckpt
+from learner.service import Learner
+
+
+def run_cluster(tmp_path, cfg, actors=2, namespace="t"):
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace=namespace)
+    team = [Actor(cfg, InMemoryTransport(bus), i, namespace=namespace, num_actors=actors)
+            for i in range(actors)]
+    stop = threading.Event()
+    learner.start()
+    alive_seen = []
+
+    def fly(actor: Actor) -> None:
+        actor.start()
+        if actor.wait_for_weights(stop):
+            actor.run(stop)
+
+    threads = [threading.Thread(target=fly, args=(a,), daemon=True) for a in team]
+    for t in threads:
+        t.start()
+    try:
+        learner_stop = threading.Event()
+        timer = threading.Timer(120, learner_stop.set)  # a bound, not a sleep: fails the test
+        timer.start()
+        learner.run(learner_stop)
+        timer.cancel()
+        alive_seen.append(learner.stats()["actors_alive"])
+        # the actors (still flying) pick up the learner's newest version
+        wait_for(lambda: all(a.stats.weights_version == learner.counters.weights_version
+                             for a in team), 30, "both actors to run the newest weights")
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=30)
+        learner.close()
+        for a in team:
+            a.close()
+    return learner, team, alive_seen[0] if alive_seen else None
+
+
+def test_in_process_cluster_trains_and_accounts_for_every_transition(tmp_path):
+    cfg = load_config("smoke")
+    learner, team, alive = run_cluster(tmp_path, cfg)
+    assert learner.finished, "the smoke preset's flights were not done in time"
+    stats = json.loads((tmp_path / "learner_stats.json").read_text())
+    sent = sum(a.stats.transitions_sent for a in team)
+    assert stats["transitions_received"] == sent > 0
+    assert stats["transitions_lost"] == 0 and stats["transitions_dropped"] == 0
+    assert stats["messages_rejected"] == 0
+    assert stats["flights"] >= cfg.flights
+    assert stats["weights_version"] > 1
+    assert alive == 2
+    # the replay ratio: never more updates than 1 per update_every trainable env steps
+    assert 0 < stats["updates"] <= stats["trainable_steps"] // cfg.update_every
+    assert all(a.stats.weights_version == stats["weights_version"] for a in team)
+    # checkpoints every checkpoint_every flights, loadable with weights_only=True
+    names = [p.name for p in ckpt.list_checkpoints(tmp_path)]
+    assert "flights-000003.pt" in names and "flights-000006.pt" in names
+    state = ckpt.load_checkpoint(ckpt.list_checkpoints(tmp_path)[-1])
+    assert state["counters"]["updates"] == stats["updates"]
+
+
+def test_learner_counts_gaps_and_rejects_bad_messages(tmp_path):
+    cfg = dataclasses.replace(load_config("smoke"), flights=10**6)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="g")
+    learner.start()
+    sender = InMemoryTransport(bus)
+
+    def batch(seq, first=True, n=3, episode=0, actor=1):
+        return wire.encode(wire.TransitionBatch(
+            actor=actor, seq=seq, episode=episode,
+            first_frame=np.zeros((80, 80), np.uint8) if first else None,
+            frames=np.ones((n, 80, 80), np.uint8), actions=np.zeros(n, np.uint8),
+            rewards=np.zeros(n, np.float32), terminated=np.zeros(n, bool),
+            truncated=np.zeros(n, bool)))
+
+    try:
+        key = keys.transitions("g", 1)
+        sender.publish(key, batch(0))
+        sender.publish(key, batch(5, first=False))  # seq 3, 4 lost; this one is unusable
+        sender.publish(key, batch(8, first=False))  # same broken episode: dropped too
+        sender.publish(key, batch(11, first=True, episode=1))  # a new episode: usable
+        sender.publish(key, b"\x00garbage")
+        sender.publish(key, batch(14, first=True, actor=2))  # actor 2's batch on 1's key
+        sender.publish(keys.episodes("g", 1), b"\xc1")
+        learner.close()
+        s = learner.stats()
+        assert s["transitions_received"] == 12
+        assert s["transitions_lost"] == 2
+        assert s["transitions_dropped"] == 6
+        assert s["messages_rejected"] == 3
+        assert s["rejected_by_reason"] == {"garbage": 2, "value": 1}
+        assert s["replay_size"] == 0 or s["replay_size"] <= 6
+    finally:
+        sender.close()
+
+
+@pytest.mark.parametrize("preset", ["paper", "improved", "smoke"])
+def test_presets_load(preset):
+    cfg = load_config(preset)
+    assert cfg.eps_start == 0.1 and cfg.eps_end == 0.001
+    if preset == "paper":
+        assert (cfg.update_every, cfg.target_every, cfg.flights) == (50, 500, 500)
