@@ -37,6 +37,7 @@ from common.network import QNetwork, named_arrays
 from learner import checkpoint as ckpt
 from learner.losses import train_step
 from learner.replay import ReplayBuffer, StaleEpisodeError
+from learner.scalars import Scalars
 
 log = logging.getLogger("quadnav.learner")
 
@@ -159,6 +160,8 @@ class Learner:
         self._inbox: queue.Queue[tuple[str, bytes] | None] = queue.Queue(INBOX_SIZE)
         self._work = threading.Event()  # set by ingest when there may be something to do
         self._weights = WeightsPublisher(transport, keys.weights(self.ns))
+        self.scalars = Scalars(self.run_dir / "tensorboard")
+        self._rates: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=64)
         self._handles: list[Closeable] = []
         self._ingest_thread = threading.Thread(target=self._ingest_loop, name="ingest",
                                                daemon=True)
@@ -178,6 +181,7 @@ class Learner:
             t.serve(keys.weights_latest(ns), lambda: self._weights.latest),
             t.subscribe(keys.all_transitions(ns), self._enqueue),
             t.subscribe(keys.all_episodes(ns), self._enqueue),
+            t.subscribe(keys.eval_reports(ns), self._on_eval_report),
             t.watch_tokens(keys.all_alive_actors(ns), self._on_join, self._on_leave),
             t.declare_token(keys.alive_learner(ns)),
         ]
@@ -212,6 +216,7 @@ class Learner:
             self._ingest_thread.join(timeout=10)
         self.save_checkpoint(self.counters.flights)
         self.write_stats()
+        self.scalars.close()
 
     # --- ingest --------------------------------------------------------------------------
 
@@ -306,6 +311,21 @@ class Learner:
             track.last_return = summary.episode_return
             track.epsilon = summary.epsilon
             self.metrics.returns.append(summary.episode_return)
+            step = self.counters.env_steps
+        self.scalars.add("actor/episode_return", summary.episode_return, step)
+        self.scalars.add("actor/episode_steps", summary.steps, step)
+        self.scalars.add("actor/steps_per_s", summary.steps_per_s, step)
+
+    def _on_eval_report(self, key: str, payload: bytes) -> None:
+        """The evaluator's results, as `eval/` curves over training flights (paper Fig. 3-4)."""
+        try:
+            report = wire.decode_eval_report(payload)
+        except wire.WireError as e:
+            self._reject(e.reason, key, e)
+            return
+        for name in ("collision_rate", "success_rate", "timeout_rate", "reward_per_step_mean"):
+            if name in report.metrics:
+                self.scalars.add(f"eval/{name}", report.metrics[name], report.flights_trained)
 
     def _on_join(self, key: str) -> None:
         actor = keys.actor_id_from_key(key)
@@ -340,7 +360,10 @@ class Learner:
         self.metrics.loss, self.metrics.q_mean = out["loss"], out["q_mean"]
         with self._lock:
             self.counters.updates += 1
-            updates = self.counters.updates
+            updates, step = self.counters.updates, self.counters.env_steps
+        self.scalars.add("train/loss", out["loss"], step)
+        self.scalars.add("train/q_mean", out["q_mean"], step)
+        self.scalars.add("train/epsilon", self.epsilon(), step)
         if updates % self.cfg.publish_every == 0:
             self._publish_weights()
         return True
@@ -417,7 +440,15 @@ class Learner:
             actors = {str(a): dataclasses.asdict(t) for a, t in sorted(self.actors.items())}
             alive = sorted(self.alive)
             rejected = dict(self.rejected)
-        elapsed = max(time.monotonic() - self._started_at, 1e-9)
+        now = time.monotonic()
+        elapsed = max(now - self._started_at, 1e-9)
+        self._rates.append((now, c["env_steps"], c["updates"]))
+        while len(self._rates) > 2 and now - self._rates[0][0] > 30:  # a 30 s window
+            self._rates.popleft()
+        t0, steps0, updates0 = self._rates[0]
+        span = now - t0
+        env_rate = (c["env_steps"] - steps0) / span if span > 0 else 0.0
+        update_rate = (c["updates"] - updates0) / span if span > 0 else 0.0
         returns = list(self.metrics.returns)
         return {**c, "actors_alive": len(alive), "actors_alive_ids": alive, "actors": actors,
                 "rejected_by_reason": rejected, "replay_size": len(self.replay),
@@ -426,15 +457,26 @@ class Learner:
                 "epsilon": self.epsilon(), "loss": _finite(self.metrics.loss),
                 "q_mean": _finite(self.metrics.q_mean),
                 "episode_return_mean": float(np.mean(returns)) if returns else None,
+                "env_steps_per_s": round(env_rate, 2), "updates_per_s": round(update_rate, 3),
                 "uptime_s": round(elapsed, 1), "finished": self.finished, "pid": os.getpid(),
                 "time": time.time()}
 
     def write_stats(self) -> None:
-        """Atomically rewrite `RUN_DIR/learner_stats.json`."""
+        """Atomically rewrite `RUN_DIR/learner_stats.json`, and log its rates as scalars."""
+        stats = self.stats()
         path = self.run_dir / STATS_FILE
         tmp = path.with_name(f".{STATS_FILE}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(self.stats(), indent=1))
+        tmp.write_text(json.dumps(stats, indent=1))
         os.replace(tmp, path)
+        step = stats["env_steps"]
+        for tag, name in (("train/env_steps_per_s", "env_steps_per_s"),
+                          ("train/updates_per_s", "updates_per_s"),
+                          ("train/replay_size", "replay_size"),
+                          ("transport/transitions_received", "transitions_received"),
+                          ("transport/transitions_lost", "transitions_lost"),
+                          ("transport/transitions_dropped", "transitions_dropped"),
+                          ("transport/messages_rejected", "messages_rejected")):
+            self.scalars.add(tag, stats[name], step)
 
 
 def _finite(x: float) -> float | None:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import threading
 
+import msgpack
 import numpy as np
 import pytest
 from conftest import wait_for
@@ -13,6 +15,7 @@ from conftest import wait_for
 from actors.actor import Actor
 from common import keys, wire
 from common.config import load_config
+from common.network import QNetwork, named_arrays
 from common.transport import InMemoryBus, InMemoryTransport
 from learner import checkpoint as ckpt
 from learner.service import Learner
@@ -75,6 +78,18 @@ def test_in_process_cluster_trains_and_accounts_for_every_transition(tmp_path):
     assert "flights-000003.pt" in names and "flights-000006.pt" in names
     state = ckpt.load_checkpoint(ckpt.list_checkpoints(tmp_path)[-1])
     assert state["counters"]["updates"] == stats["updates"]
+    # training curves for people who watch runs, as TensorBoard event files
+    tags = tensorboard_tags(tmp_path / "tensorboard")
+    assert {"train/loss", "train/q_mean", "train/epsilon", "actor/episode_return",
+            "actor/steps_per_s", "transport/transitions_lost"} <= tags
+
+
+def tensorboard_tags(log_dir) -> set[str]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(log_dir))
+    acc.Reload()
+    return set(acc.Tags()["scalars"])
 
 
 def test_learner_counts_gaps_and_rejects_bad_messages(tmp_path):
@@ -101,7 +116,10 @@ def test_learner_counts_gaps_and_rejects_bad_messages(tmp_path):
         sender.publish(key, b"\x00garbage")
         sender.publish(key, batch(14, first=True, actor=2))  # actor 2's batch on 1's key
         sender.publish(keys.episodes("g", 1), b"\xc1")
+        sender.publish(keys.eval_reports("g"), wire.encode(wire.EvalReport(
+            checkpoint="x.pt", flights_trained=100, metrics={"collision_rate": 0.25})))
         learner.close()
+        assert "eval/collision_rate" in tensorboard_tags(tmp_path / "tensorboard")
         s = learner.stats()
         assert s["transitions_received"] == 12
         assert s["transitions_lost"] == 2
@@ -119,3 +137,109 @@ def test_presets_load(preset):
     assert cfg.eps_start == 0.1 and cfg.eps_end == 0.001
     if preset == "paper":
         assert (cfg.update_every, cfg.target_every, cfg.flights) == (50, 500, 500)
+
+
+def _batch(n=3, seq=0, actor=1) -> wire.TransitionBatch:
+    return wire.TransitionBatch(
+        actor=actor, seq=seq, episode=0, first_frame=np.zeros((80, 80), np.uint8),
+        frames=np.ones((n, 80, 80), np.uint8), actions=np.zeros(n, np.uint8),
+        rewards=np.zeros(n, np.float32), terminated=np.zeros(n, bool),
+        truncated=np.zeros(n, bool))
+
+
+def _tamper(**changes) -> bytes:
+    m = msgpack.unpackb(wire.encode(_batch()), raw=False)
+    return msgpack.packb({**m, **changes}, use_bin_type=True)
+
+
+MALFORMED = {
+    "garbage": (b"\x93\xff\x00garbage", "garbage"),
+    "truncated": (wire.encode(_batch())[:5000], "garbage"),
+    "wrong version": (_tamper(v=2), "version"),
+    # a transitions message on the episodes key is also rejected, as the wrong kind
+    "wrong shape": (_tamper(frames=b"\x01" * 6000), "shape", "kind"),
+    "NaN reward": (_tamper(rewards=np.array([0, np.nan, 0], "<f4").tobytes()), "value", "kind"),
+    "oversized": (msgpack.packb({"v": 1, "kind": "transitions", "frames": bytes(2 << 20)},
+                                use_bin_type=True), "oversized"),
+}
+
+
+@pytest.mark.parametrize("kind", list(MALFORMED))
+def test_every_malformed_message_kind_is_rejected_and_counted(tmp_path, kind):
+    payload, reason, *on_episodes = MALFORMED[kind]
+    cfg = dataclasses.replace(load_config("smoke"), flights=10**6)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="m")
+    learner.start()
+    with InMemoryTransport(bus) as sender:
+        sender.publish(keys.transitions("m", 1), payload)
+        sender.publish(keys.episodes("m", 1), payload)
+        sender.publish(keys.transitions("m", 1), wire.encode(_batch(seq=0)))  # still works
+    learner.close()
+    s = learner.stats()
+    assert s["messages_rejected"] == 2
+    expected = collections.Counter([reason, *(on_episodes or [reason])])
+    assert s["rejected_by_reason"] == dict(expected)
+    assert s["transitions_received"] == 3 and s["transitions_lost"] == 0
+
+
+def test_actor_rejects_bad_weights_and_keeps_flying(tmp_path):
+    cfg = load_config("smoke")
+    bus = InMemoryBus()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="w")
+    actor.start()
+    try:
+        with InMemoryTransport(bus) as learner_side:
+            good = wire.Weights(version=3, tensors=named_arrays(QNetwork()), env_steps=0,
+                                epsilon=0.1)
+            wrong = dict(good.tensors, **{"fc2.bias": np.zeros(7, np.float32)})
+            for payload in (b"garbage", wire.encode(good)[:-100],
+                            wire.encode(wire.Weights(version=4, tensors=wrong, env_steps=0,
+                                                     epsilon=0.1))):
+                learner_side.publish(keys.weights("w"), payload)
+            assert actor.stats.weights_rejected == 3
+            learner_side.publish(keys.weights("w"), wire.encode(good))
+        stop = threading.Event()
+        actor.run(stop, max_episodes=1)
+        assert actor.stats.weights_version == 3
+        assert actor.stats.episodes == 1
+    finally:
+        actor.close()
+
+
+def test_replay_rebuilds_exactly_the_stacks_the_env_produced(tmp_path):
+    """Frames travel once (actor -> wire -> learner); the replay's stacks are the env's."""
+    cfg = dataclasses.replace(load_config("smoke"), flights=10**6, learning_starts=10**6,
+                              transition_batch=5)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="r")
+    learner.start()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="r")
+    seen: list[np.ndarray] = []  # every observation the env produced, in order
+    pairs: set[tuple[bytes, bytes]] = set()
+    reset, step = actor.env.reset, actor.env.step
+
+    def record_reset(**kw):
+        obs, info = reset(**kw)
+        seen.append(obs)
+        return obs, info
+
+    def record_step(action):
+        out = step(action)
+        pairs.add((seen[-1].tobytes(), out[0].tobytes()))
+        seen.append(out[0])
+        return out
+
+    actor.env.reset, actor.env.step = record_reset, record_step
+    try:
+        actor.start()
+        assert actor.wait_for_weights(threading.Event())
+        actor.run(threading.Event(), max_episodes=3)
+    finally:
+        actor.close()
+        learner.close()
+    assert len(learner.replay) == actor.stats.transitions_sent == len(seen) - 3  # 3 resets
+    batch = learner.replay.sample(512)
+    for obs, next_obs in zip(batch.obs, batch.next_obs, strict=True):
+        assert (obs.tobytes(), next_obs.tobytes()) in pairs
+    assert len({o.tobytes() for o in batch.obs}) > 10  # many different transitions sampled
