@@ -13,7 +13,6 @@ import json
 
 import torch
 
-from actors.actor import Actor
 from common import cli
 
 
@@ -39,6 +38,8 @@ def main(argv: list[str] | None = None) -> None:
         if args.id < 0:
             raise cli.UserError("--id must be >= 0")
         cfg = cli.train_config(args)
+        from actors.actor import Actor  # after the checks: pybullet prints a banner on import
+
         torch.set_num_threads(1)  # one core per actor; the env is single-threaded too
         stop = cli.stop_on_signals()
         with cli.open_transport(args) as transport:

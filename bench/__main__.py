@@ -6,9 +6,14 @@ import argparse
 import json
 import sys
 
-from bench import env_bench
+from bench import cluster_bench, env_bench, update_bench, wire_bench
 
-BENCHMARKS = {"env_step": env_bench.run}
+BENCHMARKS = {
+    "env_step": env_bench.run,
+    "wire_bytes": wire_bench.run,
+    "learner_update": update_bench.run,
+    "cluster": cluster_bench.run,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,68 @@
+"""Whole-cluster throughput: 2 actors + learner as real processes over Zenoh on loopback.
+
+Figure: env steps/s over all actors with the `paper` preset (one update per 50 env steps,
+target copy every 500), measured from `learner_stats.json` after a warm-up, together with the
+learner's updates/s. Reference: the same env (default camera, flying the navigator alone) in
+one process with no learning, times the number of actors: what the actors could reach if
+the DQN forward, the publishing and the learner cost nothing. `ratio` = figure / reference.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from bench import env_bench
+
+ACTORS = 2
+
+
+def run(quick: bool = False) -> dict[str, float | str]:
+    warmup, window = (20.0, 30.0) if quick else (30.0, 120.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        steps_s, updates_s = _cluster(Path(tmp), warmup, window)
+    single = env_bench.run(quick=True)["value"]
+    reference = ACTORS * single
+    return {"value": round(steps_s, 1), "unit": "env steps/s (2 actors, paper preset)",
+            "reference": round(reference, 1), "ratio": round(steps_s / reference, 3),
+            "learner_updates_per_s": round(updates_s, 2)}
+
+
+def _cluster(tmp: Path, warmup: float, window: float) -> tuple[float, float]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = tmp / "long.toml"
+    config.write_text("flights = 1000000\n")
+    endpoint, ns = f"tcp/127.0.0.1:{port}", f"bench{port}"
+    common = ["--preset", "paper", "--config", str(config), "--namespace", ns]
+    procs = [subprocess.Popen([sys.executable, "-m", "learner.main", "--run-dir",
+                               str(tmp / "run"), "--listen", endpoint, *common],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    procs += [subprocess.Popen([sys.executable, "-m", "actors.main", "--id", str(i),
+                                "--connect", endpoint, *common],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+              for i in range(ACTORS)]
+    stats_file = tmp / "run" / "learner_stats.json"
+    try:
+        time.sleep(warmup)  # the measurement window itself, not a synchronisation
+        first = json.loads(stats_file.read_text())
+        time.sleep(window)
+        last = json.loads(stats_file.read_text())
+    finally:
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    span = last["time"] - first["time"]
+    return ((last["env_steps"] - first["env_steps"]) / span,
+            (last["updates"] - first["updates"]) / span)

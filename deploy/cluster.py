@@ -1,0 +1,194 @@
+"""`quadnav up`: the whole cluster on one machine with one command (SPEC §5, §6).
+
+Starts the learner, N actors and a following evaluator as separate OS processes. They talk
+over embedded Zenoh on loopback: the learner listens on a free 127.0.0.1 port, the others
+connect to it (peer mode, no broker to install). Shows progress (flights trained, env steps/s,
+latest collision rate); when the preset's flights are done, waits for the evaluation of the
+final checkpoint, stops everything and prints the evaluation table. Ctrl-C stops every
+process cleanly (the learner writes its checkpoint) and prints what was evaluated so far.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from common.config import load_config
+from learner import checkpoint as ckpt
+from learner.service import STATS_FILE
+
+STOP_TIMEOUT_S = 30.0
+"""How long a process may take to stop after SIGTERM before it is killed."""
+FINAL_EVAL_TIMEOUT_S = 900.0
+"""How long to wait for the evaluation of the final checkpoint once training is done."""
+
+
+@dataclass
+class Cluster:
+    run_dir: Path
+    preset: str
+    actors: int
+    eval_flights: int
+    eval_workers: int
+    namespace: str
+    port: int = 0
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+
+    @property
+    def eval_dir(self) -> Path:
+        return self.run_dir / "eval"
+
+    def start(self) -> None:
+        self.port = _free_port()
+        endpoint = f"tcp/127.0.0.1:{self.port}"
+        logs = self.run_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        common = ["--preset", self.preset, "--namespace", self.namespace]
+        self._spawn("learner", "learner.main", "--run-dir", str(self.run_dir),
+                    "--listen", endpoint, *common)
+        for i in range(self.actors):
+            self._spawn(f"actor-{i}", "actors.main", "--id", str(i), "--num-actors",
+                        str(self.actors), "--seed", str(i), "--connect", endpoint, *common)
+        self._spawn("evaluator", "evaluator.main", "--follow", "--run-dir", str(self.run_dir),
+                    "--flights", str(self.eval_flights), "--workers", str(self.eval_workers),
+                    "--no-progress", "--connect", endpoint, "--namespace", self.namespace)
+
+    def _spawn(self, name: str, module: str, *args: str) -> None:
+        log = open(self.run_dir / "logs" / f"{name}.log", "w")
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL, start_new_session=True)  # Ctrl-C is ours to forward
+
+    def failed(self) -> str | None:
+        """The name of a process that died on its own with an error, if any."""
+        for name, proc in self.procs.items():
+            code = proc.poll()
+            if code not in (None, 0):
+                return name
+        return None
+
+    def stop(self, names: list[str] | None = None) -> None:
+        """SIGTERM, then wait; SIGKILL what does not stop in time. Never leaves a process."""
+        chosen = [self.procs[n] for n in (names or list(self.procs))]
+        for proc in chosen:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for proc in chosen:
+            try:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def stats(self) -> dict | None:
+        return _read_json(self.run_dir / STATS_FILE)
+
+    def report(self) -> dict | None:
+        return _read_json(self.eval_dir / "report.json")
+
+
+
+def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers: int,
+       namespace: str) -> int:
+    cfg = load_config(preset)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cluster = Cluster(run_dir, preset, actors, eval_flights, eval_workers, namespace)
+    print(f"quadnav up: learner + {actors} actors + evaluator, preset {preset!r} "
+          f"({cfg.flights} training flights), run directory {run_dir}")
+    interrupted = False
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        cluster.start()
+        print(f"  Zenoh on tcp/127.0.0.1:{cluster.port}; logs in {run_dir / 'logs'}")
+        code = _watch_training(cluster, cfg.flights)
+        if code == 0:
+            code = _wait_final_evaluation(cluster)
+    except KeyboardInterrupt:
+        interrupted, code = True, 130
+        print("\ninterrupted: stopping the cluster (the learner keeps its checkpoint)")
+    finally:
+        cluster.stop()
+        signal.signal(signal.SIGTERM, previous)
+    _print_table(cluster, interrupted)
+    return code
+
+
+def _watch_training(cluster: Cluster, flights: int) -> int:
+    learner = cluster.procs["learner"]
+    with tqdm(total=flights, desc="training flights", unit="flight") as bar:
+        while learner.poll() is None:
+            if (name := cluster.failed()) is not None:
+                tqdm.write(f"{name} failed; see {cluster.run_dir / 'logs' / name}.log")
+                return 1
+            stats = cluster.stats()
+            if stats:
+                bar.n = min(stats["flights"], flights)
+                report = cluster.report() or {}
+                collision = report.get("collision_rate")
+                bar.set_postfix_str(
+                    f"{stats['env_steps_per_s']:.0f} env steps/s, {stats['updates']} updates, "
+                    f"collision {'-' if collision is None else f'{collision:.0%}'}")
+                bar.refresh()
+            time.sleep(1.0)
+        bar.n = min((cluster.stats() or {}).get("flights", bar.n), flights)
+        bar.refresh()
+    if learner.returncode != 0:
+        print(f"learner exited with {learner.returncode}; see {cluster.run_dir}/logs")
+        return 1
+    return 0
+
+
+def _wait_final_evaluation(cluster: Cluster) -> int:
+    """Actors stop; the evaluator finishes the final checkpoint, then stops too."""
+    cluster.stop([n for n in cluster.procs if n.startswith("actor-")])
+    from evaluator.report import is_evaluated
+
+    final = ckpt.list_checkpoints(cluster.run_dir)[-1]
+    # the final save may rewrite a milestone's file: wait for *its* weights version
+    version = ckpt.load_checkpoint(final)["weights_version"]
+    print(f"training done; evaluating the final checkpoint {final.name} ...")
+    deadline = time.monotonic() + FINAL_EVAL_TIMEOUT_S
+    while not is_evaluated(cluster.eval_dir, final, weights_version=version):
+        if cluster.procs["evaluator"].poll() is not None:
+            print(f"the evaluator exited early; see {cluster.run_dir / 'logs'}/evaluator.log")
+            return 1
+        if time.monotonic() > deadline:
+            print(f"the final evaluation took over {FINAL_EVAL_TIMEOUT_S:.0f} s; stopping")
+            return 1
+        time.sleep(1.0)
+    return 0
+
+
+def _print_table(cluster: Cluster, interrupted: bool) -> None:
+    report = cluster.report()
+    if not report:
+        print("no evaluation finished" + (" before the interruption" if interrupted else ""))
+        return
+    from evaluator.report import format_table
+
+    print()
+    print(format_table(report["evaluations"]))
+    print(f"\nreport: {cluster.eval_dir / 'report.md'} (and report.json, "
+          f"fig3_collision.png, fig4_reward_per_step.png)")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None

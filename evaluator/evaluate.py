@@ -1,0 +1,85 @@
+"""One evaluation, end to end: fly a policy's test flights, add them to a report (SPEC §4).
+
+Shared by `evaluator --ckpt`/`--baseline` (`evaluator.main`) and `evaluator --follow`
+(`evaluator.follow`), so both write exactly the same report format.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from evaluator import report
+from evaluator.policy import Policy
+from evaluator.protocol import FlightSettings, run_flights
+
+log = logging.getLogger("quadnav.evaluator")
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """What the user chose; camera and step limit default to the policy's training ones."""
+
+    flights: int = 1000
+    """Test flights per checkpoint (paper §IV-A: 1000)."""
+    workers: int = 1
+    """Worker processes (SPEC §4: use the machine)."""
+    split: str = "test"
+    """Places to fly (paper §IV-A: where the quadcopter has not flown before)."""
+    scene: str | None = None
+    """A scene file to fly instead of the split's procedural places."""
+    seed: int = 0
+    """Flight i is seeded from (seed, i)."""
+    epsilon: float = 0.0
+    """ε of the test flights (our choice: 0, greedy; 0.001 = the paper's final ε)."""
+    camera: str | None = None
+    """Camera override; None: the checkpoint's training camera."""
+    max_steps: int | None = None
+    """Step-limit override; None: the checkpoint's training limit."""
+    progress: bool = True
+    """Show a tqdm progress bar over flights."""
+
+    def settings_for(self, policy: Policy) -> FlightSettings:
+        # The navigator baseline has no network to be ε-greedy with: it always goes forward.
+        epsilon = 0.0 if policy.weights is None else self.epsilon
+        return FlightSettings(split=self.split, scene=self.scene,
+                              camera=self.camera or policy.camera,
+                              max_steps=self.max_steps or policy.max_steps,
+                              epsilon=epsilon, seed=self.seed)
+
+
+def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,
+             stop: threading.Event | None = None) -> list[dict[str, Any]]:
+    """Fly `policy`'s test flights, merge the result into `out_dir`'s report and rewrite it.
+
+    Returns the report's evaluations (flights-trained order). Raises
+    `protocol.EvaluationInterrupted` (nothing written) when `stop` is set meanwhile.
+    """
+    settings = options.settings_for(policy)
+    label = policy.name if policy.name.startswith("baseline:") else Path(policy.name).name
+    log.info("%s: %d test flights on the %s, %d worker(s), camera %s, step limit %d, ε %g",
+             label, options.flights, f"scene {settings.scene}" if settings.scene
+             else f"{settings.split} split", options.workers, settings.camera,
+             settings.max_steps, settings.epsilon)
+    start = time.monotonic()
+    results = run_flights(policy, settings, options.flights, options.workers, stop=stop,
+                          progress=options.progress, desc=label)
+    evaluation = report.make_evaluation(policy, settings, results, workers=options.workers,
+                                        elapsed_s=time.monotonic() - start)
+    evaluations = report.merge(report.load_evaluations(out_dir), evaluation)
+    report.write_report(out_dir, evaluations)
+    log.info("%s: %d flights, collision %.1f %%, success %.1f %%, reward/step %+.3f ± %.3f "
+             "(%.2f flights/s)", label, evaluation["flights"],
+             100 * evaluation["collision_rate"], 100 * evaluation["success_rate"],
+             evaluation["reward_per_step_mean"], evaluation["reward_per_step_stderr"],
+             evaluation["flights_per_s"])
+    return evaluations
+
+
+def find_evaluation(evaluations: list[dict[str, Any]], name: str) -> dict[str, Any]:
+    """The evaluation of checkpoint `name` (a resolved path or ``baseline:<name>``)."""
+    return next(e for e in evaluations if e["checkpoint"] == name)

@@ -1,0 +1,180 @@
+"""`evaluator --follow`: test each checkpoint of a running learner as it appears (SPEC §4).
+
+The learner writes `RUN_DIR/checkpoints/flights-NNNNNN.pt` every 100 training flights
+(paper §IV-A) and announces it on `ns/checkpoints`. The follower:
+
+- first evaluates every checkpoint already on disk that `RUN_DIR/eval/report.json` lacks (so a
+  restarted evaluator resumes where it stopped), in training order;
+- then evaluates each new checkpoint when announced, and also finds new ones by listing the
+  directory every `poll_interval` s, because an announcement can be missed (the evaluator was
+  down, or the network was);
+- re-evaluates a checkpoint whose file changed and whose weights version differs from the one
+  in the report (the learner's final checkpoint can reuse a milestone's name);
+- after each evaluation rewrites report.json/md and the figures, and publishes a
+  `wire.EvalReport` on `ns/eval_reports`;
+- holds the liveliness token `ns/alive/evaluator` while it runs;
+- stops as soon as `stop` is set (SIGINT/SIGTERM), abandoning a half-done evaluation.
+
+An announcement's path is the learner's; when that path does not exist here (another machine,
+another mount point) the file of the same name in this `RUN_DIR/checkpoints/` is used.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from common import keys, wire
+from common.contracts import Closeable, Transport
+from evaluator import report
+from evaluator.evaluate import EvalOptions, evaluate, find_evaluation
+from evaluator.metrics import METRIC_KEYS
+from evaluator.policy import from_checkpoint
+from evaluator.protocol import EvaluationInterrupted
+from learner.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
+
+log = logging.getLogger("quadnav.evaluator")
+
+#: The metrics an `EvalReport` carries (SPEC §4), as floats.
+REPORT_METRICS = (*METRIC_KEYS, "flights")
+_FLIGHTS_IN_NAME = re.compile(r"^flights-(\d+)\.pt$")
+FRESH_S = 2.0
+"""A file modified this recently that does not load may still be being copied in by hand (the
+learner's own writes are atomic): it is retried shortly instead of rejected."""
+
+
+@dataclass
+class FollowStats:
+    evaluated: int = 0
+    announcements: int = 0
+    announcements_rejected: int = 0
+    checkpoints_rejected: int = 0
+
+
+class Follower:
+    """Evaluates a run directory's checkpoints as they come; `run(stop)` until `stop` is set."""
+
+    def __init__(self, run_dir: str | Path, out_dir: str | Path, options: EvalOptions,
+                 transport: Transport, *, namespace: str = keys.DEFAULT_NAMESPACE,
+                 poll_interval: float = 5.0) -> None:
+        self.run_dir, self.out_dir = Path(run_dir), Path(out_dir)
+        self.options, self.transport = options, transport
+        self.ns = keys.check_namespace(namespace)
+        self.poll_interval = poll_interval
+        self.stats = FollowStats()
+        self._lock = threading.Lock()
+        self._announced: set[Path] = set()
+        self._wake = threading.Event()
+        self._seen: dict[Path, tuple[int, int, int]] = {}  # file signature when last looked at
+        self._retry_soon = False
+
+    def run(self, stop: threading.Event) -> None:
+        handles: list[Closeable] = [
+            self.transport.subscribe(keys.checkpoints(self.ns), self._on_announcement),
+            self.transport.declare_token(keys.alive_evaluator(self.ns)),
+        ]
+        log.info("following %s (announcements on %s, polling every %g s)", self.run_dir,
+                 keys.checkpoints(self.ns), self.poll_interval)
+        try:
+            while not stop.is_set():
+                self._catch_up(stop)
+                self._wait(stop)
+        finally:
+            for handle in reversed(handles):
+                handle.close()
+        log.info("stopped: %s", self.stats)
+
+    # --- finding checkpoints --------------------------------------------------------------
+
+    def _on_announcement(self, _key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode_checkpoint(payload)
+        except wire.WireError as e:
+            with self._lock:
+                self.stats.announcements_rejected += 1
+                n = self.stats.announcements_rejected
+            if n <= 3 or n % 100 == 0:  # rate-limited: a flood must not flood the log
+                log.warning("malformed checkpoint announcement dropped (%d so far): %s", n, e)
+            return
+        path = Path(msg.path)
+        if not path.is_file():
+            path = checkpoint_dir(self.run_dir) / path.name
+        with self._lock:
+            self.stats.announcements += 1
+            self._announced.add(path.resolve())
+        self._wake.set()
+
+    def _candidates(self) -> list[Path]:
+        """Announced and on-disk checkpoints, in training order (flights in the name)."""
+        with self._lock:
+            announced, self._announced = self._announced, set()
+        found = {p.resolve() for p in list_checkpoints(self.run_dir)} | announced
+
+        def order(p: Path) -> tuple[int, str]:
+            m = _FLIGHTS_IN_NAME.match(p.name)
+            return (int(m.group(1)) if m else 1 << 62, str(p))
+
+        return sorted(found, key=order)
+
+    def _wait(self, stop: threading.Event) -> None:
+        period = min(self.poll_interval, 0.5) if self._retry_soon else self.poll_interval
+        self._retry_soon = False
+        deadline = time.monotonic() + period
+        while not stop.is_set() and not self._wake.is_set() and time.monotonic() < deadline:
+            self._wake.wait(0.25)
+        self._wake.clear()
+
+    # --- evaluating them ------------------------------------------------------------------
+
+    def _catch_up(self, stop: threading.Event) -> None:
+        for path in self._candidates():
+            if stop.is_set():
+                return
+            try:
+                st = path.stat()
+            except OSError:
+                log.warning("announced checkpoint %s not found here; ignored", path)
+                continue
+            signature = (st.st_ino, st.st_size, st.st_mtime_ns)
+            if self._seen.get(path) == signature:
+                continue
+            self._seen[path] = signature  # a bad file is retried only once it changes
+            try:
+                policy = from_checkpoint(path)
+            except CheckpointError as e:
+                if time.time() - st.st_mtime < FRESH_S:  # still being copied in? look again
+                    del self._seen[path]
+                    self._retry_soon = True
+                    log.debug("%s (retrying: the file is fresh)", e)
+                    continue
+                self.stats.checkpoints_rejected += 1
+                log.error("%s", e)
+                continue
+            settings = self.options.settings_for(policy)
+            wanted = report.protocol_of(self.options.flights, settings)
+            if any(e.get("checkpoint") == policy.name
+                   and e.get("weights_version") == policy.weights_version
+                   and report.same_protocol(e, wanted)
+                   for e in report.load_evaluations(self.out_dir)):
+                continue  # already in the report (a restarted evaluator resumes)
+            try:
+                evaluations = evaluate(policy, self.options, self.out_dir, stop)
+            except EvaluationInterrupted:
+                log.info("%s: evaluation abandoned", path.name)
+                del self._seen[path]
+                return
+            self.stats.evaluated += 1
+            self._publish(find_evaluation(evaluations, policy.name))
+
+    def _publish(self, evaluation: dict) -> None:
+        msg = wire.EvalReport(checkpoint=evaluation["checkpoint"],
+                              flights_trained=evaluation["flights_trained"],
+                              metrics={k: float(evaluation[k]) for k in REPORT_METRICS})
+        try:
+            self.transport.publish(keys.eval_reports(self.ns), wire.encode(msg), block=True)
+        except Exception as e:  # the report is on disk whatever the network does
+            log.warning("evaluation report not published: %s", e)

@@ -1,0 +1,196 @@
+"""`evaluator`: the paper's test-flight protocol on checkpoints or baselines (SPEC §4, §5).
+
+    evaluator --ckpt RUN_DIR/checkpoints/flights-000100.pt   # one checkpoint
+    evaluator --ckpt RUN_DIR                                 # all of RUN_DIR's checkpoints
+    evaluator --baseline navigator                           # or: untrained
+    evaluator --follow --run-dir RUN_DIR --connect tcp/LEARNER:7447
+
+Each checkpoint flies --flights test flights (paper §IV-A: 1000) on places never used in
+training, greedy (ε = 0), with the camera and step limit it was trained with. Writes
+report.json, report.md, fig3_collision.png and fig4_reward_per_step.png to --out (default
+RUN_DIR/eval; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
+baseline) and prints a table. A missing, corrupt or mismatched checkpoint exits 2 with one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import threading
+from pathlib import Path
+
+from common import cli
+from common.scene import load_scene
+from evaluator import report
+from evaluator.evaluate import EvalOptions, evaluate
+from evaluator.policy import BASELINES, baseline, from_checkpoint
+from evaluator.protocol import EvaluationInterrupted
+from learner.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
+
+log = logging.getLogger("quadnav.evaluator")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {value}")
+    return value
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="evaluator", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--ckpt", type=Path, metavar="PATH",
+                      help="a checkpoint file, or a run directory (all its checkpoints)")
+    what.add_argument("--baseline", choices=BASELINES,
+                      help="evaluate a baseline: the navigator alone, or an untrained network")
+    what.add_argument("--follow", action="store_true",
+                      help="evaluate each checkpoint of --run-dir as the learner writes it")
+    parser.add_argument("--run-dir", type=Path, metavar="DIR", help="the run to --follow")
+    parser.add_argument("--flights", type=_positive, default=1000,
+                        help="test flights per checkpoint (default 1000, paper §IV-A)")
+    parser.add_argument("--workers", type=_positive, default=len(os.sched_getaffinity(0)),
+                        help="worker processes (default: one per CPU core)")
+    parser.add_argument("--split", choices=("train", "test"), default="test",
+                        help="places to fly (default test: never flown in training)")
+    parser.add_argument("--scene", metavar="FILE", help="fly this scene file instead")
+    parser.add_argument("--seed", type=_seed, default=0,
+                        help="flight i is seeded from (seed, i) (default 0)")
+    parser.add_argument("--epsilon", type=_probability, default=0.0,
+                        help="ε of the test flights (default 0: greedy; e.g. 0.001)")
+    parser.add_argument("--camera", choices=("default", "fast"),
+                        help="camera mode (default: the checkpoint's training camera)")
+    parser.add_argument("--max-steps", type=_positive,
+                        help="step limit (default: the checkpoint's training limit, else 150)")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="where the report goes")
+    parser.add_argument("--poll-interval", type=float, default=5.0, metavar="S",
+                        help="--follow: list the run directory every S seconds (default 5)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_common_args(parser)  # --preset/--config are accepted for uniformity, unused
+    args = parser.parse_args(argv)
+    if args.follow and args.run_dir is None:
+        parser.error("--follow needs --run-dir DIR")
+    if args.run_dir is not None and not args.follow:
+        parser.error("--run-dir goes with --follow (to evaluate a run once: --ckpt DIR)")
+    if args.poll_interval <= 0:
+        parser.error("--poll-interval must be > 0")
+    return args
+
+
+def default_out(args: argparse.Namespace) -> Path:
+    """RUN_DIR/eval for a run's checkpoints, ./eval otherwise, ./eval/baseline-NAME for a
+    baseline; another split, ε or scene gets its own folder (a report holds one protocol)."""
+    suffix = "".join([f"-{args.split}" if args.split != "test" else "",
+                      f"-eps{args.epsilon:g}" if args.epsilon > 0 else "",
+                      f"-{Path(args.scene).stem}" if args.scene else ""])
+    if args.baseline:
+        return Path("eval") / f"baseline-{args.baseline}{suffix}"
+    run_dir = args.run_dir if args.follow else _run_dir_of(args.ckpt)
+    return (run_dir / f"eval{suffix}") if run_dir else Path(f"eval{suffix}")
+
+
+def _run_dir_of(path: Path) -> Path | None:
+    if path.is_dir():
+        return path.parent if path.name == "checkpoints" else path
+    return path.parent.parent if path.parent.name == "checkpoints" else None
+
+
+def checkpoint_files(path: Path) -> list[Path]:
+    """The checkpoint file `path`, or a run directory's checkpoints in training order."""
+    if not path.is_dir():
+        return [path]  # a missing file is reported by load_checkpoint, naming it
+    found = list_checkpoints(_run_dir_of(path))
+    if not found:
+        raise cli.UserError(f"no checkpoints in {path} (looked for "
+                            f"{checkpoint_dir(_run_dir_of(path))}/flights-*.pt)")
+    return found
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    cli.setup_logging(args.log_level, "evaluator")
+
+    def body() -> int:
+        if args.scene:
+            try:
+                load_scene(args.scene)  # fail here, in one line, not in every worker
+            except ValueError as e:
+                raise cli.UserError(str(e)) from None
+        options = EvalOptions(flights=args.flights, workers=args.workers, split=args.split,
+                              scene=args.scene, seed=args.seed, epsilon=args.epsilon,
+                              camera=args.camera, max_steps=args.max_steps,
+                              progress=not args.no_progress)
+        out = args.out or default_out(args)
+        stop = cli.stop_on_signals()
+        if args.follow:
+            _make_folder(out)
+            return _follow(args, options, out, stop)
+        if args.baseline:
+            if args.baseline == "navigator" and args.epsilon > 0:
+                log.warning("the navigator baseline has no network: --epsilon ignored")
+            policies = [baseline(args.baseline, args.seed)]
+        else:
+            try:  # every checkpoint checked before hours of flights are spent on the first
+                policies = [from_checkpoint(p) for p in checkpoint_files(args.ckpt)]
+            except CheckpointError as e:
+                raise cli.UserError(str(e)) from None
+        _make_folder(out)  # only now: a refused checkpoint leaves nothing behind
+        evaluations: list[dict] = []
+        for policy in policies:
+            try:
+                evaluations = evaluate(policy, options, out, stop)
+            except EvaluationInterrupted:
+                print("evaluator: interrupted; the report keeps the finished evaluations",
+                      file=sys.stderr)
+                return 130
+        _print_table(evaluations, out)
+        return 0
+
+    cli.run_main("evaluator", body)
+
+
+def _follow(args: argparse.Namespace, options: EvalOptions, out: Path,
+            stop: threading.Event) -> int:
+    from evaluator.follow import Follower
+
+    with cli.open_transport(args) as transport:
+        follower = Follower(args.run_dir, out, options, transport, namespace=args.namespace,
+                            poll_interval=args.poll_interval)
+        follower.run(stop)
+    evaluations = report.load_evaluations(out)
+    if evaluations:
+        _print_table(evaluations, out)
+    return 0
+
+
+def _make_folder(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise cli.UserError(f"cannot create the report folder {out}: {e.strerror}") from None
+
+
+def _print_table(evaluations: list[dict], out: Path) -> None:
+    print(report.format_table(evaluations))
+    print(f"\nreport: {out / report.REPORT_JSON} (and report.md, {report.FIG3}, {report.FIG4})")
+
+
+if __name__ == "__main__":
+    main()

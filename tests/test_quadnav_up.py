@@ -1,0 +1,50 @@
+"""`quadnav up`: the one-command local cluster (issue 4)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from learner import checkpoint as ckpt
+
+pytestmark = pytest.mark.slow
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Pids of live processes whose command line contains `text` (this test's run dir)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmdline:
+                found.append(int(entry.name))
+    return found
+
+
+def test_quadnav_up_smoke_ends_with_a_report_and_no_process_left(tmp_path):
+    run_dir = tmp_path / "run"
+    quadnav = Path(sys.executable).parent / "quadnav"
+    try:
+        done = subprocess.run(
+            [str(quadnav), "up", "--preset", "smoke", "--actors", "2", "--eval-flights", "4",
+             "--run-dir", str(run_dir)], capture_output=True, text=True, timeout=300)
+    finally:
+        leftovers = processes_mentioning(str(run_dir))
+        for pid in leftovers:  # never leave one behind, even when the assertion fails
+            os.kill(pid, 9)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert leftovers == []
+    report = json.loads((run_dir / "eval" / "report.json").read_text())
+    final = ckpt.list_checkpoints(run_dir)[-1].resolve()
+    assert str(final) in {str(Path(e["checkpoint"]).resolve()) for e in report["evaluations"]}
+    assert (run_dir / "eval" / "fig3_collision.png").stat().st_size > 0
+    # it ends by printing the evaluation table and where the report is
+    assert "collision" in done.stdout and str(run_dir / "eval" / "report.md") in done.stdout
