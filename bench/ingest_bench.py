@@ -1,0 +1,77 @@
+"""Learner ingest capacity with synthetic actors (issue 7, benchmark 4).
+
+Figure: transitions/s the real `learner` process (paper preset, training as it would)
+ingests from 2 synthetic actor processes (`bench.synthetic_actor`: real messages, no
+rendering) publishing as fast as BLOCK congestion control lets them, over Zenoh on loopback;
+the run fails unless every transition sent is accounted for (received + lost + dropped) and
+none is lost. Reference: the 5,000 transitions/s target of issue 7. `ratio` = figure /
+reference (>= 1 meets it).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+TARGET = 5000.0
+ACTORS = 2
+
+
+def run(quick: bool = False) -> dict[str, float | str]:
+    seconds = 10.0 if quick else 30.0
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        endpoint, ns = f"tcp/127.0.0.1:{port}", f"ingest{port}"
+        (tmp / "long.toml").write_text("flights = 100000000\ncheckpoint_every = 100000000\n")
+        learner = subprocess.Popen(
+            [sys.executable, "-m", "learner.main", "--run-dir", str(tmp / "run"), "--listen",
+             endpoint, "--preset", "paper", "--config", str(tmp / "long.toml"),
+             "--namespace", ns], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stats_file = tmp / "run" / "learner_stats.json"
+        try:
+            _wait(stats_file.exists, 60)
+            actors = [subprocess.Popen(
+                [sys.executable, "-m", "bench.synthetic_actor", "--id", str(i), "--connect",
+                 endpoint, "--namespace", ns, "--seconds", str(seconds)],
+                stdout=subprocess.PIPE, text=True) for i in range(ACTORS)]
+            outs = [a.communicate(timeout=seconds + 60)[0] for a in actors]
+            sent = sum(json.loads(o.strip().splitlines()[-1])["transitions_sent"] for o in outs)
+            stats = _wait(lambda: _accounted(stats_file, sent), 60)
+        finally:
+            learner.send_signal(signal.SIGTERM)
+            try:
+                learner.wait(60)
+            except subprocess.TimeoutExpired:
+                learner.kill()
+    if stats["transitions_lost"] or stats["transitions_dropped"]:
+        raise AssertionError(f"ingest lost transitions: {stats}")
+    rate = stats["transitions_received"] / seconds
+    return {"value": round(rate, 1), "unit": "transitions/s ingested, 0 lost",
+            "reference": TARGET, "ratio": round(rate / TARGET, 3)}
+
+
+def _accounted(stats_file: Path, sent: int) -> dict | None:
+    try:
+        s = json.loads(stats_file.read_text())
+    except (OSError, ValueError):
+        return None
+    total = s["transitions_received"] + s["transitions_lost"] + s["transitions_dropped"]
+    return s if total == sent else None
+
+
+def _wait(condition, timeout: float):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if value := condition():
+            return value
+        time.sleep(0.2)
+    raise TimeoutError("benchmark condition not reached")
