@@ -2,9 +2,9 @@
 
 Figure: env steps/s over all actors with the `paper` preset (one update per 50 env steps,
 target copy every 500), measured from `learner_stats.json` after a warm-up, together with the
-learner's updates/s. Reference: the same env (default camera, flying the navigator alone) in
-one process with no learning, times the number of actors: what the actors could reach if
-the DQN forward, the publishing and the learner cost nothing. `ratio` = figure / reference.
+learner's updates/s. Reference (the peer): Stable-Baselines3's single-process `DQN` on the
+same env and network with the same schedule (`bench/sb3_peer.py`), measured in the same run.
+`ratio` = figure / reference (target >= 1.6).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench import env_bench
+from bench import sb3_peer
 
 ACTORS = 2
 
@@ -27,8 +27,7 @@ def run(quick: bool = False) -> dict[str, float | str]:
     warmup, window = (20.0, 30.0) if quick else (30.0, 120.0)
     with tempfile.TemporaryDirectory() as tmp:
         steps_s, updates_s = _cluster(Path(tmp), warmup, window)
-    single = env_bench.run(quick=True)["value"]
-    reference = ACTORS * single
+    reference = sb3_peer.steps_per_s(warmup=600, measured=600 if quick else 2000)
     return {"value": round(steps_s, 1), "unit": "env steps/s (2 actors, paper preset)",
             "reference": round(reference, 1), "ratio": round(steps_s / reference, 3),
             "learner_updates_per_s": round(updates_s, 2)}
