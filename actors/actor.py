@@ -111,6 +111,26 @@ class Actor:
                 self._begin_episode(obs)
                 episode_return, steps = 0.0, 0
         self._flush()
+        self.drain()
+
+    def drain(self, timeout: float = 2.0) -> None:
+        """Wait until what was published has left: a Zenoh session closed right after a put
+        drops what is still queued. A query to the learner travels behind the transitions on
+        the same link, so its answer means they arrived (bounded: no learner, no wait)."""
+        self.transport.query(keys.weights_latest(self.ns), timeout=timeout)
+        self._deliver()
+
+    def _deliver(self, timeout: float = 5.0) -> None:
+        """Make sure what was published reached the learner before the session closes.
+
+        Zenoh may discard what is still queued when a session closes, and the learner cannot
+        count a lost *last* batch (no later sequence number shows the gap). A query to the
+        learner travels behind the earlier messages on the same link, and the learner answers
+        only after its subscriber took them: the reply (or the timeout, if the learner is
+        gone) is the barrier.
+        """
+        if self.stats.transitions_sent:
+            self.transport.query(keys.weights_latest(self.ns), timeout=timeout)
 
     def close(self) -> None:
         for h in reversed(self._handles):

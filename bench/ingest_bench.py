@@ -45,7 +45,11 @@ def run(quick: bool = False) -> dict[str, float | str]:
                 stdout=subprocess.PIPE, text=True) for i in range(ACTORS)]
             outs = [a.communicate(timeout=seconds + 60)[0] for a in actors]
             sent = sum(json.loads(o.strip().splitlines()[-1])["transitions_sent"] for o in outs)
-            stats = _wait(lambda: _accounted(stats_file, sent), 60)
+            try:
+                stats = _wait(lambda: _accounted(stats_file, sent), 60)
+            except TimeoutError:
+                raise AssertionError(f"unaccounted transitions: sent {sent}, learner "
+                                     f"{json.loads(stats_file.read_text())}") from None
         finally:
             learner.send_signal(signal.SIGTERM)
             try:
@@ -74,4 +78,4 @@ def _wait(condition, timeout: float):
         if value := condition():
             return value
         time.sleep(0.2)
-    raise TimeoutError("benchmark condition not reached")
+    raise TimeoutError(f"benchmark condition not reached: {condition}")

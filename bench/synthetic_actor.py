@@ -40,13 +40,20 @@ def main() -> None:
     key = keys.transitions(args.namespace, args.id)
     sent, episode = 0, 0
     with ZenohTransport.open(make_zenoh_config(connect=[args.connect])) as t:
-        time.sleep(1.0)  # let the session reach the learner before publishing
+        probe = t.session.declare_publisher(key)  # wait until the learner's subscriber is known
+        deadline = time.monotonic() + 30
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.05)
+        probe.undeclare()
         end = time.monotonic() + args.seconds
         while time.monotonic() < end:
             for n, first in ((16, True), (9, False)):
                 t.publish(key, encode(args.id, sent, episode, n, first), block=True)
                 sent += n
             episode += 1
+        # the same drain as actors.actor.Actor.drain: a session closed right after a put
+        # drops what is still queued; the query's answer comes behind the transitions
+        t.query(keys.weights_latest(args.namespace), timeout=5.0)
     print(json.dumps({"actor": args.id, "transitions_sent": sent}), flush=True)
 
 

@@ -78,6 +78,7 @@ class ActorTrack:
     chain_open: bool = False
     received: int = 0
     lost: int = 0
+    gaps: int = 0
     dropped: int = 0
     episodes_reported: int = 0
     transitions_sent_reported: int = 0
@@ -177,11 +178,13 @@ class Learner:
         t, ns = self.transport, self.ns
         self._ingest_thread.start()
         self._publish_weights()
+        # Subscribers before the queryable: declarations reach a peer in order, so an actor
+        # that got its first weights from the queryable already routes transitions to us.
         self._handles += [
-            t.serve(keys.weights_latest(ns), lambda: self._weights.latest),
             t.subscribe(keys.all_transitions(ns), self._enqueue),
             t.subscribe(keys.all_episodes(ns), self._enqueue),
             t.subscribe(keys.eval_reports(ns), self._on_eval_report),
+            t.serve(keys.weights_latest(ns), lambda: self._weights.latest),
             t.watch_tokens(keys.all_alive_actors(ns), self._on_join, self._on_leave),
             t.declare_token(keys.alive_learner(ns)),
         ]
@@ -259,6 +262,10 @@ class Learner:
                 track.lost += gap
                 self.counters.transitions_lost += gap
                 track.chain_open = False
+                gaps = track.gaps = track.gaps + 1
+                if gaps <= 5 or gaps % 100 == 0:  # rate-limited
+                    log.warning("actor %d: %d transitions lost (got seq %d, expected %d; "
+                                "gap %d)", actor, gap, batch.seq, track.next_seq, gaps)
             track.next_seq = batch.seq + n
             track.received += n
             self.counters.transitions_received += n
