@@ -55,8 +55,9 @@ class Actor:
         self._env_seed = int(self._rng.integers(2**31))
         self._base_epsilon = cfg.eps_start
         self._applied_env_steps = 0
-        self._incoming: wire.Weights | None = None
-        self._incoming_lock = threading.Lock()
+        self._standby = QNetwork().eval()
+        self._load_lock = threading.Lock()
+        self._model_lock = threading.Lock()
         self._weights_at = time.monotonic()
         self._handles: list[Closeable] = []
         self._seq = 0
@@ -78,7 +79,7 @@ class Actor:
         next_note = time.monotonic() + 5.0
         while not stop.is_set():
             self._pull_weights(timeout=1.0)
-            if self._apply_weights():
+            if self.stats.weights_version >= 0:
                 return True
             if time.monotonic() >= next_note:
                 log.info("actor %d: waiting for the learner's weights", self.id)
@@ -92,7 +93,6 @@ class Actor:
         self._begin_episode(obs)
         episode_return, steps = 0.0, 0
         while not stop.is_set():
-            self._apply_weights()
             if time.monotonic() - self._weights_at > self.cfg.max_weights_lag_s:
                 self._pull_weights(timeout=0.5)
                 self._weights_at = time.monotonic()  # try again after another period
@@ -150,7 +150,8 @@ class Actor:
     def _act(self, obs: np.ndarray) -> int:
         if self._rng.random() < self.epsilon():
             return int(self._rng.integers(self.env.action_space.n))
-        return int(greedy_actions(self.model, obs[None])[0])
+        with self._model_lock:
+            return int(greedy_actions(self.model, obs[None])[0])
 
     # --- publishing ----------------------------------------------------------------------
 
@@ -194,7 +195,13 @@ class Actor:
     # --- weights -------------------------------------------------------------------------
 
     def _on_weights(self, key: str, payload: bytes) -> None:
-        """Transport thread: validate and keep the newest version for the acting loop."""
+        """Transport thread: validate, load into the standby network, swap it in.
+
+        Loading here rather than in the acting loop means a new version runs from the next
+        forward pass on, not one env step later. Two networks: the acting loop only ever uses
+        `self.model`; the swap waits for a forward pass in progress (`_model_lock`), so the
+        network being loaded is never the one in use.
+        """
         try:
             weights = wire.decode_weights(payload, self.shapes)
         except wire.WireError as e:
@@ -202,33 +209,26 @@ class Actor:
             if self.stats.weights_rejected <= 5 or self.stats.weights_rejected % 1000 == 0:
                 log.warning("actor %d: rejected weights on %s: %s", self.id, key, e)
             return
-        with self._incoming_lock:
-            current = self._incoming
-            if current is None or weights.version > current.version:
-                self._incoming = weights
+        with self._load_lock:  # a push and a pull may arrive together
+            # Newer means a higher version, or fewer env steps: a learner started afresh
+            # (not resumed) numbers its versions from 1 again.
+            fresh_run = weights.env_steps < self._applied_env_steps
+            if weights.version <= self.stats.weights_version and not fresh_run:
+                return
+            with torch.no_grad():
+                load_named_arrays(self._standby, weights.tensors)
+            with self._model_lock:
+                self.model, self._standby = self._standby, self.model
+                self.stats.weights_version = weights.version
+                self._applied_env_steps = weights.env_steps
+                self._base_epsilon = weights.epsilon
+                self._weights_at = time.monotonic()
+        self._on_swapped(weights.version)
+
+    def _on_swapped(self, version: int) -> None:
+        """Hook: `version` now runs (the weights-latency benchmark acknowledges here)."""
 
     def _pull_weights(self, timeout: float) -> None:
         payload = self.transport.query(keys.weights_latest(self.ns), timeout=timeout)
         if payload is not None:
             self._on_weights(keys.weights_latest(self.ns), payload)
-
-    def _apply_weights(self) -> bool:
-        """Load the newest received version if it is new to us (True if one was loaded).
-
-        Newer means a higher version, or an older env-step count: a learner started afresh
-        (not resumed) numbers its versions from 1 again.
-        """
-        with self._incoming_lock:
-            weights, self._incoming = self._incoming, None
-        if weights is None:
-            return False
-        fresh_run = weights.env_steps < self._applied_env_steps
-        if weights.version <= self.stats.weights_version and not fresh_run:
-            return False
-        with torch.no_grad():
-            load_named_arrays(self.model, weights.tensors)
-        self.stats.weights_version = weights.version
-        self._applied_env_steps = weights.env_steps
-        self._base_epsilon = weights.epsilon
-        self._weights_at = time.monotonic()
-        return True

@@ -104,12 +104,12 @@ def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray]) -> None:
         shape = tuple(np.shape(arrays[name]))
         if shape != tuple(ref.shape):
             raise ValueError(f"tensor {name}: shape {shape}, expected {tuple(ref.shape)}")
-    # np.array copies: wire arrays are often read-only views of the received bytes.
-    state = {
-        name: torch.from_numpy(np.array(arrays[name], dtype=np.float32)).to(ref.dtype)
-        for name, ref in expected.items()
-    }
-    model.load_state_dict(state, strict=True)
+    # One copy, straight into the parameters (state_dict tensors share their storage); a
+    # read-only array (a view of received bytes) is copied first, as torch requires.
+    with torch.no_grad():
+        for name, ref in expected.items():
+            arr = np.asarray(arrays[name], dtype=np.float32)
+            ref.copy_(torch.from_numpy(arr if arr.flags.writeable else arr.copy()))
 
 
 def greedy_actions(model: nn.Module, obs: np.ndarray) -> np.ndarray:
