@@ -115,20 +115,10 @@ class Actor:
 
     def drain(self, timeout: float = 2.0) -> None:
         """Wait until what was published has left: a Zenoh session closed right after a put
-        drops what is still queued. A query to the learner travels behind the transitions on
-        the same link, so its answer means they arrived (bounded: no learner, no wait)."""
-        self.transport.query(keys.weights_latest(self.ns), timeout=timeout)
-        self._deliver()
-
-    def _deliver(self, timeout: float = 5.0) -> None:
-        """Make sure what was published reached the learner before the session closes.
-
-        Zenoh may discard what is still queued when a session closes, and the learner cannot
-        count a lost *last* batch (no later sequence number shows the gap). A query to the
-        learner travels behind the earlier messages on the same link, and the learner answers
-        only after its subscriber took them: the reply (or the timeout, if the learner is
-        gone) is the barrier.
-        """
+        drops what is still queued, and the learner cannot count a lost *last* batch (no later
+        sequence number shows the gap). A query to the learner travels behind the transitions
+        on the same link and is answered after its subscriber took them, so its answer means
+        they arrived (bounded: no learner, no wait beyond `timeout`)."""
         if self.stats.transitions_sent:
             self.transport.query(keys.weights_latest(self.ns), timeout=timeout)
 
@@ -188,7 +178,8 @@ class Actor:
             reached_goal=bool(info["reached_goal"]), truncated=bool(truncated),
             transitions_sent=self.stats.transitions_sent,
             weights_version=self.stats.weights_version, epsilon=float(self.epsilon()),
-            steps_per_s=self.stats.env_steps / elapsed)
+            steps_per_s=self.stats.env_steps / elapsed,
+            weights_rejected=self.stats.weights_rejected)
         self.transport.publish(keys.episodes(self.ns, self.id), wire.encode(summary),
                                block=True)
 

@@ -6,13 +6,28 @@ import argparse
 import json
 import sys
 
-from bench import cluster_bench, env_bench, update_bench, wire_bench
+from bench import (
+    actor_bench,
+    cluster_bench,
+    env_bench,
+    eval_bench,
+    ingest_bench,
+    soak,
+    update_bench,
+    weights_bench,
+    wire_bench,
+)
 
 BENCHMARKS = {
     "env_step": env_bench.run,
+    "actor_step": actor_bench.run,
     "wire_bytes": wire_bench.run,
     "learner_update": update_bench.run,
+    "ingest": ingest_bench.run,
+    "weights_latency": weights_bench.run,
+    "evaluator_workers": eval_bench.run,
     "cluster": cluster_bench.run,
+    "soak": soak.run,
 }
 
 

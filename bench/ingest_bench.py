@@ -3,8 +3,8 @@
 Figure: transitions/s the real `learner` process (paper preset, training as it would)
 ingests from 2 synthetic actor processes (`bench.synthetic_actor`: real messages, no
 rendering) publishing as fast as BLOCK congestion control lets them, over Zenoh on loopback;
-the run fails unless every transition sent is accounted for (received + lost + dropped) and
-none is lost. Reference: the 5,000 transitions/s target of issue 7. `ratio` = figure /
+the run fails unless every transition sent is accounted for (received + lost) and none is
+lost or dropped. Reference: the 5,000 transitions/s target of issue 7. `ratio` = figure /
 reference (>= 1 meets it).
 """
 
@@ -68,8 +68,8 @@ def _accounted(stats_file: Path, sent: int) -> dict | None:
         s = json.loads(stats_file.read_text())
     except (OSError, ValueError):
         return None
-    total = s["transitions_received"] + s["transitions_lost"] + s["transitions_dropped"]
-    return s if total == sent else None
+    # sent = received + lost (dropped ones are among the received)
+    return s if s["transitions_received"] + s["transitions_lost"] == sent else None
 
 
 def _wait(condition, timeout: float):

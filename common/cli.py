@@ -24,6 +24,15 @@ class UserError(Exception):
     """A mistake in what the user gave us: reported in one line, exit code 2."""
 
 
+class Stopped(Exception):
+    """SIGINT/SIGTERM arrived before the process got going (a client waiting for its router):
+    reported in one line, exit code 0 (stopped as asked)."""
+
+
+_stop_event: threading.Event | None = None
+"""The event `stop_on_signals` made, so that `open_transport` can give up when it is set."""
+
+
 def add_common_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("configuration")
     g.add_argument("--preset", default="paper", choices=preset_names(),
@@ -63,14 +72,17 @@ def open_transport(args: argparse.Namespace):  # -> ZenohTransport
     except ValueError as e:
         raise UserError(str(e)) from None
     try:
-        return ZenohTransport.open(config)
+        return ZenohTransport.open(config, stop=_stop_event)
     except ConnectionError as e:  # e.g. the listen address is in use
+        if _stop_event is not None and _stop_event.is_set():
+            raise Stopped(str(e)) from None
         raise UserError(str(e)) from None
 
 
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM, so a process can finish cleanly (checkpoint...)."""
-    stop = threading.Event()
+    global _stop_event
+    stop = _stop_event = threading.Event()
 
     def handler(signum: int, _frame: object) -> None:
         logging.getLogger("quadnav").info("%s: stopping", signal.Signals(signum).name)
@@ -93,4 +105,7 @@ def run_main(prog: str, body: Callable[[], int]) -> NoReturn:
     except UserError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         code = 2
+    except Stopped as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        code = 0
     sys.exit(code)

@@ -36,7 +36,8 @@ pixels, 0 = near .. 255 = 20 m).
   float (sum of rewards), ``collided``, ``reached_goal``, ``truncated`` bool, ``transitions_sent``
   int (transitions this actor process published so far, this episode included),
   ``weights_version`` int >= -1 (the weights the actor flew with; -1: none received yet),
-  ``epsilon`` float in [0, 1], ``steps_per_s`` float >= 0 (the actor's env steps per second).
+  ``epsilon`` float in [0, 1], ``steps_per_s`` float >= 0 (the actor's env steps per second),
+  ``weights_rejected`` int (malformed weights messages this actor process dropped so far).
 
 ``"weights"`` (key ``ns/weights`` and query ``ns/weights/latest``, <= 16 MiB):
   - ``version`` int (increases with each publication of a learner run), ``env_steps`` int (env
@@ -214,10 +215,11 @@ class EpisodeSummary:
     weights_version: int
     epsilon: float
     steps_per_s: float
+    weights_rejected: int = 0
 
     def __post_init__(self) -> None:
         put = object.__setattr__
-        for name in ("actor", "episode", "steps", "transitions_sent"):
+        for name in ("actor", "episode", "steps", "transitions_sent", "weights_rejected"):
             put(self, name, _int(name, getattr(self, name)))
         put(self, "weights_version", _int("weights_version", self.weights_version, lo=-1))
         put(self, "episode_return", _float("episode_return", self.episode_return))
@@ -301,7 +303,8 @@ _FIELDS = {
     "transitions": ("actor", "seq", "episode", "first_frame", "frames", "actions", "rewards",
                     "terminated", "truncated"),
     "episode": ("actor", "episode", "steps", "episode_return", "collided", "reached_goal",
-                "truncated", "transitions_sent", "weights_version", "epsilon", "steps_per_s"),
+                "truncated", "transitions_sent", "weights_version", "epsilon", "steps_per_s",
+                "weights_rejected"),
     "weights": ("version", "env_steps", "epsilon", "tensors", "checksum"),
     "checkpoint": ("path", "flights", "env_steps", "weights_version"),
     "eval_report": ("checkpoint", "flights_trained", "metrics"),

@@ -167,11 +167,14 @@ class ZenohTransport:
         _open_transports.add(self)
 
     @classmethod
-    def open(cls, config: zenoh.Config, *, timeout: float | None = None) -> ZenohTransport:
-        """Open a session. A client retries until it reaches a router (forever by default).
+    def open(cls, config: zenoh.Config, *, timeout: float | None = None,
+             stop: threading.Event | None = None) -> ZenohTransport:
+        """Open a session. A client retries until it reaches a router (forever by default),
+        or until `stop` is set (the process's SIGINT/SIGTERM event: its handler replaces
+        Python's, so Ctrl-C would not interrupt the retries otherwise).
 
         Raises `ConnectionError` when the session cannot open (a listen port in use, no router
-        within `timeout` s for a client).
+        within `timeout` s for a client, `stop` set before one was reached).
         """
         client = json.loads(config.get_json("mode")) == "client"
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -184,9 +187,14 @@ class ZenohTransport:
                 retry = client and "Unable to connect" in str(e)
                 if not retry or (deadline is not None and time.monotonic() >= deadline):
                     raise ConnectionError(f"cannot open Zenoh session: {_message(e)}") from None
+                if stop is not None and stop.is_set():
+                    raise ConnectionError("stopped before a Zenoh router was reached") from None
                 if attempts == 1 or attempts % 30 == 0:
                     log.warning("no Zenoh router reachable yet; retrying (%s)", _message(e))
-                time.sleep(0.2)  # a Python sleep, so Ctrl-C is seen between attempts
+                if stop is not None:
+                    stop.wait(0.2)
+                else:
+                    time.sleep(0.2)  # a Python sleep, so Ctrl-C is seen between attempts
 
     @property
     def session(self) -> zenoh.Session:

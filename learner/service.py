@@ -7,9 +7,10 @@ sequence number, and feeds the replay. The training thread (`run`) trains at the
 replay ratio and never faster: one update per `update_every` env steps (paper §III-F), counted
 over all actors from when the replay first held `learning_starts` transitions.
 
-Every transition an actor sent is *received* (valid, counted), *lost* (a sequence gap: it never
-arrived, e.g. while this learner was down), or *dropped* (it arrived but its episode's earlier
-transitions were lost, so its frame stack cannot be rebuilt). Rejected messages are counted by
+Every transition an actor sent is either *received* (it arrived, valid) or *lost* (a sequence
+gap: it never arrived, e.g. while this learner was down): sent = received + lost. Of the
+received, those whose episode's earlier transitions were lost are *dropped* (their frame
+stacks cannot be rebuilt); the rest are in the replay. Rejected messages are counted by
 reason; their transitions then show up as a gap.
 """
 
@@ -86,6 +87,8 @@ class ActorTrack:
     steps_per_s: float = 0.0
     last_return: float = 0.0
     epsilon: float = 0.0
+    weights_rejected: int = 0
+    """Malformed weights messages the actor reports having dropped."""
 
 
 @dataclass
@@ -317,6 +320,7 @@ class Learner:
             track.steps_per_s = summary.steps_per_s
             track.last_return = summary.episode_return
             track.epsilon = summary.epsilon
+            track.weights_rejected = summary.weights_rejected
             self.metrics.returns.append(summary.episode_return)
             step = self.counters.env_steps
         self.scalars.add("actor/episode_return", summary.episode_return, step)
