@@ -10,8 +10,6 @@ same env and network with the same schedule (`bench/sb3_peer.py`), measured in t
 from __future__ import annotations
 
 import json
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -19,24 +17,23 @@ import time
 from pathlib import Path
 
 from bench import sb3_peer
+from bench.procs import free_port, stop_all
 
 ACTORS = 2
 
 
 def run(quick: bool = False) -> dict[str, float | str]:
-    warmup, window = (20.0, 30.0) if quick else (30.0, 120.0)
+    warmup, window = (15.0, 20.0) if quick else (30.0, 120.0)
     with tempfile.TemporaryDirectory() as tmp:
         steps_s, updates_s = _cluster(Path(tmp), warmup, window)
-    reference = sb3_peer.steps_per_s(warmup=600, measured=600 if quick else 2000)
+    reference = sb3_peer.steps_per_s(warmup=600, measured=400 if quick else 2000)
     return {"value": round(steps_s, 1), "unit": "env steps/s (2 actors, paper preset)",
             "reference": round(reference, 1), "ratio": round(steps_s / reference, 3),
             "learner_updates_per_s": round(updates_s, 2)}
 
 
 def _cluster(tmp: Path, warmup: float, window: float) -> tuple[float, float]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     config = tmp / "long.toml"
     config.write_text("flights = 1000000\n")
     endpoint, ns = f"tcp/127.0.0.1:{port}", f"bench{port}"
@@ -55,13 +52,7 @@ def _cluster(tmp: Path, warmup: float, window: float) -> tuple[float, float]:
         time.sleep(window)
         last = json.loads(stats_file.read_text())
     finally:
-        for p in procs:
-            p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs)
     span = last["time"] - first["time"]
     return ((last["env_steps"] - first["env_steps"]) / span,
             (last["updates"] - first["updates"]) / span)

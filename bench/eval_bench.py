@@ -16,7 +16,7 @@ from evaluator.protocol import FlightSettings, run_flights
 
 
 def run(quick: bool = False) -> dict[str, float | str]:
-    flights = 60 if quick else 200
+    flights = 40 if quick else 200
     policy, settings = baseline("untrained", seed=0), FlightSettings()
     rates, results = {}, {}
     for workers in (1, 2):

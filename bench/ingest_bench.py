@@ -11,13 +11,13 @@ reference (>= 1 meets it).
 from __future__ import annotations
 
 import json
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench.procs import free_port, stop_all
 
 TARGET = 5000.0
 ACTORS = 2
@@ -27,9 +27,7 @@ def run(quick: bool = False) -> dict[str, float | str]:
     seconds = 10.0 if quick else 30.0
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        port = free_port()
         endpoint, ns = f"tcp/127.0.0.1:{port}", f"ingest{port}"
         (tmp / "long.toml").write_text("flights = 100000000\ncheckpoint_every = 100000000\n")
         learner = subprocess.Popen(
@@ -51,11 +49,7 @@ def run(quick: bool = False) -> dict[str, float | str]:
                 raise AssertionError(f"unaccounted transitions: sent {sent}, learner "
                                      f"{json.loads(stats_file.read_text())}") from None
         finally:
-            learner.send_signal(signal.SIGTERM)
-            try:
-                learner.wait(60)
-            except subprocess.TimeoutExpired:
-                learner.kill()
+            stop_all([learner])
     if stats["transitions_lost"] or stats["transitions_dropped"]:
         raise AssertionError(f"ingest lost transitions: {stats}")
     rate = stats["transitions_received"] / seconds

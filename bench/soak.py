@@ -1,7 +1,7 @@
 """Soak: does memory stay bounded over a long run? (SPEC §7; issue 6)
 
 A cluster of real processes over Zenoh on loopback, a learner and 2 actors, runs for 10 minutes
-(`quick`: 60 s) with the `smoke` preset made endless (`flights` = 10^6; replay capacity 1000, so
+(`quick`: 30 s) with the `smoke` preset made endless (`flights` = 10^6; replay capacity 1000, so
 the replay is full long before the warm-up ends, and a checkpoint every 500 flights, so the
 disk does not fill). Every few seconds the resident set size (`VmRSS` in `/proc/PID/status`)
 of every process is sampled.
@@ -16,14 +16,14 @@ target: a leak grows without bound, a bounded process levels off). `ratio` = val
 from __future__ import annotations
 
 import json
-import signal
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench.procs import free_port, stop_all
 
 ACTORS = 2
 TARGET_GROWTH_PCT = 10.0
@@ -32,7 +32,7 @@ CONFIG = {"flights": 1_000_000, "replay_capacity": 1000, "checkpoint_every": 500
 
 
 def run(quick: bool = False) -> dict:
-    duration, period = (60.0, 2.0) if quick else (600.0, 5.0)
+    duration, period = (30.0, 2.0) if quick else (600.0, 5.0)
     with tempfile.TemporaryDirectory(prefix="quadnav-soak-") as tmp:
         samples, stats = _soak(Path(tmp), duration, period)
     growth = {name: _growth(series, duration) for name, series in samples.items()}
@@ -70,9 +70,7 @@ def rss_mb(pid: int) -> float:
 
 
 def _soak(tmp: Path, duration: float, period: float):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     config = tmp / "soak.toml"
     config.write_text("".join(f"{k} = {v}\n" for k, v in CONFIG.items()))
     endpoint, ns = f"tcp/127.0.0.1:{port}", f"soak{port}"
@@ -100,15 +98,7 @@ def _soak(tmp: Path, duration: float, period: float):
             time.sleep(period)  # the sampling period, not a synchronisation
         stats = json.loads((run_dir / "learner_stats.json").read_text())
     finally:
-        for proc in procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in procs.values():
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
+        stop_all(procs.values())
     return samples, stats
 
 

@@ -10,14 +10,13 @@ acknowledge the same way. `ratio` = figure / reference (target <= 2).
 
 from __future__ import annotations
 
-import signal
-import socket
 import statistics
 import subprocess
 import sys
 import threading
 import time
 
+from bench.procs import free_port, stop_all
 from common import keys, wire
 from common.network import QNetwork, named_arrays
 from common.zenoh_transport import ZenohTransport, make_zenoh_config
@@ -27,9 +26,7 @@ RECEIVERS = 2
 
 def run(quick: bool = False) -> dict[str, float | str]:
     rounds = 10 if quick else 40
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     endpoint, ns = f"tcp/127.0.0.1:{port}", f"wlat{port}"
     model = QNetwork()
     with ZenohTransport.open(make_zenoh_config(listen=[endpoint])) as t:
@@ -79,13 +76,7 @@ def run(quick: bool = False) -> dict[str, float | str]:
                 results[mode] = statistics.median(times)
             finally:
                 watch.close()
-                for p in procs:
-                    p.send_signal(signal.SIGTERM)
-                for p in procs:
-                    try:
-                        p.wait(30)
-                    except subprocess.TimeoutExpired:
-                        p.kill()
+                stop_all(procs)
     return {"value": round(results["actor"] * 1e3, 2), "unit": "ms publish->2 actors running",
             "reference": round(results["bare"] * 1e3, 2),
             "ratio": round(results["actor"] / results["bare"], 3)}
