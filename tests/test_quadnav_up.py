@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import read_json, wait_for
 
 from learner import checkpoint as ckpt
 
@@ -48,3 +50,27 @@ def test_quadnav_up_smoke_ends_with_a_report_and_no_process_left(tmp_path):
     assert (run_dir / "eval" / "fig3_collision.png").stat().st_size > 0
     # it ends by printing the evaluation table and where the report is
     assert "collision" in done.stdout and str(run_dir / "eval" / "report.md") in done.stdout
+
+
+def test_ctrl_c_stops_every_process_and_keeps_the_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    quadnav = Path(sys.executable).parent / "quadnav"
+    up = subprocess.Popen([str(quadnav), "up", "--preset", "quickstart", "--eval-flights", "4",
+                           "--run-dir", str(run_dir)], stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: (s := read_json(run_dir / "learner_stats.json")) and s["env_steps"] > 0,
+                 120, "training under way")
+        up.send_signal(signal.SIGINT)  # what Ctrl-C sends
+        out, _ = up.communicate(timeout=90)
+    finally:
+        if up.poll() is None:
+            up.kill()
+        leftovers = processes_mentioning(str(run_dir))
+        for pid in leftovers:
+            os.kill(pid, 9)
+    assert up.returncode == 130, out[-3000:]
+    assert leftovers == []
+    assert "interrupted" in out
+    # the learner wrote its checkpoint on the way out
+    assert ckpt.list_checkpoints(run_dir)
