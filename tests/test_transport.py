@@ -10,10 +10,11 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 import zenoh
+from conftest import wait_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -22,15 +23,6 @@ from common.transport import InMemoryBus, InMemoryTransport, check_key_expr, key
 from common.zenoh_transport import ZenohTransport, make_zenoh_config
 
 WAIT = 10.0  # generous bound for any cross-session event on loopback
-
-
-def wait_for(cond: Callable[[], object], timeout: float = WAIT, what: str = "condition") -> None:
-    """Poll `cond` until true; fail after `timeout` s (never a bare sleep as synchronisation)."""
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout}s waiting for {what}")
-        time.sleep(0.005)
 
 
 # --- key expressions
@@ -232,7 +224,7 @@ def pair(endpoint, opened) -> tuple[ZenohTransport, ZenohTransport]:
     opened.append(listener)
     connector = ZenohTransport.open(make_zenoh_config(connect=[endpoint]))
     opened.append(connector)
-    wait_for(lambda: listener.session.info.peers_zid(), what="the peers to connect")
+    wait_for(lambda: listener.session.info.peers_zid(), WAIT, "the peers to connect")
     return listener, connector
 
 
@@ -242,7 +234,7 @@ def probe_until_delivered(pub: ZenohTransport, key: str, got: list) -> None:
         pub.publish(key, b"probe")
         return bool(got)
 
-    wait_for(delivered, what=f"the subscription on {key} to propagate")
+    wait_for(delivered, WAIT, f"the subscription on {key} to propagate")
 
 
 def test_zenoh_config_settings(tmp_path):
@@ -278,7 +270,7 @@ def test_zenoh_1000_messages_arrive_complete_and_in_order(pair, ns):
     payload = os.urandom(6_000)
     for i in range(1000):
         connector.publish(f"{ns}/data", i.to_bytes(4, "little") + payload)
-    wait_for(lambda: len(got) >= 1000, what="1000 messages")
+    wait_for(lambda: len(got) >= 1000, WAIT, "1000 messages")
     assert [int.from_bytes(p[:4], "little") for p in got] == list(range(1000))
     assert all(p[4:] == payload for p in got)
 
@@ -290,7 +282,7 @@ def test_zenoh_4mb_payload(pair, ns):
     probe_until_delivered(connector, f"{ns}/big", got)
     big = os.urandom(4 << 20)
     connector.publish(f"{ns}/big", big)
-    wait_for(lambda: len(got) >= 2 and got[-1] != b"probe", what="the 4 MB message")
+    wait_for(lambda: len(got) >= 2 and got[-1] != b"probe", WAIT, "the 4 MB message")
     assert got[-1] == big
 
 
@@ -301,7 +293,7 @@ def test_zenoh_query(pair, ns):
     listener.serve(f"{ns}/nothing", lambda: None)
     replies: list[bytes | None] = []
     wait_for(lambda: replies.append(connector.query(keys.weights_latest(ns), 2.0)) or replies[-1],
-             what="a reply from the queryable")
+             WAIT, "a reply from the queryable")
     assert replies[-1] == weights
     t0 = time.monotonic()
     assert connector.query(f"{ns}/nothing", 5.0) is None
@@ -315,19 +307,19 @@ def test_zenoh_liveliness_join_and_leave(endpoint, opened, ns):
     early = ZenohTransport.open(make_zenoh_config(connect=[endpoint]))
     opened.append(early)
     early.declare_token(keys.alive_actor(ns, 1))
-    wait_for(lambda: learner.session.info.peers_zid(), what="the peers to connect")
+    wait_for(lambda: learner.session.info.peers_zid(), WAIT, "the peers to connect")
     joins: list[str] = []
     leaves: list[str] = []
     learner.watch_tokens(keys.all_alive_actors(ns), joins.append, leaves.append)
-    wait_for(lambda: joins == [keys.alive_actor(ns, 1)], what="the already-alive token")
+    wait_for(lambda: joins == [keys.alive_actor(ns, 1)], WAIT, "the already-alive token")
     late = ZenohTransport.open(make_zenoh_config(connect=[endpoint]))
     opened.append(late)
     token = late.declare_token(keys.alive_actor(ns, 2))
-    wait_for(lambda: keys.alive_actor(ns, 2) in joins, what="the new token")
+    wait_for(lambda: keys.alive_actor(ns, 2) in joins, WAIT, "the new token")
     token.close()
-    wait_for(lambda: leaves == [keys.alive_actor(ns, 2)], what="the closed token to leave")
+    wait_for(lambda: leaves == [keys.alive_actor(ns, 2)], WAIT, "the closed token to leave")
     early.close()  # the whole session goes: its token leaves
-    wait_for(lambda: keys.alive_actor(ns, 1) in leaves, what="the closed session's token")
+    wait_for(lambda: keys.alive_actor(ns, 1) in leaves, WAIT, "the closed session's token")
 
 
 def test_zenoh_handler_errors_do_not_stop_the_subscription(pair, ns):
@@ -341,7 +333,7 @@ def test_zenoh_handler_errors_do_not_stop_the_subscription(pair, ns):
     listener.subscribe(f"{ns}/x", flaky)
     probe_until_delivered(connector, f"{ns}/x", got)
     connector.publish(f"{ns}/x", b"after")
-    wait_for(lambda: b"after" in got, what="a message after the handler raised")
+    wait_for(lambda: b"after" in got, WAIT, "a message after the handler raised")
 
 
 def test_zenoh_actor_before_learner_and_learner_restart(endpoint, opened, ns):
