@@ -48,6 +48,11 @@ def read_json(path: Path) -> dict | None:
         return None
 
 
+def stats_of(run_dir: Path) -> dict | None:
+    """The learner's `learner_stats.json` in `run_dir`, or None while there is none."""
+    return read_json(run_dir / "learner_stats.json")
+
+
 class Processes:
     """Start commands as separate OS processes; every one is stopped by its pid at teardown."""
 

@@ -16,8 +16,8 @@ from conftest import (
     free_port,
     last_json_line,
     long_run_config,
-    read_json,
     start_command,
+    stats_of,
     unique_namespace,
     wait_for,
 )
@@ -30,8 +30,6 @@ ZENOH = ROOT / "deploy" / "zenoh"
 ZENOH_PORT = 7447  # the compose file's Zenoh port, and the learner's in its own namespace
 
 
-def stats_of(run_dir: Path) -> dict | None:
-    return read_json(run_dir / "learner_stats.json")
 
 
 # --- docker-compose ----------------------------------------------------------------------

@@ -14,8 +14,8 @@ from conftest import (
     free_port,
     last_json_line,
     long_run_config,
-    read_json,
     start_command,
+    stats_of,
     unique_namespace,
     wait_for,
 )
@@ -28,8 +28,6 @@ ZENOH_PORT = 7447  # the learner's port inside its own network namespace
 PACE = 250  # fuzzed messages in flight to the learner at most
 
 
-def stats_of(run_dir):
-    return read_json(run_dir / "learner_stats.json")
 
 
 class Cluster:

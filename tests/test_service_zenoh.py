@@ -6,7 +6,7 @@ import json
 import signal
 
 import pytest
-from conftest import free_port, read_json, unique_namespace, wait_for
+from conftest import free_port, stats_of, unique_namespace, wait_for
 
 from learner import checkpoint as ckpt
 
@@ -25,35 +25,31 @@ def start_cluster(processes, tmp_path, namespace, port):
     return learner, team
 
 
-def stats_of(tmp_path):
-    return read_json(tmp_path / "run" / "learner_stats.json")
-
-
 def test_learner_and_two_actors_over_zenoh(processes, tmp_path):
     ns, port = unique_namespace(), free_port()
     learner, team = start_cluster(processes, tmp_path, ns, port)
     wait_for(lambda: ckpt.list_checkpoints(tmp_path / "run"), 120, "a checkpoint")
-    running = wait_for(lambda: (s := stats_of(tmp_path)) and s["actors_alive"] == 2
+    running = wait_for(lambda: (s := stats_of(tmp_path / "run")) and s["actors_alive"] == 2
                        and s["weights_version"] > 1 and s, 60, "both actors alive, weights > 1")
     assert running["actors_alive_ids"] == [0, 1]
     sent = 0
     for actor in team:
         assert processes.stop(actor) == 0
         sent += json.loads(processes.output(actor).strip().splitlines()[-1])["transitions_sent"]
-    final = wait_for(lambda: (s := stats_of(tmp_path)) and s["transitions_received"] == sent
+    final = wait_for(lambda: (s := stats_of(tmp_path / "run")) and s["transitions_received"] == sent
                      and s, 30, f"the learner to have received all {sent} transitions sent")
     assert final["transitions_lost"] == 0
     assert final["transitions_dropped"] == 0
     assert final["messages_rejected"] == 0
     assert final["weights_version"] > 1
-    wait_for(lambda: stats_of(tmp_path)["actors_alive"] == 0, 30, "the actors to leave")
+    wait_for(lambda: stats_of(tmp_path / "run")["actors_alive"] == 0, 30, "the actors to leave")
     assert processes.stop(learner) == 0
 
 
 def test_learner_restart_with_resume_and_actors_carry_on(processes, tmp_path):
     ns, port = unique_namespace(), free_port()
     learner, team = start_cluster(processes, tmp_path, ns, port)
-    wait_for(lambda: (s := stats_of(tmp_path)) and s["weights_version"] > 2
+    wait_for(lambda: (s := stats_of(tmp_path / "run")) and s["weights_version"] > 2
              and s["actors_alive"] == 2 and ckpt.list_checkpoints(tmp_path / "run"), 120,
              "training under way with a checkpoint")
     assert processes.stop(learner, signal.SIGTERM) == 0  # writes its final checkpoint
@@ -63,8 +59,8 @@ def test_learner_restart_with_resume_and_actors_carry_on(processes, tmp_path):
                               "--listen", f"tcp/127.0.0.1:{port}", "--resume", "--preset",
                               "smoke", "--config", str(tmp_path / "long.toml"),
                               "--namespace", ns)
-    first = wait_for(lambda: (s := stats_of(tmp_path)) and s["pid"] == resumed.pid and s, 60,
-                     "the resumed learner's first stats")
+    first = wait_for(lambda: (s := stats_of(tmp_path / "run")) and s["pid"] == resumed.pid
+                     and s, 60, "the resumed learner's first stats")
     assert first["env_steps"] >= before["env_steps"]
     assert first["flights"] >= before["flights"]
     assert first["updates"] >= before["updates"]
@@ -76,7 +72,7 @@ def test_learner_restart_with_resume_and_actors_carry_on(processes, tmp_path):
 
 
 def _resumed_and_actors_updated(tmp_path, before):
-    s = stats_of(tmp_path)
+    s = stats_of(tmp_path / "run")
     if not s or s["weights_version"] <= before["weights_version"] + 1:
         return None
     versions = [s["actors"].get(str(i), {}).get("weights_version", -1) for i in range(2)]
