@@ -5,9 +5,15 @@ batches of one episode (`common.wire.TransitionBatch`) published with backpressu
 (`block=True`: Zenoh `CongestionControl.BLOCK`), each transition numbered so the learner can
 count any loss. Weights arrive by push (`ns/weights`) and, at start and whenever no new version
 came for `max_weights_lag_s`, by pull (`ns/weights/latest`), like Acme's `VariableClient`.
-The actor never waits for the learner once it has weights: when the learner restarts it keeps
-flying with the weights it has (what it sends meanwhile is counted lost by the new learner),
-and Zenoh reconnects by itself.
+When the learner restarts the actor keeps flying with the weights it has (what it sends
+meanwhile is counted lost by the new learner), and Zenoh reconnects by itself.
+
+**Pacing** (`TrainConfig.pace_actors`): each weights message says how many env steps the
+cluster may take before training falls behind its replay ratio (`env_steps_allowed`). The
+actor estimates the cluster's count as the learner's count at that message plus `num_actors`
+times its own steps since, and before a step that would pass the limit it flushes its batch
+and waits for newer weights. A learner that says nothing new for `max_weights_lag_s` is not
+waited for: the actor flies on unpaced until the next weights arrive.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from common.config import TrainConfig
 from common.contracts import Closeable, Transport
 from common.env import QuadNavEnv
 from common.network import QNetwork, greedy_actions, load_named_arrays
+from common.wire import MAX_INT
 
 log = logging.getLogger("quadnav.actor")
 
@@ -36,6 +43,8 @@ class ActorStats:
     weights_version: int = -1
     weights_rejected: int = 0
     env_steps: int = 0
+    paused_s: float = 0.0
+    """Seconds spent waiting for training to catch up (`pace_actors`)."""
 
 
 class Actor:
@@ -55,6 +64,9 @@ class Actor:
         self._env_seed = int(self._rng.integers(2**31))
         self._base_epsilon = cfg.eps_start
         self._applied_env_steps = 0
+        self._allowed = MAX_INT  # the cluster's env-step limit of the running weights
+        self._steps_at_weights = 0  # this actor's env steps when they were swapped in
+        self._new_weights = threading.Event()
         self._standby = QNetwork().eval()
         self._load_lock = threading.Lock()
         self._model_lock = threading.Lock()
@@ -96,6 +108,8 @@ class Actor:
             if time.monotonic() - self._weights_at > self.cfg.max_weights_lag_s:
                 self._pull_weights(timeout=0.5)
                 self._weights_at = time.monotonic()  # try again after another period
+            if self.cfg.pace_actors and not self._pace(stop):
+                break
             action = self._act(obs)
             obs, reward, terminated, truncated, info = self.env.step(action)
             episode_return, steps = episode_return + reward, steps + 1
@@ -136,6 +150,32 @@ class Actor:
         if self.cfg.per_actor_eps and self.num_actors > 1:
             eps = eps ** (1 + 7 * self.id / (self.num_actors - 1))
         return eps
+
+    def cluster_steps_estimate(self) -> int:
+        """The learner's env steps at the running weights + num_actors x ours since."""
+        return (self._applied_env_steps
+                + self.num_actors * (self.stats.env_steps - self._steps_at_weights))
+
+    def _pace(self, stop: threading.Event) -> bool:
+        """Wait while one more step would pass the weights' `env_steps_allowed`; False if
+        `stop` was set meanwhile."""
+        if self.cluster_steps_estimate() < self._allowed:
+            return True
+        self._flush()  # the learner must see our steps to train on them
+        self._new_weights.clear()
+        while self.cluster_steps_estimate() >= self._allowed:
+            if stop.is_set():
+                return False
+            if time.monotonic() - self._weights_at > self.cfg.max_weights_lag_s:
+                log.warning("actor %d: no new weights for %.0f s; flying on unpaced", self.id,
+                            self.cfg.max_weights_lag_s)
+                self._allowed = MAX_INT
+                break
+            began = time.monotonic()
+            self._new_weights.wait(0.1)
+            self._new_weights.clear()
+            self.stats.paused_s += time.monotonic() - began
+        return True
 
     def _act(self, obs: np.ndarray) -> int:
         if self._rng.random() < self.epsilon():
@@ -213,7 +253,10 @@ class Actor:
                 self.stats.weights_version = weights.version
                 self._applied_env_steps = weights.env_steps
                 self._base_epsilon = weights.epsilon
+                self._allowed = weights.env_steps_allowed
+                self._steps_at_weights = self.stats.env_steps
                 self._weights_at = time.monotonic()
+        self._new_weights.set()
         self._on_swapped(weights.version)
 
     def _on_swapped(self, version: int) -> None:

@@ -65,6 +65,10 @@ class TrainConfig:
     """An actor sends its transitions in batches of at most this many (also at episode end)."""
     max_weights_lag_s: float = 30.0
     """An actor warns when it has not seen a new weights version for this long. Our choice."""
+    pace_actors: bool = False
+    """Hold the replay ratio both ways: actors wait whenever training is more than
+    `2 * publish_every` updates behind (a rate limiter, like Reverb's SampleToInsertRatio).
+    Off in the paper preset, whose learner keeps up with its ratio of 1 update per 50 steps."""
 
     # --- environment (SPEC §1)
     camera: str = "default"

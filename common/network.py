@@ -104,12 +104,11 @@ def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray]) -> None:
         shape = tuple(np.shape(arrays[name]))
         if shape != tuple(ref.shape):
             raise ValueError(f"tensor {name}: shape {shape}, expected {tuple(ref.shape)}")
-    # One copy, straight into the parameters (state_dict tensors share their storage); a
-    # read-only array (a view of received bytes) is copied first, as torch requires.
+    # One copy, straight into the parameters: state_dict tensors share their storage, and
+    # numpy copies from a read-only array (a view of received bytes) where torch would not.
     with torch.no_grad():
         for name, ref in expected.items():
-            arr = np.asarray(arrays[name], dtype=np.float32)
-            ref.copy_(torch.from_numpy(arr if arr.flags.writeable else arr.copy()))
+            np.copyto(ref.numpy(), arrays[name], casting="same_kind")
 
 
 def greedy_actions(model: nn.Module, obs: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The quadnav wire format, schema version 1: every byte that crosses the network (SPEC §3).
+"""The quadnav wire format, schema version 2: every byte that crosses the network (SPEC §3).
 
 A message is ONE msgpack value (https://github.com/msgpack/msgpack/blob/master/spec.md): a map
 with string keys holding exactly the fields of its kind, no more and no fewer (a new field means
@@ -12,7 +12,7 @@ significant. No pickle, no extension types. Field types below:
 - ``bin(N)``: msgpack bin of exactly N bytes. Arrays travel as raw bytes in C (row-major) order;
   multi-byte numbers are little-endian (IEEE 754 binary32 for float32).
 
-Every message has ``"v"`` (int, = 1) and ``"kind"`` (str, one of the kinds below). The other
+Every message has ``"v"`` (int, = 2) and ``"kind"`` (str, one of the kinds below). The other
 fields, per kind (`MAX_BYTES` is the largest message of each kind a receiver accepts):
 
 ``"transitions"`` (key ``ns/transitions/<actor>``, <= 1 MiB): n = 1..64 consecutive env steps of
@@ -41,13 +41,18 @@ pixels, 0 = near .. 255 = 20 m).
 
 ``"weights"`` (key ``ns/weights`` and query ``ns/weights/latest``, <= 16 MiB):
   - ``version`` int (increases with each publication of a learner run), ``env_steps`` int (env
-    steps the learner had ingested), ``epsilon`` float in [0, 1] (the ε actors should use now).
+    steps the learner had ingested), ``epsilon`` float in [0, 1] (the ε actors should use now),
+    ``env_steps_allowed`` int (the env-step count, all actors together, beyond which training
+    would fall behind the replay ratio: actors that pace themselves wait before it; 2**63 - 1
+    when the learner does not ask for pacing).
   - ``tensors``: array (at most 1024) of maps, each exactly ``{"name": str (1..256 chars, unique),
     "shape": array of at most 8 ints in [0, 2**31), "data": bin(4 * product(shape))}``: float32
     little-endian, finite, C order. Order is significant (it is the checksum's order).
-  - ``checksum`` bin(16): BLAKE2b with a 16-byte digest (no key, no salt) over, for each tensor
+  - ``checksum`` bin(4): CRC-32 (the zlib/PNG polynomial, as uint32 LE) over, for each tensor
     in order: name length in UTF-8 bytes (uint32 LE), the name's UTF-8 bytes, ndim (uint32 LE),
-    each dim (uint64 LE), then the ``data`` bytes.
+    each dim (uint64 LE), then the ``data`` bytes. It catches corruption and truncation, not
+    tampering: authenticity is the transport's job (TLS and access control, docs/deployment.md).
+    Version 1 used BLAKE2b-128 here; CRC-32 checks 3.6 MB about 8x faster (docs/benchmarks.md).
 
 ``"checkpoint"`` (key ``ns/checkpoints``, <= 64 KiB): ``path`` str (1..4096 chars, where the
 learner wrote it), ``flights`` int (training flights so far), ``env_steps`` int,
@@ -58,22 +63,22 @@ learner wrote it), ``flights`` int (training flights so far), ``env_steps`` int,
 
 A decoder checks, in this order: size (before unpacking), msgpack well-formedness, top-level
 map, version, kind, field set, then each field; the first failure raises `WireError` with a
-`reason` from `REASONS`. Decoded arrays are read-only views over the payload, except
-`Weights.tensors`, which are writable copies (so `torch.from_numpy` can take them).
+`reason` from `REASONS`. Decoded arrays, `Weights.tensors` included, are read-only views over
+the payload's bytes: nothing is copied until a receiver loads them.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
 import struct
+import zlib
 from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 FRAME_SHAPE = (80, 80)
 FRAME_BYTES = FRAME_SHAPE[0] * FRAME_SHAPE[1]
 NUM_ACTIONS = 13
@@ -237,11 +242,13 @@ class Weights:
     tensors: dict[str, np.ndarray]
     env_steps: int
     epsilon: float
+    env_steps_allowed: int = MAX_INT
 
     def __post_init__(self) -> None:
         put = object.__setattr__
         put(self, "version", _int("version", self.version))
         put(self, "env_steps", _int("env_steps", self.env_steps))
+        put(self, "env_steps_allowed", _int("env_steps_allowed", self.env_steps_allowed))
         put(self, "epsilon", _float("epsilon", self.epsilon, 0.0, 1.0))
         if not isinstance(self.tensors, dict) or len(self.tensors) > _MAX_TENSORS:
             raise WireError("schema", f"tensors must be a dict of at most {_MAX_TENSORS}")
@@ -255,7 +262,9 @@ class Weights:
                 raise WireError("shape", f"tensor {name!r} has shape {a.shape}")
             with np.errstate(over="ignore"):
                 a = np.ascontiguousarray(a, dtype=np.float32)
-            if not np.isfinite(a).all():
+            # Exact and cheaper than np.isfinite(a).all(): a float64 sum of float32 values
+            # cannot overflow, so it is finite iff every element is.
+            if not math.isfinite(a.sum(dtype=np.float64)):
                 raise WireError("value", f"tensor {name!r} has NaN or inf")
             tensors[name] = a
         put(self, "tensors", tensors)
@@ -305,20 +314,20 @@ _FIELDS = {
     "episode": ("actor", "episode", "steps", "episode_return", "collided", "reached_goal",
                 "truncated", "transitions_sent", "weights_version", "epsilon", "steps_per_s",
                 "weights_rejected"),
-    "weights": ("version", "env_steps", "epsilon", "tensors", "checksum"),
+    "weights": ("version", "env_steps", "epsilon", "env_steps_allowed", "tensors", "checksum"),
     "checkpoint": ("path", "flights", "env_steps", "weights_version"),
     "eval_report": ("checkpoint", "flights_trained", "metrics"),
 }
 
 
-def _checksum(tensors: list[tuple[str, tuple[int, ...], bytes]]) -> bytes:
-    h = hashlib.blake2b(digest_size=16)
+def _checksum(tensors: list[tuple[str, tuple[int, ...], Any]]) -> bytes:
+    crc = 0
     for name, shape, data in tensors:
         raw = name.encode("utf-8")
-        h.update(struct.pack("<I", len(raw)) + raw + struct.pack(f"<I{len(shape)}Q", len(shape),
-                                                                 *shape))
-        h.update(data)
-    return h.digest()
+        crc = zlib.crc32(struct.pack("<I", len(raw)) + raw + struct.pack(
+            f"<I{len(shape)}Q", len(shape), *shape), crc)
+        crc = zlib.crc32(data, crc)
+    return struct.pack("<I", crc)
 
 
 def encode(msg: Message) -> bytes:
@@ -333,9 +342,12 @@ def encode(msg: Message) -> bytes:
                 "terminated": msg.terminated.view(np.uint8).tobytes(),
                 "truncated": msg.truncated.view(np.uint8).tobytes()}
     elif isinstance(msg, Weights):
-        raw = [(n, t.shape, t.astype("<f4", copy=False).tobytes()) for n, t in msg.tensors.items()]
+        # Views, not copies: msgpack copies each tensor's bytes once, into the message.
+        raw = [(n, t.shape, memoryview(t.astype("<f4", copy=False).reshape(-1).view(np.uint8)))
+               for n, t in msg.tensors.items()]
         body = {"kind": "weights", "version": msg.version, "env_steps": msg.env_steps,
-                "epsilon": msg.epsilon, "checksum": _checksum(raw),
+                "epsilon": msg.epsilon, "env_steps_allowed": msg.env_steps_allowed,
+                "checksum": _checksum(raw),
                 "tensors": [{"name": n, "shape": list(s), "data": d} for n, s, d in raw]}
     elif isinstance(msg, (EpisodeSummary, CheckpointAnnouncement, EvalReport)):
         kind = {EpisodeSummary: "episode", CheckpointAnnouncement: "checkpoint",
@@ -428,11 +440,11 @@ def decode_weights(data: bytes,
         raw.append((name, shape, _bin(t, "data", 4 * math.prod(shape))))
     if len({name for name, _, _ in raw}) != len(raw):
         raise WireError("schema", "duplicate tensor names")
-    if _bin(m, "checksum", 16) != _checksum(raw):
+    if _bin(m, "checksum", 4) != _checksum(raw):
         raise WireError("checksum", "tensor data does not match the checksum")
-    tensors = {n: np.frombuffer(d, "<f4").astype(np.float32).reshape(s) for n, s, d in raw}
+    tensors = {n: np.frombuffer(d, "<f4").reshape(s) for n, s, d in raw}
     weights = Weights(version=m["version"], tensors=tensors, env_steps=m["env_steps"],
-                      epsilon=m["epsilon"])
+                      epsilon=m["epsilon"], env_steps_allowed=m["env_steps_allowed"])
     if expected_shapes is not None:
         got = weights.shapes()
         want = {k: tuple(v) for k, v in expected_shapes.items()}

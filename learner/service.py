@@ -49,6 +49,8 @@ INBOX_SIZE = 512
 """Messages waiting for the ingest thread (~100 KB each) before transport threads block."""
 BEHIND_WARNING = 20
 """Updates the training thread may lag behind the replay ratio before it says so."""
+REPUBLISH_S = 0.5
+"""With `pace_actors`, an idle learner republishes (at most this often) when actors may go on."""
 
 
 @dataclass
@@ -171,6 +173,7 @@ class Learner:
                                                daemon=True)
         self._started_at = time.monotonic()
         self._last_warning = 0.0
+        self._allowed_published, self._published_at = 0, 0.0
         self.finished = False
         if resume:
             self._restore()
@@ -208,6 +211,7 @@ class Learner:
                 self.finished = True
                 break
             if not trained:
+                self._maybe_release_actors()
                 self._work.wait(0.05)
                 self._work.clear()
 
@@ -390,12 +394,33 @@ class Learner:
     def epsilon(self) -> float:
         return self.cfg.epsilon(self.counters.env_steps)
 
+    def env_steps_allowed(self) -> int:
+        """The cluster's env-step count beyond which training would be more than
+        `2 * publish_every` updates behind the ratio (`pace_actors`; else no limit)."""
+        if not self.cfg.pace_actors:
+            return wire.MAX_INT
+        missing = max(0, self.cfg.learning_starts - len(self.replay))
+        lag = 2 * self.cfg.publish_every
+        with self._lock:
+            c = self.counters
+            return (c.env_steps + missing + (c.updates + lag) * self.cfg.update_every
+                    - c.trainable_steps)
+
+    def _maybe_release_actors(self) -> None:
+        """Idle with `pace_actors`: if actors may now take more steps than the last weights
+        said (learning has not started, or training caught up), tell them (rate-limited)."""
+        if (self.cfg.pace_actors and self.env_steps_allowed() > self._allowed_published
+                and time.monotonic() - self._published_at >= REPUBLISH_S):
+            self._publish_weights()
+
     def _publish_weights(self) -> None:
+        allowed = self.env_steps_allowed()
         with self._lock:
             self.counters.weights_version += 1
             version, env_steps = self.counters.weights_version, self.counters.env_steps
-        msg = wire.Weights(version=version, tensors=named_arrays(self.online),
-                           env_steps=env_steps, epsilon=self.epsilon())
+        msg = wire.Weights(version=version, tensors=named_arrays(self.online), env_steps=env_steps,
+                           epsilon=self.epsilon(), env_steps_allowed=allowed)
+        self._allowed_published, self._published_at = allowed, time.monotonic()
         self._weights.submit(wire.encode(msg))
 
     # --- checkpoints and stats -----------------------------------------------------------

@@ -425,7 +425,8 @@ def _mutated_weights(st, templates):
             return draw(st.binary(max_size=4096))
         m = {**base, "tensors": [dict(t) for t in base["tensors"]]}
         if how == "field":
-            m[draw(st.sampled_from(["version", "env_steps", "epsilon", "tensors", "checksum"]))] \
+            m[draw(st.sampled_from(["version", "env_steps", "epsilon", "env_steps_allowed",
+                                        "tensors", "checksum"]))] \
                 = draw(st.one_of(st.none(), st.integers(-2**63, -1), st.floats(allow_nan=True),
                                  st.text(max_size=5), st.binary(max_size=16)))
         elif how == "drop":

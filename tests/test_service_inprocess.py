@@ -155,12 +155,12 @@ def _tamper(**changes) -> bytes:
 MALFORMED = {
     "garbage": (b"\x93\xff\x00garbage", "garbage"),
     "truncated": (wire.encode(_batch())[:5000], "garbage"),
-    "wrong version": (_tamper(v=2), "version"),
+    "wrong version": (_tamper(v=wire.SCHEMA_VERSION + 1), "version"),
     # a transitions message on the episodes key is also rejected, as the wrong kind
     "wrong shape": (_tamper(frames=b"\x01" * 6000), "shape", "kind"),
     "NaN reward": (_tamper(rewards=np.array([0, np.nan, 0], "<f4").tobytes()), "value", "kind"),
-    "oversized": (msgpack.packb({"v": 1, "kind": "transitions", "frames": bytes(2 << 20)},
-                                use_bin_type=True), "oversized"),
+    "oversized": (msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "transitions",
+                                 "frames": bytes(2 << 20)}, use_bin_type=True), "oversized"),
 }
 
 
@@ -243,3 +243,76 @@ def test_replay_rebuilds_exactly_the_stacks_the_env_produced(tmp_path):
     for obs, next_obs in zip(batch.obs, batch.next_obs, strict=True):
         assert (obs.tobytes(), next_obs.tobytes()) in pairs
     assert len({o.tobytes() for o in batch.obs}) > 10  # many different transitions sampled
+
+
+def test_paced_actor_waits_for_newer_weights_then_goes_on(tmp_path):
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True)
+    bus = InMemoryBus()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="p")
+    got = collections.Counter()
+    stop = threading.Event()
+    flying = threading.Thread(target=actor.run, args=(stop,), daemon=True)
+    tensors = named_arrays(QNetwork())
+    actor.start()
+    try:
+        with InMemoryTransport(bus) as learner_side:
+            learner_side.subscribe(keys.all_transitions("p"),
+                                   lambda k, p: got.update(n=len(wire.decode_transitions(p))))
+
+            def weights(version: int, env_steps: int, allowed: int) -> None:
+                learner_side.publish(keys.weights("p"), wire.encode(wire.Weights(
+                    version=version, tensors=tensors, env_steps=env_steps, epsilon=0.1,
+                    env_steps_allowed=allowed)))
+
+            weights(1, 0, 10)
+            flying.start()
+            # it stops before the 11th step, having sent all 10 for the learner to train on
+            wait_for(lambda: got["n"] == 10, 30, "the actor to flush its 10 allowed steps")
+            wait_for(lambda: actor.stats.paused_s > 0 or actor.stats.env_steps > 10, 30,
+                     "the actor to pause")
+            assert actor.stats.env_steps == 10
+            weights(2, 10, 25)  # training caught up: 15 more
+            wait_for(lambda: got["n"] == 25, 30, "the actor to take the next 15 steps")
+            assert actor.stats.env_steps == 25 and actor.stats.weights_version == 2
+    finally:
+        stop.set()
+        flying.join(timeout=30)
+        actor.close()
+
+
+def test_paced_actor_flies_on_when_the_learner_goes_silent(tmp_path):
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, max_weights_lag_s=0.5)
+    bus = InMemoryBus()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="q")
+    actor.start()
+    stop = threading.Event()
+    flying = threading.Thread(target=actor.run, args=(stop,), daemon=True)
+    try:
+        with InMemoryTransport(bus) as learner_side:
+            learner_side.publish(keys.weights("q"), wire.encode(wire.Weights(
+                version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=0.1,
+                env_steps_allowed=5)))
+            flying.start()
+            wait_for(lambda: actor.stats.env_steps > 20, 60, "the actor to fly on unpaced")
+            assert actor.stats.paused_s > 0  # it did wait first
+    finally:
+        stop.set()
+        flying.join(timeout=30)
+        actor.close()
+
+
+def test_paced_cluster_holds_the_replay_ratio(tmp_path):
+    # Unpaced, this cluster ends ~90 % behind its ratio (the actors outrun the updates).
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, flights=20,
+                              transition_batch=4)
+    learner, team, alive = run_cluster(tmp_path, cfg)
+    assert learner.finished
+    stats = learner.stats()
+    due = stats["trainable_steps"] // cfg.update_every
+    # Behind by at most the pacing lag (2 * publish_every updates) plus what the other actor
+    # had not flushed yet when the weights were made; never ahead of the ratio.
+    slack = 2 * cfg.publish_every + len(team) * cfg.transition_batch // cfg.update_every + 1
+    assert due >= 3 * slack
+    assert due - slack <= stats["updates"] <= due
+    assert stats["transitions_received"] == sum(a.stats.transitions_sent for a in team)
+    assert any(a.stats.paused_s > 0 for a in team)

@@ -3,9 +3,9 @@ reason receivers count (SPEC §3 validation, §7 "garbage, truncated, oversized 
 
 from __future__ import annotations
 
-import hashlib
 import math
 import struct
+import zlib
 
 import msgpack
 import numpy as np
@@ -39,10 +39,11 @@ def make_batch(n: int = 4, *, first: bool = True, done: str | None = None, seed:
 
 def make_weights(version: int = 7) -> wire.Weights:
     rng = np.random.default_rng(1)
-    return wire.Weights(version=version, env_steps=1234, epsilon=0.05, tensors={
-        "conv1.weight": rng.normal(size=(32, 4, 8, 8)).astype(np.float32),
-        "conv1.bias": rng.normal(size=32).astype(np.float32),
-        "scalar": np.float32(1.5)})
+    tensors = {"conv1.weight": rng.normal(size=(32, 4, 8, 8)).astype(np.float32),
+               "conv1.bias": rng.normal(size=32).astype(np.float32),
+               "scalar": np.float32(1.5)}
+    return wire.Weights(version=version, env_steps=1234, epsilon=0.05, env_steps_allowed=1300,
+                        tensors=tensors)
 
 
 def assert_batches_equal(a: wire.TransitionBatch, b: wire.TransitionBatch) -> None:
@@ -108,12 +109,13 @@ def test_episode_round_trip():
 def test_weights_round_trip():
     w = make_weights()
     back = wire.decode_weights(wire.encode(w), expected_shapes=w.shapes())
-    assert (back.version, back.env_steps, back.epsilon) == (7, 1234, 0.05)
+    assert (back.version, back.env_steps, back.epsilon, back.env_steps_allowed) == (
+        7, 1234, 0.05, 1300)
     assert list(back.tensors) == list(w.tensors)  # order kept: it is the checksum's order
     for name, t in w.tensors.items():
         assert back.tensors[name].dtype == np.float32
         np.testing.assert_array_equal(back.tensors[name], t)
-        assert back.tensors[name].flags.writeable  # torch.from_numpy needs it
+        assert not back.tensors[name].flags.writeable  # a view: the receiver's load copies
 
 
 def test_checkpoint_and_eval_report_round_trip():
@@ -129,7 +131,7 @@ def test_checkpoint_and_eval_report_round_trip():
 def test_a_stranger_can_decode_from_the_docstring():
     """A message built by hand from the module docstring alone decodes (the format is the doc)."""
     frames = bytes(range(256)) * 50  # two frames of 6400 bytes
-    raw = {"v": 1, "kind": "transitions", "actor": 4, "seq": 0, "episode": 0,
+    raw = {"v": 2, "kind": "transitions", "actor": 4, "seq": 0, "episode": 0,
            "first_frame": b"\x07" * F, "frames": frames, "actions": bytes([12, 0]),
            "rewards": struct.pack("<2f", 0.5, -50.0), "terminated": b"\x00\x01",
            "truncated": b"\x00\x00"}
@@ -138,12 +140,13 @@ def test_a_stranger_can_decode_from_the_docstring():
     assert b.terminated.tolist() == [False, True] and b.frames[1, 0, 0] == frames[F]
     # The checksum, as documented: per tensor u32 name length, name, u32 ndim, u64 dims, data.
     data = struct.pack("<6f", *range(6))
-    h = hashlib.blake2b(digest_size=16)
-    h.update(struct.pack("<I", 1) + b"w" + struct.pack("<IQQ", 2, 2, 3) + data)
-    raw = {"v": 1, "kind": "weights", "version": 0, "env_steps": 0, "epsilon": 1,
-           "tensors": [{"name": "w", "shape": [2, 3], "data": data}], "checksum": h.digest()}
+    crc = zlib.crc32(struct.pack("<I", 1) + b"w" + struct.pack("<IQQ", 2, 2, 3) + data)
+    raw = {"v": 2, "kind": "weights", "version": 0, "env_steps": 0, "epsilon": 1,
+           "env_steps_allowed": 5,
+           "tensors": [{"name": "w", "shape": [2, 3], "data": data}],
+           "checksum": struct.pack("<I", crc)}
     w = wire.decode_weights(msgpack.packb(raw, use_bin_type=True), {"w": (2, 3)})
-    assert w.tensors["w"].tolist() == [[0, 1, 2], [3, 4, 5]]
+    assert w.tensors["w"].tolist() == [[0, 1, 2], [3, 4, 5]] and w.env_steps_allowed == 5
 
 
 # --- rejections
@@ -161,10 +164,11 @@ GOOD_EP = wire.encode(wire.EpisodeSummary(1, 1, 1, 0.0, False, False, False, 1, 
     (msgpack.packb([1, 2, 3]), "schema"),  # top level not a map
     (msgpack.packb("transitions"), "schema"),
     (b"\x00" * (wire.MAX_BYTES["transitions"] + 1), "oversized"),  # checked before unpacking
-    (repack(GOOD, v=2), "version"),
+    (repack(GOOD, v=1), "version"),  # the previous schema
+    (repack(GOOD, v=3), "version"),
     (repack(GOOD, v=0), "version"),
     (repack(GOOD, v=DELETE), "schema"),
-    (repack(GOOD, v="1"), "schema"),
+    (repack(GOOD, v="2"), "schema"),
     (repack(GOOD, v=True), "schema"),
     (repack(GOOD, kind="weights"), "kind"),
     (repack(GOOD, kind=DELETE), "kind"),
@@ -226,8 +230,8 @@ def _flip_byte(tensors: list[dict]) -> list[dict]:
     (b"\x00" * (wire.MAX_BYTES["weights"] + 1), None, "oversized"),
     (repack(GOOD_W, v=3), None, "version"),
     (GOOD, None, "kind"),
-    (repack(GOOD_W, checksum=b"\x00" * 16), None, "checksum"),
-    (repack(GOOD_W, checksum=b"\x00" * 15), None, "shape"),
+    (repack(GOOD_W, checksum=b"\x00" * 4), None, "checksum"),
+    (repack(GOOD_W, checksum=b"\x00" * 3), None, "shape"),
     (repack(GOOD_W, tensors=_flip_byte(_tensors())), None, "checksum"),
     (repack(GOOD_W, tensors=_tensors(name="conv1.bias")), None, "schema"),  # duplicate name
     (repack(GOOD_W, tensors=_tensors(shape=[32, 4, 8, 7])), None, "shape"),  # data length
@@ -235,6 +239,11 @@ def _flip_byte(tensors: list[dict]) -> list[dict]:
     (repack(GOOD_W, tensors=_tensors(extra=0)), None, "schema"),
     (repack(GOOD_W, tensors={"a": 1}), None, "schema"),
     (_with_checksum(_tensors(data=struct.pack("<f", math.nan) * 8192)), None, "value"),
+    (_with_checksum(_tensors(data=struct.pack("<f", math.inf) * 8192)), None, "value"),
+    (_with_checksum(_tensors(data=struct.pack("<2f", math.inf, -math.inf) * 4096)), None,
+     "value"),
+    (repack(GOOD_W, env_steps_allowed=-1), None, "value"),
+    (repack(GOOD_W, env_steps_allowed=DELETE), None, "schema"),
     (repack(GOOD_W, epsilon=1.5), None, "value"),
     (repack(GOOD_W, version=-1), None, "value"),
     (GOOD_W, {"conv1.weight": (32, 4, 8, 8), "conv1.bias": (31,), "scalar": ()}, "shape"),
@@ -283,7 +292,7 @@ def test_senders_bugs_are_caught_at_construction():
     with pytest.raises(WireError, match="NaN"):
         wire.Weights(0, {"w": np.array([np.nan])}, 0, 0.1)
     with pytest.raises(TypeError):
-        wire.encode({"v": 1})
+        wire.encode({"v": 2})
 
 
 def test_wire_error_is_a_value_error_with_reason():
