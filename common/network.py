@@ -58,6 +58,10 @@ class QNetwork(nn.Module):
         self.conv3 = nn.Conv2d(64, 64, kernel_size=3, stride=2)
         self.fc1 = nn.Linear(FLAT_FEATURES, 512)
         self.fc2 = nn.Linear(512, num_actions)
+        # NHWC convolutions and pools are ~1.6x faster on CPU (oneDNN) than NCHW ones here;
+        # the flatten below is in NCHW order all the same (`torch.flatten` follows the logical
+        # layout), so the 1600 features and the weights mean exactly what the paper's do.
+        self.to(memory_format=torch.channels_last)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """The flattened conv/pool output, (B, 1600); uint8 input is scaled by 1/255."""
@@ -65,6 +69,7 @@ class QNetwork(nn.Module):
             x = x.to(self.conv1.weight.dtype) / 255.0
         else:
             x = x.to(self.conv1.weight.dtype)
+        x = x.contiguous(memory_format=torch.channels_last)
         for conv, (kernel, stride, pool_stride) in zip(
             (self.conv1, self.conv2, self.conv3), self.BLOCKS, strict=True
         ):

@@ -1,6 +1,6 @@
 """`quadnav`: the user's front door.
 
-    quadnav up [--actors N] [--preset NAME] [--run-dir DIR]
+    quadnav up [--actors N] [--preset NAME] [--config FILE] [--seed N] [--run-dir DIR]
 
 starts the local cluster (learner, N actors, evaluator) on this machine and ends with the
 evaluation table; see `deploy/cluster.py`.
@@ -25,6 +25,10 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--actors", type=int, default=2, help="actor processes (default 2)")
     u.add_argument("--preset", default="quickstart", choices=preset_names(),
                    help="training preset (default quickstart: 200 flights, minutes)")
+    u.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="TOML file overriding fields of the preset (see common/config.py)")
+    u.add_argument("--seed", type=int, default=0,
+                   help="seed of the network initialisation and the actors' draws (default 0)")
     u.add_argument("--run-dir", type=Path, default=None,
                    help="where checkpoints, logs and the report go (default runs/<time>)")
     u.add_argument("--eval-flights", type=int, default=100,
@@ -46,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from deploy.cluster import up
 
     return up(run_dir, args.preset, args.actors, args.eval_flights, args.eval_workers,
-              namespace)
+              namespace, config=args.config, seed=args.seed)
 
 
 if __name__ == "__main__":

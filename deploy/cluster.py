@@ -39,6 +39,8 @@ class Cluster:
     eval_flights: int
     eval_workers: int
     namespace: str
+    config: Path | None = None
+    seed: int = 0
     port: int = 0
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
 
@@ -51,12 +53,14 @@ class Cluster:
         endpoint = f"tcp/127.0.0.1:{self.port}"
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        common = ["--preset", self.preset, "--namespace", self.namespace]
+        common = ["--preset", self.preset, "--namespace", self.namespace,
+                  *(["--config", str(self.config)] if self.config else [])]
         self._spawn("learner", "learner.main", "--run-dir", str(self.run_dir),
-                    "--listen", endpoint, *common)
+                    "--listen", endpoint, "--seed", str(self.seed), *common)
         for i in range(self.actors):
             self._spawn(f"actor-{i}", "actors.main", "--id", str(i), "--num-actors",
-                        str(self.actors), "--seed", str(i), "--connect", endpoint, *common)
+                        str(self.actors), "--seed", str(self.seed), "--connect", endpoint,
+                        *common)
         self._spawn("evaluator", "evaluator.main", "--follow", "--run-dir", str(self.run_dir),
                     "--flights", str(self.eval_flights), "--workers", str(self.eval_workers),
                     "--no-progress", "--connect", endpoint, "--namespace", self.namespace)
@@ -98,19 +102,28 @@ class Cluster:
 
 
 def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers: int,
-       namespace: str) -> int:
-    cfg = load_config(preset)
+       namespace: str, config: Path | None = None, seed: int = 0) -> int:
+    try:
+        cfg = load_config(preset, config)
+    except ValueError as e:
+        print(f"quadnav: error: {e}", file=sys.stderr)
+        return 2
     run_dir.mkdir(parents=True, exist_ok=True)
-    cluster = Cluster(run_dir, preset, actors, eval_flights, eval_workers, namespace)
-    print(f"quadnav up: learner + {actors} actors + evaluator, preset {preset!r} "
-          f"({cfg.flights} training flights), run directory {run_dir}")
+    cluster = Cluster(run_dir, preset, actors, eval_flights, eval_workers, namespace,
+                      config=config, seed=seed)
+    extra = f" + {config}" if config else ""
+    print(f"quadnav up: learner + {actors} actors + evaluator, preset {preset!r}{extra} "
+          f"({cfg.flights} training flights, seed {seed}), run directory {run_dir}")
     interrupted = False
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    began = time.monotonic()
     try:
         cluster.start()
         print(f"  Zenoh on tcp/127.0.0.1:{cluster.port}; logs in {run_dir / 'logs'}")
         code = _watch_training(cluster, cfg.flights)
         if code == 0:
+            minutes, seconds = divmod(round(time.monotonic() - began), 60)
+            print(f"trained {cfg.flights} flights in {minutes} min {seconds:02d} s")
             code = _wait_final_evaluation(cluster)
     except KeyboardInterrupt:
         interrupted, code = True, 130

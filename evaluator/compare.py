@@ -1,0 +1,175 @@
+"""Several runs' evaluations side by side: one table and the paper's two figures, overlaid.
+
+    python -m evaluator.compare --run paper=runs/paper/eval --run improved=runs/improved/eval \\
+        --baseline navigator=eval/baseline-navigator --baseline untrained=eval/baseline-untrained \\
+        --out docs/figures
+
+Each `--run LABEL=DIR` is an evaluator output directory (its `report.json`); several `--run`
+with the same label are training runs of one configuration (seeds): the figures then show
+their mean and, as a band, their range. `--baseline LABEL=DIR` adds a horizontal line.
+Only evaluations with the same protocol (flights, split, seed, ε) are compared; a mismatch is
+an error, not a silent mix. Writes `compare_collision.png` and `compare_reward_per_step.png`
+to `--out` and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from evaluator.report import load_evaluations
+
+COMPARED = ("flights", "split", "seed", "epsilon")
+COLORS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
+
+
+def _labelled(text: str) -> tuple[str, Path]:
+    label, sep, path = text.partition("=")
+    if not sep or not label or not path:
+        raise argparse.ArgumentTypeError(f"want LABEL=DIR, got {text!r}")
+    return label, Path(path)
+
+
+def load_series(pairs: list[tuple[str, Path]]) -> dict[str, list[list[dict[str, Any]]]]:
+    """label -> one list of evaluations (by training flights) per directory given."""
+    series: dict[str, list[list[dict[str, Any]]]] = defaultdict(list)
+    for label, path in pairs:
+        evaluations = load_evaluations(path)
+        if not evaluations:
+            raise ValueError(f"{path}: no report.json with evaluations")
+        series[label].append(sorted(evaluations, key=lambda e: e["flights_trained"]))
+    return dict(series)
+
+
+def check_protocol(*groups: dict[str, list[list[dict[str, Any]]]]) -> dict[str, Any]:
+    """The shared protocol of every evaluation, or `ValueError` naming the odd one out."""
+    seen: dict[str, Any] | None = None
+    for group in groups:
+        for label, runs in group.items():
+            for run in runs:
+                for e in run:
+                    protocol = {k: e[k] for k in COMPARED}
+                    if seen is None:
+                        seen = protocol
+                    elif protocol != seen:
+                        raise ValueError(f"{label} ({e['checkpoint']}): protocol {protocol} "
+                                         f"differs from {seen}")
+    if seen is None:
+        raise ValueError("nothing to compare")
+    return seen
+
+
+def by_flights(runs: list[list[dict[str, Any]]], key: str) -> dict[int, list[float]]:
+    """training flights -> the value of `key` in each run that has that checkpoint."""
+    out: dict[int, list[float]] = defaultdict(list)
+    for run in runs:
+        for e in run:
+            out[e["flights_trained"]].append(float(e[key]))
+    return dict(sorted(out.items()))
+
+
+def markdown_table(series: dict[str, list[list[dict[str, Any]]]],
+                   baselines: dict[str, list[list[dict[str, Any]]]]) -> str:
+    """Rows per (label, training flights): mean over runs, and the range when several."""
+    head = ("| configuration | flights trained | runs | collision % | success % | timeout % "
+            "| reward/step ± SE | mean steps |\n|---|---:|---:|---:|---:|---:|---:|---:|")
+    rows = []
+
+    def cell(values: list[float], scale: float = 100.0, fmt: str = ".1f") -> str:
+        mean = statistics.fmean(values) * scale
+        if len(values) == 1:
+            return f"{mean:{fmt}}"
+        return f"{mean:{fmt}} ({min(values) * scale:{fmt}}–{max(values) * scale:{fmt}})"
+
+    for group in (baselines, series):
+        for label, runs in group.items():
+            keys = ("collision_rate", "success_rate", "timeout_rate", "reward_per_step_mean",
+                    "reward_per_step_stderr", "steps_mean")
+            columns = {k: by_flights(runs, k) for k in keys}
+            for flights in columns["collision_rate"]:
+                c = {k: columns[k][flights] for k in keys}
+                se = statistics.fmean(c["reward_per_step_stderr"])
+                reward = f"{cell(c['reward_per_step_mean'], 1.0, '+.3f')} ± {se:.3f}"
+                rows.append(f"| {label} | {flights} | {len(c['collision_rate'])} "
+                            f"| {cell(c['collision_rate'])} | {cell(c['success_rate'])} "
+                            f"| {cell(c['timeout_rate'])} | {reward} "
+                            f"| {statistics.fmean(c['steps_mean']):.1f} |")
+    return "\n".join([head, *rows])
+
+
+def plot(series: dict[str, list[list[dict[str, Any]]]],
+         baselines: dict[str, list[list[dict[str, Any]]]], protocol: dict[str, Any],
+         out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    note = (f"{protocol['flights']} test flights per point, {protocol['split']} split, "
+            f"seed {protocol['seed']}, ε = {protocol['epsilon']:g}; bands: range over runs")
+    for key, name, ylabel, scale in (
+            ("collision_rate", "compare_collision.png", "collision % (paper Fig. 3)", 100.0),
+            ("reward_per_step_mean", "compare_reward_per_step.png",
+             "reward per step (paper Fig. 4)", 1.0)):
+        fig, ax = plt.subplots(figsize=(7.0, 4.4))
+        for (label, runs), color in zip(series.items(), COLORS, strict=False):
+            values = by_flights(runs, key)
+            xs = list(values)
+            means = [statistics.fmean(v) * scale for v in values.values()]
+            ax.plot(xs, means, "o-", color=color, label=f"{label} ({len(runs)} run"
+                    f"{'s' if len(runs) > 1 else ''})")
+            if len(runs) > 1:
+                ax.fill_between(xs, [min(v) * scale for v in values.values()],
+                                [max(v) * scale for v in values.values()], color=color,
+                                alpha=0.15)
+            if key == "reward_per_step_mean" and len(runs) == 1:
+                se = [e["reward_per_step_stderr"] for e in runs[0]]
+                ax.errorbar(xs, means, yerr=se, fmt="none", ecolor=color, capsize=3)
+        for (label, runs), style in zip(baselines.items(), ("--", ":", "-."), strict=False):
+            value = statistics.fmean(float(run[0][key]) for run in runs) * scale
+            ax.axhline(value, color="0.35", linestyle=style, linewidth=1.2,
+                       label=f"{label} ({value:.0f}%)" if scale == 100 else
+                       f"{label} ({value:+.2f})")
+        ax.set(xlabel="training flights", ylabel=ylabel)
+        if scale == 100:
+            ax.set_ylim(0, 105)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.text(0.99, 0.01, note, ha="right", va="bottom", fontsize=7, color="0.4")
+        fig.tight_layout(rect=(0, 0.03, 1, 1))
+        path = out / name
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evaluator.compare", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", type=_labelled, action="append", default=[], required=True,
+                        metavar="LABEL=DIR", help="an evaluator output directory (repeatable)")
+    parser.add_argument("--baseline", type=_labelled, action="append", default=[],
+                        metavar="LABEL=DIR", help="a baseline's output directory (repeatable)")
+    parser.add_argument("--out", type=Path, default=Path("."), help="where the PNGs go")
+    args = parser.parse_args(argv)
+    try:
+        series, baselines = load_series(args.run), load_series(args.baseline)
+        protocol = check_protocol(series, baselines)
+    except (OSError, ValueError) as e:
+        print(f"compare: error: {e}", file=sys.stderr)
+        return 2
+    print(markdown_table(series, baselines))
+    for path in plot(series, baselines, protocol, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
