@@ -3,6 +3,7 @@
 Every field says where its default comes from: the paper's section, SPEC.md, or "our choice".
 A preset file (`common/presets/NAME.toml`) or a user's `--config FILE` may set any field;
 an unknown field or a value of the wrong type is a `ValueError` (exit code 2 at the CLI).
+A preset may start from another with `extends = "NAME"` and set only what differs.
 """
 
 from __future__ import annotations
@@ -120,14 +121,26 @@ def preset_names() -> list[str]:
 
 def load_config(preset: str | None = None, path: str | Path | None = None) -> TrainConfig:
     """The preset `preset` (default `paper`), overridden by the TOML file `path` if given."""
-    name = preset or "paper"
-    preset_file = PRESET_DIR / f"{name}.toml"
-    if not preset_file.is_file():
-        raise ValueError(f"unknown preset {name!r} (known: {', '.join(preset_names())})")
-    data = _read_toml(preset_file)
+    data = _preset_data(preset or "paper", ())
     if path is not None:
         data.update(_read_toml(Path(path)))
     return TrainConfig.from_dict(data)
+
+
+def _preset_data(name: str, chain: tuple[str, ...]) -> dict[str, Any]:
+    """The fields of preset `name`, those of the preset it `extends` first."""
+    preset_file = PRESET_DIR / f"{name}.toml"
+    if not preset_file.is_file():
+        raise ValueError(f"unknown preset {name!r} (known: {', '.join(preset_names())})")
+    if name in chain:
+        raise ValueError(f"presets extend each other in a loop: {' -> '.join((*chain, name))}")
+    data = _read_toml(preset_file)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ValueError(f"preset {name!r}: extends must be a preset name, not {base!r}")
+    return {**_preset_data(base, (*chain, name)), **data}
 
 
 def _read_toml(path: Path) -> dict[str, Any]:

@@ -9,6 +9,10 @@ with `torch.load(weights_only=True)` (no pickle of arbitrary objects, SPEC §3):
   transition number expected from each actor (str id -> int);
 - `config`: the `TrainConfig` as a dict.
 
+A *policy* file (`export_policy`, `python -m learner.checkpoint export SRC DST`) keeps only what
+the evaluator needs -- `online`, `config` and the counts, about 3.6 MB instead of ~11 -- and
+cannot resume training (`resume_state` says so).
+
 Written to a temporary file in the same directory, fsynced, then renamed over the final name
 (POSIX rename is atomic): a reader, or a learner killed mid-write, never sees half a file.
 """
@@ -24,6 +28,10 @@ from typing import Any
 import torch
 
 FORMAT = 1
+POLICY_KEYS = frozenset({"online", "config", "flights"})
+"""What every checkpoint holds: enough for `evaluator --ckpt`."""
+TRAINING_KEYS = frozenset({"target", "optimizer", "counters"})
+"""What `learner --resume` needs besides."""
 _NAME = re.compile(r"^flights-(\d{6,})\.pt$")
 
 
@@ -82,7 +90,47 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
                               f"({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a quadnav checkpoint (format {FORMAT})")
-    missing = {"online", "target", "optimizer", "counters", "config", "flights"} - set(state)
+    missing = POLICY_KEYS - set(state)
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks {', '.join(sorted(missing))}")
     return state
+
+
+def resume_state(path: str | Path) -> dict[str, Any]:
+    """`load_checkpoint`, and it must hold the training state too (not a policy file)."""
+    state = load_checkpoint(path)
+    missing = TRAINING_KEYS - set(state)
+    if missing:
+        raise CheckpointError(f"{path}: cannot resume training from it: it lacks "
+                              f"{', '.join(sorted(missing))} (a policy file?)")
+    return state
+
+
+def export_policy(src: str | Path, dst: str | Path) -> Path:
+    """Write the evaluation-only part of checkpoint `src` to `dst` (atomically)."""
+    state = load_checkpoint(src)
+    keep = POLICY_KEYS | {"env_steps", "weights_version"}
+    return save_checkpoint(dst, {k: v for k, v in state.items() if k in keep and k != "format"})
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m learner.checkpoint")
+    sub = parser.add_subparsers(dest="command", required=True)
+    export = sub.add_parser("export", help="keep only the policy (for evaluator --ckpt)")
+    export.add_argument("src", type=Path)
+    export.add_argument("dst", type=Path)
+    args = parser.parse_args(argv)
+    try:
+        out = export_policy(args.src, args.dst)
+    except CheckpointError as e:
+        print(f"checkpoint: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

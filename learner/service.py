@@ -454,7 +454,7 @@ class Learner:
         if not found:
             log.warning("--resume: no checkpoint in %s, starting a new run", self.run_dir)
             return
-        state = ckpt.load_checkpoint(found[-1])
+        state = ckpt.resume_state(found[-1])
         try:
             self.online.load_state_dict(state["online"])
             self.target.load_state_dict(state["target"])

@@ -146,6 +146,24 @@ def test_checkpoint_policy_keeps_its_training_settings(smoke_run_dir):
     assert cli_main.EvalOptions(camera="default").settings_for(policy).camera == "default"
 
 
+def test_an_exported_policy_flies_like_its_checkpoint_and_cannot_resume(smoke_run_dir,
+                                                                         tmp_path):
+    from learner import checkpoint as ckpt
+
+    full = smoke_run_dir / "checkpoints" / "flights-000003.pt"
+    run = tmp_path / "run"
+    exported = ckpt.checkpoint_path(run, 3)
+    assert ckpt.main(["export", str(full), str(exported)]) == 0
+    assert exported.stat().st_size < 0.4 * full.stat().st_size  # no target, no Adam state
+    a, b = from_checkpoint(full), from_checkpoint(exported)
+    assert (b.flights_trained, b.camera, b.max_steps, b.weights_version) == (
+        a.flights_trained, a.camera, a.max_steps, a.weights_version)
+    assert all(np.array_equal(a.weights[k], b.weights[k]) for k in a.weights)
+    with pytest.raises(CheckpointError, match="cannot resume training"):
+        ckpt.resume_state(exported)
+    assert ckpt.main(["export", str(tmp_path / "nope.pt"), str(tmp_path / "x.pt")]) == 2
+
+
 # --- bad checkpoints: CheckpointError naming the file, exit 2 in one line ----------------------
 
 def _bad_checkpoints(smoke_run_dir, tmp_path):

@@ -1,0 +1,33 @@
+"""Presets and config files (common/config.py)."""
+
+from __future__ import annotations
+
+import pytest
+
+from common import config
+from common.config import load_config
+
+
+def test_quickstart_is_improved_for_200_flights():
+    quick, improved = load_config("quickstart"), load_config("improved")
+    assert (quick.flights, quick.checkpoint_every) == (200, 100)
+    assert {**quick.to_dict(), "flights": improved.flights} == improved.to_dict()
+
+
+def test_extends_chains_and_a_loop_is_an_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(config, "PRESET_DIR", tmp_path)
+    (tmp_path / "base.toml").write_text("lr = 0.001\nflights = 7\n")
+    (tmp_path / "mid.toml").write_text('extends = "base"\nflights = 9\n')
+    (tmp_path / "top.toml").write_text('extends = "mid"\nn_step = 2\n')
+    cfg = load_config("top")
+    assert (cfg.lr, cfg.flights, cfg.n_step) == (0.001, 9, 2)
+    (tmp_path / "a.toml").write_text('extends = "b"\n')
+    (tmp_path / "b.toml").write_text('extends = "a"\n')
+    with pytest.raises(ValueError, match="loop: a -> b -> a"):
+        load_config("a")
+    (tmp_path / "bad.toml").write_text("extends = 3\n")
+    with pytest.raises(ValueError, match="extends must be a preset name"):
+        load_config("bad")
+    (tmp_path / "lost.toml").write_text('extends = "nowhere"\n')
+    with pytest.raises(ValueError, match="unknown preset 'nowhere'"):
+        load_config("lost")
