@@ -262,9 +262,7 @@ class Weights:
                 raise WireError("shape", f"tensor {name!r} has shape {a.shape}")
             with np.errstate(over="ignore"):
                 a = np.ascontiguousarray(a, dtype=np.float32)
-            # Exact and cheaper than np.isfinite(a).all(): a float64 sum of float32 values
-            # cannot overflow, so it is finite iff every element is.
-            if not math.isfinite(a.sum(dtype=np.float64)):
+            if not np.isfinite(a).all():
                 raise WireError("value", f"tensor {name!r} has NaN or inf")
             tensors[name] = a
         put(self, "tensors", tensors)
