@@ -131,12 +131,16 @@ def test_learner_counts_gaps_and_rejects_bad_messages(tmp_path):
         sender.close()
 
 
-@pytest.mark.parametrize("preset", ["paper", "improved", "smoke"])
+@pytest.mark.parametrize("preset", ["paper", "improved", "quickstart", "smoke"])
 def test_presets_load(preset):
     cfg = load_config(preset)
-    assert cfg.eps_start == 0.1 and cfg.eps_end == 0.001
+    if preset in ("paper", "smoke"):  # the paper's exploration (§III-C)
+        assert cfg.eps_start == 0.1 and cfg.eps_end == 0.001
     if preset == "paper":
         assert (cfg.update_every, cfg.target_every, cfg.flights) == (50, 500, 500)
+        assert not (cfg.double_dqn or cfg.huber or cfg.pace_actors) and cfg.n_step == 1
+    if preset in ("improved", "quickstart"):  # docs/results.md: what made it learn
+        assert (cfg.update_every, cfg.n_step, cfg.pace_actors) == (2, 3, True)
 
 
 def _batch(n=3, seq=0, actor=1) -> wire.TransitionBatch:
