@@ -52,7 +52,7 @@ pixels, 0 = near .. 255 = 20 m).
     in order: name length in UTF-8 bytes (uint32 LE), the name's UTF-8 bytes, ndim (uint32 LE),
     each dim (uint64 LE), then the ``data`` bytes. It catches corruption and truncation, not
     tampering: authenticity is the transport's job (TLS and access control, docs/deployment.md).
-    Version 1 used BLAKE2b-128 here; CRC-32 checks 3.6 MB about 8x faster (docs/benchmarks.md).
+    Version 1 used BLAKE2b-128 here; CRC-32 checks 3.6 MB several times faster (docs/benchmarks.md).
 
 ``"checkpoint"`` (key ``ns/checkpoints``, <= 64 KiB): ``path`` str (1..4096 chars, where the
 learner wrote it), ``flights`` int (training flights so far), ``env_steps`` int,
