@@ -7,9 +7,9 @@
 Each `--run LABEL=DIR` is an evaluator output directory (its `report.json`); several `--run`
 with the same label are training runs of one configuration (seeds): the figures then show
 their mean and, as a band, their range. `--baseline LABEL=DIR` adds a horizontal line.
-Only evaluations with the same protocol (flights, split, seed, ε) are compared; a mismatch is
-an error, not a silent mix. Writes `compare_collision.png` and `compare_reward_per_step.png`
-to `--out` and prints a Markdown table.
+Only evaluations with the same protocol (flights, split or scene, seed, ε) are compared; a
+mismatch is an error, not a silent mix. Writes `compare_collision.png` and
+`compare_reward_per_step.png` to `--out` and prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -21,9 +21,12 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from evaluator.report import load_evaluations
+from evaluator.report import PROTOCOL_KEYS, load_evaluations
 
-COMPARED = ("flights", "split", "seed", "epsilon")
+COMPARED = tuple(k for k in PROTOCOL_KEYS if k not in ("camera", "max_steps"))
+"""The report's protocol, less what each checkpoint flies with from its own training."""
+METRICS = ("collision_rate", "success_rate", "timeout_rate", "reward_per_step_mean",
+           "reward_per_step_stderr", "steps_mean")
 COLORS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
 
@@ -87,11 +90,9 @@ def markdown_table(series: dict[str, list[list[dict[str, Any]]]],
 
     for group in (baselines, series):
         for label, runs in group.items():
-            keys = ("collision_rate", "success_rate", "timeout_rate", "reward_per_step_mean",
-                    "reward_per_step_stderr", "steps_mean")
-            columns = {k: by_flights(runs, k) for k in keys}
+            columns = {k: by_flights(runs, k) for k in METRICS}
             for flights in columns["collision_rate"]:
-                c = {k: columns[k][flights] for k in keys}
+                c = {k: columns[k][flights] for k in METRICS}
                 se = statistics.fmean(c["reward_per_step_stderr"])
                 reward = f"{cell(c['reward_per_step_mean'], 1.0, '+.3f')} ± {se:.3f}"
                 rows.append(f"| {label} | {flights} | {len(c['collision_rate'])} "

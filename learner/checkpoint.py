@@ -110,7 +110,7 @@ def export_policy(src: str | Path, dst: str | Path) -> Path:
     """Write the evaluation-only part of checkpoint `src` to `dst` (atomically)."""
     state = load_checkpoint(src)
     keep = POLICY_KEYS | {"env_steps", "weights_version"}
-    return save_checkpoint(dst, {k: v for k, v in state.items() if k in keep and k != "format"})
+    return save_checkpoint(dst, {k: v for k, v in state.items() if k in keep})
 
 
 def main(argv: list[str] | None = None) -> int:

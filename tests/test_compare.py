@@ -39,6 +39,12 @@ def test_different_protocols_are_refused(tmp_path, capsys):
                          "--out", str(tmp_path)])
     assert code == 2
     assert "protocol" in capsys.readouterr().err
+    # a scene file's flights are not the test split's, whatever the other keys say
+    write_report(tmp_path / "c", [{**evaluation(100, 0.5), "scene": "street.json"}])
+    code = compare.main(["--run", f"x={tmp_path / 'a'}", "--run", f"y={tmp_path / 'c'}",
+                         "--out", str(tmp_path)])
+    assert code == 2
+    assert "street.json" in capsys.readouterr().err
 
 
 def test_a_directory_without_a_report_is_an_error(tmp_path, capsys):
