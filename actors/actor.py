@@ -247,7 +247,7 @@ class Actor:
             if weights.version <= self.stats.weights_version and not fresh_run:
                 return
             with torch.no_grad():
-                load_named_arrays(self._standby, weights.tensors)
+                load_named_arrays(self._standby, weights.tensors, share=True)
             with self._model_lock:
                 self.model, self._standby = self._standby, self.model
                 self.stats.weights_version = weights.version

@@ -1,6 +1,7 @@
 """A receiver process for the weights-latency benchmark.
 
-    python -m bench.weights_receiver --mode actor|bare --id N --connect EP --namespace NS
+    python -m bench.weights_receiver --mode actor|bare --id N --connect EP --namespace NS \
+        [--no-shared-memory]
 
 `actor`: a real `actors.actor.Actor` (its weights subscription, validation, load into the
 standby network and swap), acknowledging each version on `NS/bench/ack/N` once it runs.
@@ -14,9 +15,10 @@ from __future__ import annotations
 import argparse
 
 from actors.actor import Actor
+from bench.weights_bench import zenoh_config
 from common import cli, keys
 from common.config import load_config
-from common.zenoh_transport import ZenohTransport, make_zenoh_config
+from common.zenoh_transport import ZenohTransport
 
 
 def main() -> None:
@@ -25,10 +27,12 @@ def main() -> None:
     p.add_argument("--id", type=int, required=True)
     p.add_argument("--connect", required=True)
     p.add_argument("--namespace", required=True)
+    p.add_argument("--no-shared-memory", action="store_true")
     args = p.parse_args()
     stop = cli.stop_on_signals()
     ack_key = f"{args.namespace}/bench/ack/{args.id}"
-    with ZenohTransport.open(make_zenoh_config(connect=[args.connect])) as t:
+    config = zenoh_config(not args.no_shared_memory, connect=[args.connect])
+    with ZenohTransport.open(config) as t:
         if args.mode == "actor":
 
             class AckingActor(Actor):

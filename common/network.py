@@ -13,6 +13,7 @@ size is ceil(n / stride) and an odd total pad puts the extra pixel on the right/
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -92,11 +93,20 @@ def named_arrays(model: nn.Module) -> dict[str, np.ndarray]:
     }
 
 
-def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray]) -> None:
+def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray], *,
+                      share: bool = False) -> None:
     """Load wire weights into `model`; all checked before anything is written.
 
     Raises `ValueError` naming the tensor for a missing or unexpected name or a wrong shape,
     so a bad weights message is dropped instead of half-loaded (SPEC §3, validation).
+
+    `share=True` loads without copying where it can: a parameter whose layout is the arrays'
+    (C order: the fully connected layers and the biases, 91 % of the parameters) becomes a
+    view of its array; the others (the channels-last conv weights) are copied. The model then
+    reads the arrays' memory, so they must not change while it is in use: decoded weights are
+    views of an immutable payload, which the model keeps alive. For a model that only runs
+    forward passes (an actor's); one that trains must own its parameters (the default; a
+    copying load also gives a shared parameter its own memory back).
     """
     expected = model.state_dict()
     missing = sorted(set(expected) - set(arrays))
@@ -109,11 +119,25 @@ def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray]) -> None:
         shape = tuple(np.shape(arrays[name]))
         if shape != tuple(ref.shape):
             raise ValueError(f"tensor {name}: shape {shape}, expected {tuple(ref.shape)}")
-    # One copy, straight into the parameters: state_dict tensors share their storage, and
-    # numpy copies from a read-only array (a view of received bytes) where torch would not.
-    with torch.no_grad():
+    params = dict(model.named_parameters())
+    shared: set[str] = model.__dict__.setdefault("_shared_with_arrays", set())
+    with torch.no_grad(), warnings.catch_warnings():
+        # torch warns that it cannot mark a view of read-only memory read-only; nothing here
+        # writes to it (forward passes only, as the docstring requires).
+        warnings.filterwarnings("ignore", "The given NumPy array is not writable")
         for name, ref in expected.items():
-            np.copyto(ref.numpy(), arrays[name], casting="same_kind")
+            a = arrays[name]
+            if (share and name in params and ref.is_contiguous() and a.dtype == np.float32
+                    and a.flags.c_contiguous):
+                params[name].data = torch.from_numpy(a)
+                shared.add(name)
+            elif name in shared:  # a view of earlier arrays: never write into those
+                params[name].data = torch.from_numpy(np.array(a, np.float32))
+                shared.discard(name)
+            else:
+                # One copy, straight into the parameter (state_dict tensors share their
+                # storage); numpy copies from a read-only array where torch would not.
+                np.copyto(ref.numpy(), a, casting="same_kind")
 
 
 def greedy_actions(model: nn.Module, obs: np.ndarray) -> np.ndarray:

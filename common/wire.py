@@ -1,8 +1,9 @@
-"""The quadnav wire format, schema version 2: every byte that crosses the network (SPEC §3).
+"""The quadnav wire format, schema version 3: every byte that crosses the network (SPEC §3).
 
-A message is ONE msgpack value (https://github.com/msgpack/msgpack/blob/master/spec.md): a map
-with string keys holding exactly the fields of its kind, no more and no fewer (a new field means
-a new `SCHEMA_VERSION`; decoders reject unknown fields rather than guess). Field order is not
+A message is ONE msgpack value (https://github.com/msgpack/msgpack/blob/master/spec.md; weights
+are a msgpack header and raw data, below): a map with string keys holding exactly the fields of
+its kind, no more and no fewer (a new field means a new `SCHEMA_VERSION`; decoders reject
+unknown fields rather than guess). Field order is not
 significant. No pickle, no extension types. Field types below:
 
 - ``int``: a msgpack integer in [0, 2**63 - 1] unless a range is given. Never a bool.
@@ -12,7 +13,7 @@ significant. No pickle, no extension types. Field types below:
 - ``bin(N)``: msgpack bin of exactly N bytes. Arrays travel as raw bytes in C (row-major) order;
   multi-byte numbers are little-endian (IEEE 754 binary32 for float32).
 
-Every message has ``"v"`` (int, = 2) and ``"kind"`` (str, one of the kinds below). The other
+Every message has ``"v"`` (int, = 3) and ``"kind"`` (str, one of the kinds below). The other
 fields, per kind (`MAX_BYTES` is the largest message of each kind a receiver accepts):
 
 ``"transitions"`` (key ``ns/transitions/<actor>``, <= 1 MiB): n = 1..64 consecutive env steps of
@@ -39,20 +40,27 @@ pixels, 0 = near .. 255 = 20 m).
   ``epsilon`` float in [0, 1], ``steps_per_s`` float >= 0 (the actor's env steps per second),
   ``weights_rejected`` int (malformed weights messages this actor process dropped so far).
 
-``"weights"`` (key ``ns/weights`` and query ``ns/weights/latest``, <= 16 MiB):
+``"weights"`` (key ``ns/weights`` and query ``ns/weights/latest``, <= 16 MiB) is the one kind
+that is not a single msgpack value, so that its 3.6 MB of float32 are checked and loaded straight
+from the payload, never copied by a decoder: a msgpack map (the *header*, <= 2 MiB), then zero
+bytes up to the next multiple of 16 bytes from the start of the payload (0..15 of them, so that
+the data is aligned), then the tensors' data, concatenated in order, to the end of the payload.
+The header's fields:
   - ``version`` int (increases with each publication of a learner run), ``env_steps`` int (env
     steps the learner had ingested), ``epsilon`` float in [0, 1] (the ε actors should use now),
     ``env_steps_allowed`` int (the env-step count, all actors together, beyond which training
     would fall behind the replay ratio: actors that pace themselves wait before it; 2**63 - 1
     when the learner does not ask for pacing).
   - ``tensors``: array (at most 1024) of maps, each exactly ``{"name": str (1..256 chars, unique),
-    "shape": array of at most 8 ints in [0, 2**31), "data": bin(4 * product(shape))}``: float32
-    little-endian, finite, C order. Order is significant (it is the checksum's order).
-  - ``checksum`` bin(4): CRC-32 (the zlib/PNG polynomial, as uint32 LE) over, for each tensor
-    in order: name length in UTF-8 bytes (uint32 LE), the name's UTF-8 bytes, ndim (uint32 LE),
-    each dim (uint64 LE), then the ``data`` bytes. It catches corruption and truncation, not
-    tampering: authenticity is the transport's job (TLS and access control, docs/deployment.md).
-    Version 1 used BLAKE2b-128 here; CRC-32 checks 3.6 MB several times faster (docs/benchmarks.md).
+    "shape": array of at most 8 ints in [0, 2**31)}``. Tensor i's data is the next
+    4 * product(shape) bytes after tensor i-1's: float32 little-endian, finite, C order. The
+    data of all tensors must end exactly at the end of the payload.
+  - ``checksum`` bin(8): XXH3-64 (seed 0, as uint64 LE) over, for each tensor in order: name
+    length in UTF-8 bytes (uint32 LE), the name's UTF-8 bytes, ndim (uint32 LE), each dim
+    (uint64 LE), then its data bytes. It catches corruption and truncation, not tampering:
+    authenticity is the transport's job (TLS and access control, docs/deployment.md). Version 1
+    used BLAKE2b-128, version 2 CRC-32 (and carried each tensor's data as a msgpack bin in its
+    map); XXH3 checks 3.6 MB in 0.05 ms against CRC-32's 0.85 ms (docs/benchmarks.md).
 
 ``"checkpoint"`` (key ``ns/checkpoints``, <= 64 KiB): ``path`` str (1..4096 chars, where the
 learner wrote it), ``flights`` int (training flights so far), ``env_steps`` int,
@@ -62,23 +70,24 @@ learner wrote it), ``flights`` int (training flights so far), ``env_steps`` int,
 ``flights_trained`` int, ``metrics`` map (at most 256) of str (1..128 chars) to float.
 
 A decoder checks, in this order: size (before unpacking), msgpack well-formedness, top-level
-map, version, kind, field set, then each field; the first failure raises `WireError` with a
-`reason` from `REASONS`. Decoded arrays, `Weights.tensors` included, are read-only views over
-the payload's bytes: nothing is copied until a receiver loads them.
+map (for weights: the header), version, kind, field set, then each field; the first failure
+raises `WireError` with a `reason` from `REASONS`. Decoded arrays, `Weights.tensors` included,
+are read-only views over the payload's bytes: nothing is copied until a receiver loads them.
 """
 
 from __future__ import annotations
 
+import io
 import math
 import struct
-import zlib
 from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 import numpy as np
+import xxhash
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 FRAME_SHAPE = (80, 80)
 FRAME_BYTES = FRAME_SHAPE[0] * FRAME_SHAPE[1]
 NUM_ACTIONS = 13
@@ -90,6 +99,7 @@ MAX_BYTES = {"transitions": 1 << 20, "episode": 64 << 10, "weights": 16 << 20,
 REASONS = frozenset({"garbage", "version", "kind", "schema", "shape", "value", "oversized",
                      "checksum"})
 _MAX_TENSORS, _MAX_NDIM, _MAX_NAME, _MAX_PATH, _MAX_METRICS = 1024, 8, 256, 4096, 256
+_WEIGHTS_HEADER_MAX, _ALIGN = 2 << 20, 16
 
 
 class WireError(ValueError):
@@ -319,13 +329,20 @@ _FIELDS = {
 
 
 def _checksum(tensors: list[tuple[str, tuple[int, ...], Any]]) -> bytes:
-    crc = 0
+    h = xxhash.xxh3_64()
     for name, shape, data in tensors:
         raw = name.encode("utf-8")
-        crc = zlib.crc32(struct.pack("<I", len(raw)) + raw + struct.pack(
-            f"<I{len(shape)}Q", len(shape), *shape), crc)
-        crc = zlib.crc32(data, crc)
-    return struct.pack("<I", crc)
+        h.update(struct.pack("<I", len(raw)) + raw + struct.pack(
+            f"<I{len(shape)}Q", len(shape), *shape))
+        h.update(data)
+    return struct.pack("<Q", h.intdigest())
+
+
+def frame_weights(header: dict[str, Any], data: list[Any]) -> bytes:
+    """The weights framing: the msgpack `header`, zero padding to a multiple of 16 bytes, then
+    each of `data` (bytes-like) in order. `encode` uses it; tests build bad messages with it."""
+    head = msgpack.packb(header, use_bin_type=True)
+    return b"".join([head, bytes(-len(head) % _ALIGN), *data])
 
 
 def encode(msg: Message) -> bytes:
@@ -340,13 +357,14 @@ def encode(msg: Message) -> bytes:
                 "terminated": msg.terminated.view(np.uint8).tobytes(),
                 "truncated": msg.truncated.view(np.uint8).tobytes()}
     elif isinstance(msg, Weights):
-        # Views, not copies: msgpack copies each tensor's bytes once, into the message.
+        # Views, not copies: the one copy of each tensor's bytes is into the payload.
         raw = [(n, t.shape, memoryview(t.astype("<f4", copy=False).reshape(-1).view(np.uint8)))
                for n, t in msg.tensors.items()]
-        body = {"kind": "weights", "version": msg.version, "env_steps": msg.env_steps,
-                "epsilon": msg.epsilon, "env_steps_allowed": msg.env_steps_allowed,
-                "checksum": _checksum(raw),
-                "tensors": [{"name": n, "shape": list(s), "data": d} for n, s, d in raw]}
+        return frame_weights({
+            **head, "kind": "weights", "version": msg.version, "env_steps": msg.env_steps,
+            "epsilon": msg.epsilon, "env_steps_allowed": msg.env_steps_allowed,
+            "checksum": _checksum(raw),
+            "tensors": [{"name": n, "shape": list(s)} for n, s, _ in raw]}, [d for *_, d in raw])
     elif isinstance(msg, (EpisodeSummary, CheckpointAnnouncement, EvalReport)):
         kind = {EpisodeSummary: "episode", CheckpointAnnouncement: "checkpoint",
                 EvalReport: "eval_report"}[type(msg)]
@@ -358,16 +376,47 @@ def encode(msg: Message) -> bytes:
 
 def _unpack(data: bytes, kind: str) -> dict[str, Any]:
     """The checked top-level map of a `kind` message: size, msgpack, version, kind, fields."""
-    limit = MAX_BYTES[kind]
-    if len(data) > limit:
-        raise WireError("oversized", f"{kind} message of {len(data)} bytes > {limit}")
+    _check_size(data, kind)
     try:
-        m = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True,
-                            max_bin_len=limit, max_str_len=4 * _MAX_PATH, max_ext_len=0,
-                            max_array_len=_MAX_TENSORS, max_map_len=_MAX_METRICS)
+        m = msgpack.unpackb(data, **_unpack_limits(MAX_BYTES[kind]))
     except Exception as e:  # msgpack raises ValueError subclasses, TypeError, UnicodeError
-        reason = "oversized" if "exceeds max" in str(e) else "garbage"
-        raise WireError(reason, f"not a msgpack message: {type(e).__name__}: {e}") from None
+        raise _not_msgpack(e) from None
+    return _checked_map(m, kind)
+
+
+def _unpack_weights_header(data: bytes) -> tuple[dict[str, Any], int]:
+    """The checked header map of a weights message and the offset where it ends. Only the
+    header is read (from a stream over `data`, in chunks): the tensor data is not copied."""
+    _check_size(data, "weights")
+    unpacker = msgpack.Unpacker(io.BytesIO(data), read_size=16 << 10,
+                                **_unpack_limits(_WEIGHTS_HEADER_MAX))
+    try:
+        m = unpacker.unpack()
+    except Exception as e:  # as `_unpack`, plus OutOfData for a header cut short
+        raise _not_msgpack(e) from None
+    if unpacker.tell() > _WEIGHTS_HEADER_MAX:
+        raise WireError("oversized", f"weights header of {unpacker.tell()} bytes > "
+                                     f"{_WEIGHTS_HEADER_MAX}")
+    return _checked_map(m, "weights"), unpacker.tell()
+
+
+def _check_size(data: bytes, kind: str) -> None:
+    if len(data) > MAX_BYTES[kind]:
+        raise WireError("oversized", f"{kind} message of {len(data)} bytes > {MAX_BYTES[kind]}")
+
+
+def _unpack_limits(max_bin: int) -> dict[str, Any]:
+    return {"raw": False, "strict_map_key": True, "use_list": True, "max_bin_len": max_bin,
+            "max_str_len": 4 * _MAX_PATH, "max_ext_len": 0, "max_array_len": _MAX_TENSORS,
+            "max_map_len": _MAX_METRICS}
+
+
+def _not_msgpack(e: Exception) -> WireError:
+    reason = "oversized" if "exceeds max" in str(e) else "garbage"
+    return WireError(reason, f"not a msgpack message: {type(e).__name__}: {e}")
+
+
+def _checked_map(m: Any, kind: str) -> dict[str, Any]:
     if not isinstance(m, dict):
         raise WireError("schema", f"top level is a {type(m).__name__}, not a map")
     if type(m.get("v")) is not int:
@@ -423,22 +472,31 @@ def decode_weights(data: bytes,
     `expected_shapes` (name -> shape of the receiver's network) turns a learner/actor network
     mismatch into a counted `"shape"` rejection instead of a crash in `load_state_dict`.
     """
-    m = _unpack(data, "weights")
+    m, end = _unpack_weights_header(data)
     if not isinstance(m["tensors"], list):
         raise WireError("schema", "tensors must be an array")
-    raw: list[tuple[str, tuple[int, ...], bytes]] = []
+    start = end + (-end % _ALIGN)
+    if data[end:start] != bytes(start - end):
+        raise WireError("garbage", "the padding after the header is not zero bytes")
+    view, offset = memoryview(data), start
+    raw: list[tuple[str, tuple[int, ...], memoryview]] = []
     for i, t in enumerate(m["tensors"]):
-        if not isinstance(t, dict) or set(t) != {"name", "shape", "data"}:
-            raise WireError("schema", f"tensor {i} must be a map of name, shape, data")
+        if not isinstance(t, dict) or set(t) != {"name", "shape"}:
+            raise WireError("schema", f"tensor {i} must be a map of name, shape")
         name = _str(f"tensor {i} name", t["name"], _MAX_NAME)
         shape = t["shape"]
         if not isinstance(shape, list) or len(shape) > _MAX_NDIM:
             raise WireError("schema", f"tensor {name!r} shape must be an array of <= {_MAX_NDIM}")
         shape = tuple(_int(f"tensor {name!r} dim", d, hi=2**31 - 1) for d in shape)
-        raw.append((name, shape, _bin(t, "data", 4 * math.prod(shape))))
+        size = 4 * math.prod(shape)
+        raw.append((name, shape, view[offset:offset + size]))
+        offset += size
+    if offset != len(data):
+        raise WireError("shape", f"{len(data) - start} bytes of tensor data, the shapes "
+                                 f"need {offset - start}")
     if len({name for name, _, _ in raw}) != len(raw):
         raise WireError("schema", "duplicate tensor names")
-    if _bin(m, "checksum", 4) != _checksum(raw):
+    if _bin(m, "checksum", 8) != _checksum(raw):
         raise WireError("checksum", "tensor data does not match the checksum")
     tensors = {n: np.frombuffer(d, "<f4").reshape(s) for n, s, d in raw}
     weights = Weights(version=m["version"], tensors=tensors, env_steps=m["env_steps"],

@@ -2,6 +2,12 @@
 
 What this module takes care of, so that the roles do not have to:
 
+- **One copy for large payloads**: a payload of at least `SHM_MIN_BYTES` (the weights) is
+  written once into a buffer of the session's own shared-memory pool and that buffer is put:
+  subscribers on the same host map it, remote ones get it on the wire (Zenoh decides per
+  link). A plain put of bytes copies them into Zenoh's pool once per local subscriber's link.
+  When the pool is full, shared memory is unavailable, or the config turns it off
+  (``transport/shared_memory/enabled``, on by default), the bytes are put as they are.
 - **No silent loss**: `publish(block=True)` uses a cached publisher per key with
   `CongestionControl.BLOCK` (Zenoh's default, DROP, loses messages silently even well below
   capacity). `block=False` (DROP) is for data where only the newest matters.
@@ -29,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+import zenoh.shm
 
 from common.contracts import Closeable, MessageHandler, QueryHandler, TokenHandler
 
@@ -37,6 +44,11 @@ log = logging.getLogger(__name__)
 #: Back-off for connect endpoints (ms): retry after 0.5 s, doubling up to 2 s, forever. Short,
 #: because a learner restart (SPEC §7) should cost the actors seconds, not Zenoh's default 4 s.
 CONNECT_RETRY = {"period_init_ms": 500, "period_max_ms": 2000, "period_increase_factor": 2}
+#: Payloads at least this large are put from shared memory (see the module docstring).
+SHM_MIN_BYTES = 1 << 20
+#: The session's shared-memory pool: room for several weights messages (3.6 MB) in flight.
+#: A buffer returns to the pool when every local subscriber has dropped the sample.
+SHM_POOL_BYTES = 32 << 20
 #: How long one client-mode open waits for a router before `ZenohTransport.open` tries again.
 CLIENT_OPEN_ATTEMPT_MS = 1000
 
@@ -157,13 +169,15 @@ getattr(threading, "_register_atexit", atexit.register)(_close_all_at_exit)
 class ZenohTransport:
     """`common.contracts.Transport` over one Zenoh session; a context manager."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, *, shared_memory: bool = True) -> None:
         self._session = session
         self._lock = threading.Lock()
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._handles: dict[int, _Handle] = {}
         self._closed = False
         self._errors = _RateLimitedLog()
+        self._shm: zenoh.shm.ShmProvider | None = None
+        self._shm_failed = not shared_memory
         _open_transports.add(self)
 
     @classmethod
@@ -177,11 +191,12 @@ class ZenohTransport:
         within `timeout` s for a client, `stop` set before one was reached).
         """
         client = json.loads(config.get_json("mode")) == "client"
+        shared_memory = json.loads(config.get_json("transport/shared_memory/enabled")) is True
         deadline = None if timeout is None else time.monotonic() + timeout
         attempts = 0
         while True:
             try:
-                return cls(zenoh.open(config))
+                return cls(zenoh.open(config), shared_memory=shared_memory)
             except zenoh.ZError as e:
                 attempts += 1
                 retry = client and "Unable to connect" in str(e)
@@ -233,7 +248,27 @@ class ZenohTransport:
         """Put `payload` on `key`; with `block`, wait for queue space rather than drop."""
         if not isinstance(payload, bytes):  # Zenoh takes bytes; a memoryview is an error there
             raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
-        self._publisher(key, block).put(payload)
+        publisher = self._publisher(key, block)
+        shared = self._shared_copy(payload) if len(payload) >= SHM_MIN_BYTES else None
+        publisher.put(payload if shared is None else shared)
+
+    def _shared_copy(self, payload: bytes) -> zenoh.shm.ZShmMut | None:
+        """`payload` in a buffer of the session's shared-memory pool, or None (pool full, too
+        large for it, or no shared memory here: the caller puts the bytes instead)."""
+        if self._shm_failed or len(payload) > SHM_POOL_BYTES // 4:
+            return None
+        try:
+            with self._lock:
+                if self._shm is None:
+                    self._shm = zenoh.shm.ShmProvider.default_backend(SHM_POOL_BYTES)
+            buf = self._shm.alloc(len(payload), zenoh.shm.GarbageCollect())
+        except zenoh.ZError as e:
+            if self._shm is None:  # no shared memory on this host: never try again
+                self._shm_failed = True
+                log.info("no shared memory for large payloads (%s); putting bytes", _message(e))
+            return None  # pool full: local subscribers still hold earlier buffers
+        buf[:] = payload
+        return buf
 
     def subscribe(self, key_expr: str, handler: MessageHandler) -> Closeable:
         what = f"subscriber of {key_expr}"
@@ -315,6 +350,7 @@ class ZenohTransport:
             except zenoh.ZError as e:
                 log.debug("publisher undeclare: %s", e)
         self._session.close()
+        self._shm = None  # the pool goes once local subscribers have dropped its buffers
         _open_transports.discard(self)
 
     def __enter__(self) -> ZenohTransport:

@@ -41,6 +41,39 @@ def wait_for(condition: Callable[[], object], timeout: float, what: str,
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
+def split_weights(data: bytes) -> tuple[dict, list[bytes]]:
+    """A weights message's header map and each tensor's data, read as common/wire.py's
+    docstring says (msgpack header, zero padding to a multiple of 16, the data in order)."""
+    import math
+
+    import msgpack
+
+    unpacker = msgpack.Unpacker(raw=False)
+    unpacker.feed(data)
+    head = unpacker.unpack()
+    offset = unpacker.tell()
+    offset += -offset % 16
+    datas = []
+    for t in head["tensors"]:
+        size = 4 * math.prod(t["shape"])
+        datas.append(data[offset:offset + size])
+        offset += size
+    assert offset == len(data)
+    return head, datas
+
+
+def join_weights(head: dict, datas: list[bytes], *, fix_checksum: bool = False) -> bytes:
+    """The weights message of `head` and `datas` (what `split_weights` took apart), its
+    checksum recomputed when asked (a consistent message with a bad value in it)."""
+    from common import wire
+
+    if fix_checksum:
+        head = {**head, "checksum": wire._checksum(
+            [(t["name"], tuple(t["shape"]), d) for t, d in zip(head["tensors"], datas,
+                                                               strict=True)])}
+    return wire.frame_weights(head, datas)
+
+
 def read_json(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())

@@ -12,8 +12,10 @@ import pytest
 from conftest import (
     BIN,
     free_port,
+    join_weights,
     last_json_line,
     long_run_config,
+    split_weights,
     start_command,
     stats_of,
     unique_namespace,
@@ -256,18 +258,14 @@ def _bad_messages(st, templates: dict[str, bytes]):
         elif how == "extra":
             m[draw(st.text(min_size=1, max_size=10).filter(lambda k: k not in m))] = 0
         elif how == "version":
-            m["v"] = draw(st.one_of(st.integers(-5, 1000).filter(lambda v: v != 1), weird))
+            m["v"] = draw(st.one_of(
+                st.integers(-5, 1000).filter(lambda v: v != wire.SCHEMA_VERSION), weird))
         elif how == "kind":
             m["kind"] = draw(st.one_of(st.sampled_from(sorted(wire.MAX_BYTES)), weird))
         elif how == "nan":
             bad = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
             if kind == "transitions":
                 m["rewards"] = struct.pack("<3f", 0.0, bad, 1.0)
-            elif kind == "weights":
-                t = m["tensors"][draw(st.integers(0, len(m["tensors"]) - 1))]
-                t["data"] = struct.pack("<f", bad) + t["data"][4:]
-                m["checksum"] = wire._checksum(
-                    [(t["name"], tuple(t["shape"]), t["data"]) for t in m["tensors"]])
             elif kind == "episode":
                 m[draw(st.sampled_from(["episode_return", "epsilon", "steps_per_s"]))] = bad
             else:
@@ -401,12 +399,10 @@ def _mutated_weights(st, templates):
     import math
     import struct
 
-    import msgpack
-
     from common import wire
 
     raw = templates["weights"]
-    base = msgpack.unpackb(raw, raw=False)
+    base, base_data = split_weights(raw)
 
     @st.composite
     def mutated(draw):
@@ -424,6 +420,7 @@ def _mutated_weights(st, templates):
         if how == "garbage":
             return draw(st.binary(max_size=4096))
         m = {**base, "tensors": [dict(t) for t in base["tensors"]]}
+        data = list(base_data)
         if how == "field":
             m[draw(st.sampled_from(["version", "env_steps", "epsilon", "env_steps_allowed",
                                         "tensors", "checksum"]))] \
@@ -432,18 +429,17 @@ def _mutated_weights(st, templates):
         elif how == "drop":
             del m[draw(st.sampled_from(sorted(m)))]
         elif how == "version":
-            m["v"] = draw(st.integers(-5, 1000).filter(lambda v: v != 1))
+            m["v"] = draw(st.integers(-5, 1000).filter(lambda v: v != wire.SCHEMA_VERSION))
         elif how == "kind":
             m["kind"] = draw(st.sampled_from(["transitions", "episode", "", "Weights"]))
         else:
-            t = m["tensors"][draw(st.integers(0, len(m["tensors"]) - 1))]
+            i = draw(st.integers(0, len(m["tensors"]) - 1))
             if how == "nan":
                 bad = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
-                t["data"] = struct.pack("<f", bad) + t["data"][4:]
+                data[i] = struct.pack("<f", bad) + data[i][4:]
             else:  # a consistent tensor of the wrong shape for the actors' network
-                t["shape"], t["data"] = [1], b"\0\0\0\0"
-            m["checksum"] = wire._checksum(
-                [(t["name"], tuple(t["shape"]), t["data"]) for t in m["tensors"]])
-        return msgpack.packb(m, use_bin_type=True)
+                m["tensors"][i]["shape"], data[i] = [1], b"\0\0\0\0"
+            return join_weights(m, data, fix_checksum=True)
+        return join_weights(m, data)
 
     return mutated()

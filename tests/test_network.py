@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -107,6 +109,28 @@ def test_load_named_arrays_accepts_read_only_arrays(model: QNetwork) -> None:
     load_named_arrays(other, arrays)
     torch.testing.assert_close(other.conv1.weight, model.conv1.weight, rtol=0, atol=0)
 
+
+
+def test_load_named_arrays_can_share_the_decoded_message(model: QNetwork) -> None:
+    """`share=True` (an actor's load): the fully connected layers become views of the decoded
+    payload, the channels-last conv weights are copied in their layout; same outputs."""
+    from common import wire
+
+    w = wire.decode_weights(wire.encode(wire.Weights(1, named_arrays(model), 0, 0.1)))
+    other = QNetwork().eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch's read-only warning stays inside
+        load_named_arrays(other, w.tensors, share=True)
+    x = torch.rand(2, 4, 80, 80)
+    torch.testing.assert_close(other(x), model(x), rtol=0, atol=0)
+    assert other.fc1.weight.data_ptr() == w.tensors["fc1.weight"].ctypes.data
+    assert other.conv1.weight.data_ptr() != w.tensors["conv1.weight"].ctypes.data
+    assert other.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    fresh = QNetwork()
+    load_named_arrays(other, named_arrays(fresh))  # a copy again, into its own memory
+    assert other.fc1.weight.data_ptr() != w.tensors["fc1.weight"].ctypes.data
+    np.testing.assert_array_equal(w.tensors["fc1.weight"], named_arrays(model)["fc1.weight"])
+    torch.testing.assert_close(other(x), fresh(x), rtol=0, atol=0)
 
 @pytest.mark.parametrize("fault", ["shape", "missing", "extra"])
 def test_load_named_arrays_rejects_bad_weights(model: QNetwork, fault: str) -> None:

@@ -286,6 +286,52 @@ def test_zenoh_4mb_payload(pair, ns):
     assert got[-1] == big
 
 
+def _raw_subscriber(t: ZenohTransport, key: str, got: list) -> None:
+    """A plain Zenoh subscriber that keeps each payload (so its buffer stays in use) and
+    whether it arrived in shared memory."""
+    t.session.declare_subscriber(
+        key, lambda s: got.append((s.payload, s.payload.as_shm() is not None)))
+
+
+def test_zenoh_large_payloads_are_put_from_shared_memory(pair, ns):
+    """Payloads >= 1 MiB travel as one shared-memory buffer (not copied per subscriber); a
+    full pool (subscribers still holding every buffer) falls back to plain puts, never
+    blocking or losing a message."""
+    from common.zenoh_transport import SHM_MIN_BYTES, SHM_POOL_BYTES
+
+    listener, connector = pair
+    got: list = []
+    _raw_subscriber(listener, f"{ns}/big", got)
+    probe_until_delivered(connector, f"{ns}/big", got)
+    size = 2 * SHM_MIN_BYTES
+    payloads = [bytes([i]) * size for i in range(SHM_POOL_BYTES // size + 4)]  # > the pool
+    for p in payloads:
+        connector.publish(f"{ns}/big", p)
+
+    def large() -> list:
+        return [(z, shm) for z, shm in got if len(z.to_bytes()) == size]
+
+    wait_for(lambda: len(large()) >= len(payloads), WAIT, "the large messages")
+    assert [z.to_bytes() for z, _ in large()] == payloads
+    assert all(shm for _, shm in large()[:4])  # the first ones: the pool had room
+
+
+def test_zenoh_large_payloads_without_shared_memory(endpoint, opened, ns):
+    off = make_zenoh_config(listen=[endpoint])
+    off.insert_json5("transport/shared_memory/enabled", "false")
+    listener = ZenohTransport.open(off)
+    opened.append(listener)
+    connector = ZenohTransport.open(make_zenoh_config(connect=[endpoint]))
+    opened.append(connector)
+    got: list = []
+    _raw_subscriber(connector, f"{ns}/big", got)
+    probe_until_delivered(listener, f"{ns}/big", got)
+    big = os.urandom(3 << 20)
+    listener.publish(f"{ns}/big", big)
+    wait_for(lambda: len(got) >= 2 and got[-1][0].to_bytes() != b"probe", WAIT, "the message")
+    assert got[-1][0].to_bytes() == big and not got[-1][1]  # over TCP, not shared memory
+
+
 def test_zenoh_query(pair, ns):
     listener, connector = pair
     weights = os.urandom(3_700_000)  # the size of the QNetwork's weights

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import math
 import struct
-import zlib
 
 import msgpack
 import numpy as np
 import pytest
+import xxhash
+from conftest import join_weights, split_weights
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -131,21 +132,23 @@ def test_checkpoint_and_eval_report_round_trip():
 def test_a_stranger_can_decode_from_the_docstring():
     """A message built by hand from the module docstring alone decodes (the format is the doc)."""
     frames = bytes(range(256)) * 50  # two frames of 6400 bytes
-    raw = {"v": 2, "kind": "transitions", "actor": 4, "seq": 0, "episode": 0,
+    raw = {"v": 3, "kind": "transitions", "actor": 4, "seq": 0, "episode": 0,
            "first_frame": b"\x07" * F, "frames": frames, "actions": bytes([12, 0]),
            "rewards": struct.pack("<2f", 0.5, -50.0), "terminated": b"\x00\x01",
            "truncated": b"\x00\x00"}
     b = wire.decode_transitions(msgpack.packb(raw, use_bin_type=True))
     assert b.actions.tolist() == [12, 0] and b.rewards.tolist() == [0.5, -50.0]
     assert b.terminated.tolist() == [False, True] and b.frames[1, 0, 0] == frames[F]
-    # The checksum, as documented: per tensor u32 name length, name, u32 ndim, u64 dims, data.
+    # Weights, as documented: a msgpack header, zero bytes to a multiple of 16, the data; the
+    # checksum XXH3-64 over per tensor u32 name length, name, u32 ndim, u64 dims, data.
     data = struct.pack("<6f", *range(6))
-    crc = zlib.crc32(struct.pack("<I", 1) + b"w" + struct.pack("<IQQ", 2, 2, 3) + data)
-    raw = {"v": 2, "kind": "weights", "version": 0, "env_steps": 0, "epsilon": 1,
-           "env_steps_allowed": 5,
-           "tensors": [{"name": "w", "shape": [2, 3], "data": data}],
-           "checksum": struct.pack("<I", crc)}
-    w = wire.decode_weights(msgpack.packb(raw, use_bin_type=True), {"w": (2, 3)})
+    digest = xxhash.xxh3_64_intdigest(struct.pack("<I", 1) + b"w" + struct.pack("<IQQ", 2, 2, 3)
+                                      + data)
+    head = msgpack.packb({"v": 3, "kind": "weights", "version": 0, "env_steps": 0,
+                          "epsilon": 1, "env_steps_allowed": 5,
+                          "tensors": [{"name": "w", "shape": [2, 3]}],
+                          "checksum": struct.pack("<Q", digest)}, use_bin_type=True)
+    w = wire.decode_weights(head + bytes(-len(head) % 16) + data, {"w": (2, 3)})
     assert w.tensors["w"].tolist() == [[0, 1, 2], [3, 4, 5]] and w.env_steps_allowed == 5
 
 
@@ -165,7 +168,7 @@ GOOD_EP = wire.encode(wire.EpisodeSummary(1, 1, 1, 0.0, False, False, False, 1, 
     (msgpack.packb("transitions"), "schema"),
     (b"\x00" * (wire.MAX_BYTES["transitions"] + 1), "oversized"),  # checked before unpacking
     (repack(GOOD, v=1), "version"),  # the previous schema
-    (repack(GOOD, v=3), "version"),
+    (repack(GOOD, v=wire.SCHEMA_VERSION - 1), "version"),
     (repack(GOOD, v=0), "version"),
     (repack(GOOD, v=DELETE), "schema"),
     (repack(GOOD, v="2"), "schema"),
@@ -205,47 +208,61 @@ def test_bad_transitions_rejected(data, reason):
 
 
 GOOD_W = wire.encode(make_weights())
+W_HEAD, W_DATA = split_weights(GOOD_W)
 
 
-def _tensors(**changes: object) -> list[dict]:
-    tensors = msgpack.unpackb(GOOD_W, raw=False)["tensors"]
-    tensors[0].update(changes)
-    return tensors
+def weights_with(*, tensor0: dict | None = None, data: list[bytes] | None = None,
+                 fix_checksum: bool = False, **fields: object) -> bytes:
+    """GOOD_W with header fields changed (`DELETE` removes one), tensor 0's map updated, or
+    the tensors' data replaced; the checksum recomputed only when asked."""
+    head = {**W_HEAD, "tensors": [dict(t) for t in W_HEAD["tensors"]]}
+    for k, v in fields.items():
+        if v is DELETE:
+            del head[k]
+        else:
+            head[k] = v
+    if tensor0 is not None:
+        head["tensors"][0].update(tensor0)
+    return join_weights(head, W_DATA if data is None else data, fix_checksum=fix_checksum)
 
 
-def _with_checksum(tensors: list[dict]) -> bytes:
-    raw = [(t["name"], tuple(t["shape"]), t["data"]) for t in tensors]
-    return repack(GOOD_W, tensors=tensors, checksum=wire._checksum(raw))
+def _bad_first_tensor(value: bytes) -> list[bytes]:
+    return [value * (len(W_DATA[0]) // len(value)), *W_DATA[1:]]
 
 
-def _flip_byte(tensors: list[dict]) -> list[dict]:
-    data = bytearray(tensors[1]["data"])
+def _flip_byte(i: int) -> list[bytes]:
+    data = bytearray(W_DATA[i])
     data[0] ^= 0x01
-    tensors[1]["data"] = bytes(data)
-    return tensors
+    return [*W_DATA[:i], bytes(data), *W_DATA[i + 1:]]
 
 
 @pytest.mark.parametrize("data, expected, reason", [
-    (GOOD_W[:-3], None, "garbage"),
+    (GOOD_W[:-3], None, "shape"),  # the data cut short
+    (GOOD_W + b"\0" * 4, None, "shape"),  # data beyond the tensors
+    (GOOD_W[:10], None, "garbage"),  # the header cut short
     (b"\x00" * (wire.MAX_BYTES["weights"] + 1), None, "oversized"),
-    (repack(GOOD_W, v=3), None, "version"),
+    (weights_with(tensors=[{"name": "x" * 16000, "shape": [0]}] * 200), None, "oversized"),
+    (weights_with(v=wire.SCHEMA_VERSION + 1), None, "version"),
     (GOOD, None, "kind"),
-    (repack(GOOD_W, checksum=b"\x00" * 4), None, "checksum"),
-    (repack(GOOD_W, checksum=b"\x00" * 3), None, "shape"),
-    (repack(GOOD_W, tensors=_flip_byte(_tensors())), None, "checksum"),
-    (repack(GOOD_W, tensors=_tensors(name="conv1.bias")), None, "schema"),  # duplicate name
-    (repack(GOOD_W, tensors=_tensors(shape=[32, 4, 8, 7])), None, "shape"),  # data length
-    (repack(GOOD_W, tensors=_tensors(shape="32")), None, "schema"),
-    (repack(GOOD_W, tensors=_tensors(extra=0)), None, "schema"),
-    (repack(GOOD_W, tensors={"a": 1}), None, "schema"),
-    (_with_checksum(_tensors(data=struct.pack("<f", math.nan) * 8192)), None, "value"),
-    (_with_checksum(_tensors(data=struct.pack("<f", math.inf) * 8192)), None, "value"),
-    (_with_checksum(_tensors(data=struct.pack("<2f", math.inf, -math.inf) * 4096)), None,
+    (weights_with(checksum=b"\x00" * 8), None, "checksum"),
+    (weights_with(checksum=b"\x00" * 4), None, "shape"),
+    (weights_with(data=_flip_byte(1)), None, "checksum"),
+    (weights_with(tensor0={"name": "conv1.bias"}), None, "schema"),  # duplicate name
+    (weights_with(tensor0={"shape": [32, 4, 8, 7]}), None, "shape"),  # data length
+    (weights_with(tensor0={"shape": "32"}), None, "schema"),
+    (weights_with(tensor0={"extra": 0}), None, "schema"),
+    (weights_with(tensor0={"data": b""}), None, "schema"),  # schema 2's layout
+    (weights_with(tensors={"a": 1}), None, "schema"),
+    (weights_with(data=_bad_first_tensor(struct.pack("<f", math.nan)), fix_checksum=True), None,
      "value"),
-    (repack(GOOD_W, env_steps_allowed=-1), None, "value"),
-    (repack(GOOD_W, env_steps_allowed=DELETE), None, "schema"),
-    (repack(GOOD_W, epsilon=1.5), None, "value"),
-    (repack(GOOD_W, version=-1), None, "value"),
+    (weights_with(data=_bad_first_tensor(struct.pack("<f", math.inf)), fix_checksum=True), None,
+     "value"),
+    (weights_with(data=_bad_first_tensor(struct.pack("<2f", math.inf, -math.inf)),
+                  fix_checksum=True), None, "value"),
+    (weights_with(env_steps_allowed=-1), None, "value"),
+    (weights_with(env_steps_allowed=DELETE), None, "schema"),
+    (weights_with(epsilon=1.5), None, "value"),
+    (weights_with(version=-1), None, "value"),
     (GOOD_W, {"conv1.weight": (32, 4, 8, 8), "conv1.bias": (31,), "scalar": ()}, "shape"),
     (GOOD_W, {"conv1.weight": (32, 4, 8, 8), "conv1.bias": (32,)}, "shape"),  # extra tensor
     (GOOD_W, {"conv1.weight": (32, 4, 8, 8), "conv1.bias": (32,), "scalar": (),
@@ -253,6 +270,25 @@ def _flip_byte(tensors: list[dict]) -> list[dict]:
 ])
 def test_bad_weights_rejected(data, expected, reason):
     assert reason_of(wire.decode_weights, data, expected_shapes=expected) == reason
+
+
+def test_weights_padding_must_be_zero_bytes():
+    for version in range(1, 64):  # some header length that needs padding
+        data = weights_with(version=version)
+        head_len = len(msgpack.packb({**W_HEAD, "version": version}, use_bin_type=True))
+        if head_len % 16:
+            break
+    assert wire.decode_weights(data).version == version
+    assert reason_of(wire.decode_weights, data[:head_len] + b"\x01" + data[head_len + 1:]) == \
+        "garbage"
+
+
+def test_weights_data_is_aligned_and_not_copied():
+    w = wire.decode_weights(GOOD_W)
+    for t in w.tensors.values():
+        assert t.flags.aligned and not t.flags.writeable
+        assert t.base is not None  # a view over the payload
+    assert len(msgpack.packb(W_HEAD, use_bin_type=True)) <= len(GOOD_W) - sum(map(len, W_DATA))
 
 
 GOOD_CK = wire.encode(wire.CheckpointAnnouncement("ck.pt", 1, 2, 3))
@@ -292,7 +328,7 @@ def test_senders_bugs_are_caught_at_construction():
     with pytest.raises(WireError, match="NaN"):
         wire.Weights(0, {"w": np.array([np.nan])}, 0, 0.1)
     with pytest.raises(TypeError):
-        wire.encode({"v": 2})
+        wire.encode({"v": 3})
 
 
 def test_wire_error_is_a_value_error_with_reason():
