@@ -8,10 +8,11 @@ key whose 2 subscriber processes take the payload's bytes and acknowledge the sa
 `ratio` = figure / reference (target <= 2).
 
 Both modes' receivers run at once (each idle in the other's rounds); the modes alternate in
-blocks of `BLOCK` rounds, each block after one warm-up round, so that drift on the machine falls
-on both alike. It runs twice: as deployed on one host (Zenoh's shared memory on, its default:
-the publish writes the message once into shared memory that both actors map) and with shared
-memory off in every process, as between hosts (`tcp_*`: the bytes cross TCP to each actor).
+blocks of `BLOCK` rounds, each block after one untimed round (and all after `WARMUP` untimed
+rounds per mode), so that drift on the machine falls on both alike. It runs twice: as
+deployed on one host (Zenoh's shared memory on, its default: the publish writes the message
+once into shared memory that both actors map) and with shared memory off in every process, as
+between hosts (`tcp_*`: the bytes cross TCP to each actor).
 
 Making the message (state dict to named float32 arrays, finiteness check, checksum, framing)
 is the learner's, before the publish; it is measured in the same rounds and reported beside
@@ -35,6 +36,10 @@ from common.zenoh_transport import ZenohTransport, make_zenoh_config
 
 RECEIVERS = 2  # per mode
 BLOCK = 5
+#: Untimed rounds per mode first: a first use of each buffer of a shared-memory pool (ours is
+#: SHM_POOL_BYTES = 32 MiB, about 9 weights messages) maps fresh pages in every process; in
+#: training that happens in the first few publications only.
+WARMUP = 12
 
 
 def run(quick: bool = False) -> dict[str, float | str]:
@@ -109,17 +114,25 @@ def _measure(rounds: int, *, shared_memory: bool) -> dict[str, float]:
         try:
             _wait(lambda: len(alive) == len(procs), 60)
             version = 0
+
+            def round_trip(mode: str) -> float:
+                nonlocal version
+                send, ids = modes[mode]
+                version += 1
+                start = send(version)
+                with cond:
+                    if not cond.wait_for(lambda v=version: acks.get(v, set()) >= set(ids),
+                                         timeout=30):
+                        raise TimeoutError(f"{mode}: version {version} not acknowledged")
+                return time.perf_counter() - start
+
+            for mode in modes:  # every buffer of the shared-memory pools used once
+                for _ in range(WARMUP):
+                    round_trip(mode)
             for _ in range(rounds // BLOCK):
-                for mode, (send, ids) in modes.items():
-                    for r in range(BLOCK + 1):
-                        version += 1
-                        start = send(version)
-                        with cond:
-                            if not cond.wait_for(lambda v=version, ids=ids: acks.get(v, set())
-                                                 >= set(ids), timeout=30):
-                                raise TimeoutError(f"{mode}: version {version} not acknowledged")
-                        if r:  # not the block's warm-up round
-                            times[mode].append(time.perf_counter() - start)
+                for mode in modes:
+                    round_trip(mode)  # a block starts after one untimed round
+                    times[mode] += [round_trip(mode) for _ in range(BLOCK)]
         finally:
             watch.close()
             stop_all(procs)
