@@ -257,15 +257,18 @@ class ZenohTransport:
         large for it, or no shared memory here: the caller puts the bytes instead)."""
         if self._shm_failed or len(payload) > SHM_POOL_BYTES // 4:
             return None
-        try:
-            with self._lock:
+        with self._lock:
+            try:
                 if self._shm is None:
                     self._shm = zenoh.shm.ShmProvider.default_backend(SHM_POOL_BYTES)
-            buf = self._shm.alloc(len(payload), zenoh.shm.GarbageCollect())
-        except zenoh.ZError as e:
-            if self._shm is None:  # no shared memory on this host: never try again
+            except zenoh.ZError as e:  # no shared memory on this host: never try again
                 self._shm_failed = True
                 log.info("no shared memory for large payloads (%s); putting bytes", _message(e))
+                return None
+            provider = self._shm
+        try:
+            buf = provider.alloc(len(payload), zenoh.shm.GarbageCollect())
+        except zenoh.ZError:
             return None  # pool full: local subscribers still hold earlier buffers
         buf[:] = payload
         return buf
