@@ -3,8 +3,8 @@
 A message is ONE msgpack value (https://github.com/msgpack/msgpack/blob/master/spec.md; weights
 are a msgpack header and raw data, below): a map with string keys holding exactly the fields of
 its kind, no more and no fewer (a new field means a new `SCHEMA_VERSION`; decoders reject
-unknown fields rather than guess). Field order is not
-significant. No pickle, no extension types. Field types below:
+unknown fields rather than guess). Field order is not significant. No pickle, no extension
+types. Field types below:
 
 - ``int``: a msgpack integer in [0, 2**63 - 1] unless a range is given. Never a bool.
 - ``float``: a msgpack float (encoders write float 64; decoders also accept an integer); always
