@@ -1,18 +1,16 @@
-"""The actor (SPEC §3): env + navigator + ε-greedy copy of the DQN, publishing transitions.
+"""The actor (docs/design.md §3.6): env + navigator + ε-greedy copy of the DQN.
 
 An actor flies training-split flights. Each env step's new 80x80 frame travels once, in small
-batches of one episode (`common.wire.TransitionBatch`) published with backpressure
-(`block=True`: Zenoh `CongestionControl.BLOCK`), each transition numbered so the learner can
-count any loss. Weights arrive by push (`ns/weights`) and, at start and whenever no new version
-came for `max_weights_lag_s`, by pull (`ns/weights/latest`), like Acme's `VariableClient`.
-When the learner restarts the actor keeps flying with the weights it has (what it sends
-meanwhile is counted lost by the new learner), and Zenoh reconnects by itself.
+batches of one episode (`wire.TransitionBatch`) published with backpressure (the route's
+BLOCK), each transition numbered so the learner can count any loss. Weights arrive by push
+(`ns/weights`) and, at start and whenever no new version came for `max_weights_lag_s`, by
+pull (`ns/weights/latest`), like Acme's `VariableClient`. When the learner restarts, the
+actor keeps flying with the weights it has (what it sends meanwhile is counted lost by the new
+learner), and Zenoh reconnects by itself.
 
-**Pacing** (`TrainConfig.pace_actors`): each weights message says how many env steps the
-cluster may take before training falls behind its replay ratio (`env_steps_allowed`). The
-actor estimates the cluster's count as the learner's count at that message plus `num_actors`
-times its own steps since, and before a step that would pass the limit it flushes its batch
-and waits for newer weights. A learner that says nothing new for `max_weights_lag_s` is not
+ε and pacing follow `common.schedule`: the actor flies with the ε the weights carry (or its
+Ape-X ε_i), and, with `pace_actors`, waits before a step that would take the cluster past the
+weights' `env_steps_allowed`. A learner that says nothing new for `max_weights_lag_s` is not
 waited for: the actor flies on unpaced until the next weights arrive.
 """
 
@@ -26,12 +24,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from common import keys, wire
 from common.config import TrainConfig
 from common.contracts import Closeable, Transport
-from common.env import QuadNavEnv
 from common.network import QNetwork, greedy_actions, load_named_arrays
-from common.wire import MAX_INT
+from common.protocol import routes, wire
+from common.runtime import RateLimitedLog
+from common.schedule import Pacer, actor_epsilon
+from common.sim.env import QuadNavEnv
 
 log = logging.getLogger("quadnav.actor")
 
@@ -48,29 +47,32 @@ class ActorStats:
 
 
 class Actor:
-    """See the module docstring. `start()`, `wait_for_weights(stop)`, `run(stop)`, `close()`."""
+    """A `common.contracts.Role`: `start()`, `run(stop)` (weights first), `close()`."""
 
     def __init__(self, cfg: TrainConfig, transport: Transport, actor_id: int, *,
-                 namespace: str = keys.DEFAULT_NAMESPACE, seed: int = 0,
-                 num_actors: int = 1) -> None:
-        self.cfg, self.transport, self.id = cfg, transport, actor_id
-        self.ns = keys.check_namespace(namespace)
+                 namespace: str = routes.DEFAULT_NAMESPACE, seed: int = 0,
+                 num_actors: int = 1, max_episodes: int | None = None) -> None:
+        self.cfg, self.transport, self.id = cfg, transport, routes.check_actor_id(actor_id)
+        self.max_episodes = max_episodes
+        """Stop after this many flights (None: fly until stopped)."""
+        self.ns = routes.check_namespace(namespace)
         self.num_actors = num_actors
         self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps)
         self.model = QNetwork().eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()
+        self.pacer = Pacer()
         self._rng = np.random.default_rng([seed, actor_id])
         self._env_seed = int(self._rng.integers(2**31))
-        self._base_epsilon = cfg.eps_start
-        self._applied_env_steps = 0
-        self._allowed = MAX_INT  # the cluster's env-step limit of the running weights
-        self._steps_at_weights = 0  # this actor's env steps when they were swapped in
+        self._learner_epsilon = cfg.eps_start  # the ε the running weights carry
+        self._learner_steps = 0  # the learner's env steps at the running weights
         self._new_weights = threading.Event()
         self._standby = QNetwork().eval()
         self._load_lock = threading.Lock()
         self._model_lock = threading.Lock()
         self._weights_at = time.monotonic()
+        self._on_weights = routes.WEIGHTS.handler(self.ns, self._swap_in, self._reject)
+        self._log = RateLimitedLog(log)
         self._handles: list[Closeable] = []
         self._seq = 0
         self._episode = 0
@@ -82,25 +84,15 @@ class Actor:
 
     def start(self) -> None:
         self._handles += [
-            self.transport.subscribe(keys.weights(self.ns), self._on_weights),
-            self.transport.declare_token(keys.alive_actor(self.ns, self.id)),
+            self.transport.subscribe(routes.WEIGHTS.key(self.ns), self._on_weights),
+            routes.ALIVE_ACTOR.declare(self.transport, self.ns, self.id),
         ]
 
-    def wait_for_weights(self, stop: threading.Event) -> bool:
-        """Pull the latest weights until some arrive (True) or `stop` is set (False)."""
-        next_note = time.monotonic() + 5.0
-        while not stop.is_set():
-            self._pull_weights(timeout=1.0)
-            if self.stats.weights_version >= 0:
-                return True
-            if time.monotonic() >= next_note:
-                log.info("actor %d: waiting for the learner's weights", self.id)
-                next_note = time.monotonic() + 5.0
-            stop.wait(0.2)
-        return False
-
-    def run(self, stop: threading.Event, max_episodes: int | None = None) -> None:
-        """Fly until `stop` is set (or `max_episodes` flights); then flush what is pending."""
+    def run(self, stop: threading.Event) -> None:
+        """Wait for weights, then fly until `stop` is set (or `max_episodes` flights); then
+        send what is pending."""
+        if not self.wait_for_weights(stop):
+            return
         obs, _ = self.env.reset(seed=self._env_seed)
         self._begin_episode(obs)
         episode_return, steps = 0.0, 0
@@ -119,13 +111,27 @@ class Actor:
                 self._flush()
             if terminated or truncated:
                 self._summarise(steps, episode_return, info, truncated)
-                if max_episodes is not None and self.stats.episodes >= max_episodes:
+                if self.max_episodes is not None and self.stats.episodes >= self.max_episodes:
                     break
                 obs, _ = self.env.reset()
                 self._begin_episode(obs)
                 episode_return, steps = 0.0, 0
         self._flush()
         self.drain()
+
+    def wait_for_weights(self, stop: threading.Event) -> bool:
+        """Pull the latest weights until some arrive (True) or `stop` is set (False)."""
+        next_note = time.monotonic() + 5.0
+        while not stop.is_set():
+            if self.stats.weights_version < 0:
+                self._pull_weights(timeout=1.0)
+            if self.stats.weights_version >= 0:
+                return True
+            if time.monotonic() >= next_note:
+                log.info("actor %d: waiting for the learner's weights", self.id)
+                next_note = time.monotonic() + 5.0
+            stop.wait(0.2)
+        return False
 
     def drain(self, timeout: float = 2.0) -> None:
         """Wait until what was published has left: a Zenoh session closed right after a put
@@ -134,7 +140,7 @@ class Actor:
         on the same link and is answered after its subscriber took them, so its answer means
         they arrived (bounded: no learner, no wait beyond `timeout`)."""
         if self.stats.transitions_sent:
-            self.transport.query(keys.weights_latest(self.ns), timeout=timeout)
+            self.transport.query(routes.WEIGHTS_LATEST.key(self.ns), timeout=timeout)
 
     def close(self) -> None:
         for h in reversed(self._handles):
@@ -145,31 +151,24 @@ class Actor:
     # --- acting --------------------------------------------------------------------------
 
     def epsilon(self) -> float:
-        """The learner's ε (paper §III-C schedule), or this actor's Ape-X ε_i."""
-        eps = self._base_epsilon
-        if self.cfg.per_actor_eps and self.num_actors > 1:
-            eps = eps ** (1 + 7 * self.id / (self.num_actors - 1))
-        return eps
-
-    def cluster_steps_estimate(self) -> int:
-        """The learner's env steps at the running weights + num_actors x ours since."""
-        return (self._applied_env_steps
-                + self.num_actors * (self.stats.env_steps - self._steps_at_weights))
+        """The ε this actor flies with now (`common.schedule.actor_epsilon`)."""
+        return actor_epsilon(self._learner_epsilon, self.id, self.num_actors,
+                             self.cfg.per_actor_eps)
 
     def _pace(self, stop: threading.Event) -> bool:
-        """Wait while one more step would pass the weights' `env_steps_allowed`; False if
-        `stop` was set meanwhile."""
-        if self.cluster_steps_estimate() < self._allowed:
+        """Wait while one more step would take the cluster past the running weights'
+        `env_steps_allowed`; False if `stop` was set meanwhile."""
+        if self.pacer.may_step(self.stats.env_steps, self.num_actors):
             return True
         self._flush()  # the learner must see our steps to train on them
         self._new_weights.clear()
-        while self.cluster_steps_estimate() >= self._allowed:
+        while not self.pacer.may_step(self.stats.env_steps, self.num_actors):
             if stop.is_set():
                 return False
             if time.monotonic() - self._weights_at > self.cfg.max_weights_lag_s:
                 log.warning("actor %d: no new weights for %.0f s; flying on unpaced", self.id,
                             self.cfg.max_weights_lag_s)
-                self._allowed = MAX_INT
+                self.pacer.release()
                 break
             began = time.monotonic()
             self._new_weights.wait(0.1)
@@ -198,8 +197,7 @@ class Actor:
             frames=np.stack(frames), actions=np.array(actions, np.uint8),
             rewards=np.array(rewards, np.float32), terminated=np.array(terminated),
             truncated=np.array(truncated))
-        self.transport.publish(keys.transitions(self.ns, self.id), wire.encode(batch),
-                               block=True)
+        routes.TRANSITIONS.publish(self.transport, self.ns, batch)
         n = len(self._batch)
         self._seq += n
         self.stats.transitions_sent += n
@@ -212,21 +210,24 @@ class Actor:
                    truncated: bool) -> None:
         self.stats.episodes += 1
         elapsed = max(time.monotonic() - self._started_at, 1e-9)
-        summary = wire.EpisodeSummary(
+        routes.EPISODES.publish(self.transport, self.ns, wire.EpisodeSummary(
             actor=self.id, episode=self.stats.episodes - 1, steps=steps,
             episode_return=float(episode_return), collided=bool(info["collided"]),
             reached_goal=bool(info["reached_goal"]), truncated=bool(truncated),
             transitions_sent=self.stats.transitions_sent,
             weights_version=self.stats.weights_version, epsilon=float(self.epsilon()),
             steps_per_s=self.stats.env_steps / elapsed,
-            weights_rejected=self.stats.weights_rejected)
-        self.transport.publish(keys.episodes(self.ns, self.id), wire.encode(summary),
-                               block=True)
+            weights_rejected=self.stats.weights_rejected))
 
     # --- weights -------------------------------------------------------------------------
 
-    def _on_weights(self, key: str, payload: bytes) -> None:
-        """Transport thread: validate, load into the standby network, swap it in.
+    def _reject(self, rejected: routes.Rejected) -> None:
+        self.stats.weights_rejected += 1
+        self._log.warning("weights", "actor %d: rejected weights on %s (%d so far): %s",
+                          self.id, rejected.key, self.stats.weights_rejected, rejected.error)
+
+    def _swap_in(self, weights: wire.Weights) -> None:
+        """Transport thread: load checked weights into the standby network and swap it in.
 
         Loading here rather than in the acting loop means a new version runs from the next
         forward pass on, not one env step later. Two networks: the acting loop only ever uses
@@ -234,16 +235,14 @@ class Actor:
         network being loaded is never the one in use.
         """
         try:
-            weights = wire.decode_weights(payload, self.shapes)
+            weights.check_shapes(self.shapes)
         except wire.WireError as e:
-            self.stats.weights_rejected += 1
-            if self.stats.weights_rejected <= 5 or self.stats.weights_rejected % 1000 == 0:
-                log.warning("actor %d: rejected weights on %s: %s", self.id, key, e)
+            self._reject(routes.Rejected(routes.WEIGHTS.key(self.ns), e))
             return
         with self._load_lock:  # a push and a pull may arrive together
             # Newer means a higher version, or fewer env steps: a learner started afresh
             # (not resumed) numbers its versions from 1 again.
-            fresh_run = weights.env_steps < self._applied_env_steps
+            fresh_run = weights.env_steps < self._learner_steps
             if weights.version <= self.stats.weights_version and not fresh_run:
                 return
             with torch.no_grad():
@@ -251,10 +250,10 @@ class Actor:
             with self._model_lock:
                 self.model, self._standby = self._standby, self.model
                 self.stats.weights_version = weights.version
-                self._applied_env_steps = weights.env_steps
-                self._base_epsilon = weights.epsilon
-                self._allowed = weights.env_steps_allowed
-                self._steps_at_weights = self.stats.env_steps
+                self._learner_steps = weights.env_steps
+                self._learner_epsilon = weights.epsilon
+                self.pacer.on_weights(weights.env_steps, weights.env_steps_allowed,
+                                      self.stats.env_steps)
                 self._weights_at = time.monotonic()
         self._new_weights.set()
         self._on_swapped(weights.version)
@@ -263,6 +262,7 @@ class Actor:
         """Hook: `version` now runs (the weights-latency benchmark acknowledges here)."""
 
     def _pull_weights(self, timeout: float) -> None:
-        payload = self.transport.query(keys.weights_latest(self.ns), timeout=timeout)
+        key = routes.WEIGHTS_LATEST.key(self.ns)
+        payload = self.transport.query(key, timeout=timeout)
         if payload is not None:
-            self._on_weights(keys.weights_latest(self.ns), payload)
+            self._on_weights(key, payload)

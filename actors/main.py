@@ -1,4 +1,4 @@
-"""`actor`: one actor process (SPEC §3, §5).
+"""`actor`: one actor process (docs/design.md §3.6, §5).
 
     actor --id 0 --connect tcp/LEARNER:7447 [--preset paper]
 
@@ -14,17 +14,18 @@ import json
 import torch
 
 from common import cli
+from common.contracts import run_role
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="actor", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--id", type=int, required=True, metavar="N",
+    parser.add_argument("--id", type=cli.non_negative_int, required=True, metavar="N",
                         help="this actor's id (unique in the cluster, 0..)")
-    parser.add_argument("--num-actors", type=int, default=1,
+    parser.add_argument("--num-actors", type=cli.positive_int, default=1,
                         help="actors in the cluster (for per-actor ε, preset option)")
     parser.add_argument("--seed", type=int, default=0, help="seed of flights and ε-greedy")
-    parser.add_argument("--episodes", type=int, default=None,
+    parser.add_argument("--episodes", type=cli.positive_int, default=None,
                         help="stop after this many flights (default: run until stopped)")
     cli.add_common_args(parser)
     return parser.parse_args(argv)
@@ -35,8 +36,6 @@ def main(argv: list[str] | None = None) -> None:
     cli.setup_logging(args.log_level, f"actor-{args.id}")
 
     def body() -> int:
-        if args.id < 0:
-            raise cli.UserError("--id must be >= 0")
         cfg = cli.train_config(args)
         from actors.actor import Actor  # after the checks: pybullet prints a banner on import
 
@@ -44,13 +43,8 @@ def main(argv: list[str] | None = None) -> None:
         stop = cli.stop_on_signals()
         with cli.open_transport(args) as transport:
             actor = Actor(cfg, transport, args.id, namespace=args.namespace, seed=args.seed,
-                          num_actors=args.num_actors)
-            try:
-                actor.start()
-                if actor.wait_for_weights(stop):
-                    actor.run(stop, max_episodes=args.episodes)
-            finally:
-                actor.close()
+                          num_actors=args.num_actors, max_episodes=args.episodes)
+            run_role(actor, stop)
         print(json.dumps({"actor": args.id, **dataclasses.asdict(actor.stats)}), flush=True)
         return 0
 

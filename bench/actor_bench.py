@@ -1,4 +1,4 @@
-"""Actor env-step cost vs its floor (issue 7, benchmark 1).
+"""Actor env-step cost vs its floor.
 
 Figure: the actor's acting loop (`actors.actor.Actor.run`) per env step: env step (256x144
 render, 120 physics substeps, the cascaded controller), the ε-greedy DQN forward (one torch
@@ -18,13 +18,11 @@ import cv2
 import torch
 
 from actors.actor import Actor
-from common import keys, wire
-from common.actions import FORWARD
-from common.camera import FRAME_SIZE
 from common.config import load_config
-from common.env import CAMERA_OFFSET
 from common.network import QNetwork, greedy_actions, named_arrays
-from common.transport import InMemoryBus, InMemoryTransport
+from common.protocol import routes, wire
+from common.spec import FORWARD, FRAME_SIZE
+from common.transport.memory import InMemoryBus, InMemoryTransport
 
 
 def run(quick: bool = False) -> dict[str, float | str]:
@@ -33,14 +31,14 @@ def run(quick: bool = False) -> dict[str, float | str]:
     cfg = load_config("paper")
     bus = InMemoryBus()
     sink = InMemoryTransport(bus)
-    sink.subscribe(keys.everything("b"), lambda key, payload: None)
-    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="b")
+    sink.subscribe(routes.everything("b"), lambda key, payload: None)
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="b", max_episodes=episodes)
     try:
         actor.start()
-        sink.publish(keys.weights("b"), wire.encode(wire.Weights(
+        sink.publish(routes.WEIGHTS.key("b"), wire.encode(wire.Weights(
             version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=0.1)))
         start = time.perf_counter()
-        actor.run(threading.Event(), max_episodes=episodes)
+        actor.run(threading.Event())
         per_step = (time.perf_counter() - start) / actor.stats.env_steps
         floor = _floor(actor, actor.stats.env_steps)
     finally:
@@ -51,7 +49,7 @@ def run(quick: bool = False) -> dict[str, float | str]:
 
 
 def _floor(actor: Actor, steps: int) -> float:
-    from common.env import QuadNavEnv
+    from common.sim.env import QuadNavEnv
 
     env = QuadNavEnv(split="train")
     model = actor.model
@@ -59,11 +57,9 @@ def _floor(actor: Actor, steps: int) -> float:
     elapsed = 0.0
     try:
         for _ in range(steps):
-            pos, rot = env._observe_pose()
-            forward, up = (rot[0], rot[3], rot[6]), (rot[2], rot[5], rot[8])
-            eye = tuple(pos[i] + CAMERA_OFFSET * forward[i] for i in range(3))
+            pose = env.camera_pose()
             begin = time.perf_counter()
-            depth = env.camera.render_metric(eye, forward, up)
+            depth = env.camera.render_metric(*pose)
             cv2.resize(depth, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
             greedy_actions(model, obs[None])
             elapsed += time.perf_counter() - begin

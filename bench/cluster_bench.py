@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from bench import sb3_peer
-from bench.procs import free_port, stop_all
+from common.runtime import free_port, stop_processes
 
 ACTORS = 2
 
@@ -52,7 +52,7 @@ def _cluster(tmp: Path, warmup: float, window: float) -> tuple[float, float]:
         time.sleep(window)
         last = json.loads(stats_file.read_text())
     finally:
-        stop_all(procs)
+        stop_processes(procs)
     span = last["time"] - first["time"]
     return ((last["env_steps"] - first["env_steps"]) / span,
             (last["updates"] - first["updates"]) / span)

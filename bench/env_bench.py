@@ -1,4 +1,4 @@
-"""Env steps/s vs its floor (issue 2).
+"""Env steps/s vs its floor.
 
 Figure: `QuadNavEnv.step` throughput with the default 256x144 camera, flying the navigator alone
 on test-split layouts, resets (layout rebuild + first render) included, as an actor sees it.
@@ -15,9 +15,8 @@ import time
 import cv2
 import pybullet as p
 
-from common.actions import FORWARD
-from common.camera import FRAME_SIZE
-from common.env import CAMERA_OFFSET, SUBSTEPS, QuadNavEnv
+from common.sim.env import SUBSTEPS, QuadNavEnv
+from common.spec import FORWARD, FRAME_SIZE
 
 
 def run(quick: bool = False) -> dict[str, float | str]:
@@ -48,12 +47,10 @@ def _time_floor(env: QuadNavEnv, steps: int) -> float:
     env.reset(seed=1)
     elapsed = 0.0
     for _ in range(steps):
-        pos, rot = env._observe_pose()
-        forward, up = (rot[0], rot[3], rot[6]), (rot[2], rot[5], rot[8])
-        eye = tuple(pos[i] + CAMERA_OFFSET * forward[i] for i in range(3))
+        pose = env.camera_pose()
         saved = p.saveState(physicsClientId=env.client)
         start = time.perf_counter()
-        depth = env.camera.render_metric(eye, forward, up)
+        depth = env.camera.render_metric(*pose)
         cv2.resize(depth, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
         for _ in range(SUBSTEPS):
             p.stepSimulation(physicsClientId=env.client)

@@ -1,4 +1,4 @@
-"""Evaluator flights/s with 2 workers vs 1 (issue 7, benchmark 7).
+"""Evaluator flights/s with 2 workers vs 1.
 
 Figure: test flights/s of `run_flights` with 2 spawned worker processes, an untrained network,
 the default camera (the paper's 256x144 render), worker start-up included. Reference: the

@@ -1,10 +1,10 @@
-"""Learner ingest capacity with synthetic actors (issue 7, benchmark 4).
+"""Learner ingest capacity with synthetic actors.
 
 Figure: transitions/s the real `learner` process (paper preset, training as it would)
 ingests from 2 synthetic actor processes (`bench.synthetic_actor`: real messages, no
 rendering) publishing as fast as BLOCK congestion control lets them, over Zenoh on loopback;
 the run fails unless every transition sent is accounted for (received + lost) and none is
-lost or dropped. Reference: the 5,000 transitions/s target of issue 7. `ratio` = figure /
+lost or dropped. Reference: a target of 5,000 transitions/s. `ratio` = figure /
 reference (>= 1 meets it).
 """
 
@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.procs import free_port, stop_all
+from common.runtime import free_port, stop_processes
 
 TARGET = 5000.0
 ACTORS = 2
@@ -49,7 +49,7 @@ def run(quick: bool = False) -> dict[str, float | str]:
                 raise AssertionError(f"unaccounted transitions: sent {sent}, learner "
                                      f"{json.loads(stats_file.read_text())}") from None
         finally:
-            stop_all([learner])
+            stop_processes([learner])
     if stats["transitions_lost"] or stats["transitions_dropped"]:
         raise AssertionError(f"ingest lost transitions: {stats}")
     rate = stats["transitions_received"] / seconds

@@ -1,6 +1,6 @@
-"""The peer of the cluster benchmark: Stable-Baselines3's single-process `DQN` (issue 7).
+"""The peer of the cluster benchmark: Stable-Baselines3's single-process `DQN`.
 
-Same environment (`QuadNavEnv`, train split, default camera), same network (the SPEC §2 conv
+Same environment (`QuadNavEnv`, train split, default camera), same network (the paper's conv
 trunk -> 1600 -> 512 -> 13: SB3's Q-network puts `net_arch=[512]` and the 13 outputs on top
 of our features extractor), the paper's schedule (`train_freq` 50, one gradient step,
 `target_update_interval` 500, batch 32, γ 0.99, ε 0.1 -> 0.001), one torch thread.
@@ -15,8 +15,8 @@ import gymnasium as gym
 import torch
 from torch import nn
 
-from common.env import QuadNavEnv
 from common.network import FLAT_FEATURES, QNetwork
+from common.sim.env import QuadNavEnv
 
 
 class QuadNavFeatures(nn.Module):

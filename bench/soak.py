@@ -1,4 +1,4 @@
-"""Soak: does memory stay bounded over a long run? (SPEC §7; issue 6)
+"""Soak: does memory stay bounded over a long run?
 
 A cluster of real processes over Zenoh on loopback, a learner and 2 actors, runs for 10 minutes
 (`quick`: 30 s) with the `smoke` preset made endless (`flights` = 10^6; replay capacity 1000, so
@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.procs import free_port, stop_all
+from common.runtime import free_port, stop_processes
 
 ACTORS = 2
 TARGET_GROWTH_PCT = 10.0
@@ -98,7 +98,7 @@ def _soak(tmp: Path, duration: float, period: float):
             time.sleep(period)  # the sampling period, not a synchronisation
         stats = json.loads((run_dir / "learner_stats.json").read_text())
     finally:
-        stop_all(procs.values())
+        stop_processes(procs.values())
     return samples, stats
 
 

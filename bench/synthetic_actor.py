@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from common import keys, wire
-from common.zenoh_transport import ZenohTransport, make_zenoh_config
+from common.protocol import routes, wire
+from common.transport.zenoh_transport import ZenohTransport, make_zenoh_config
 
 FRAMES = np.random.default_rng(0).integers(0, 256, (16, 80, 80), dtype=np.uint8)
 
@@ -37,7 +37,7 @@ def main() -> None:
     p.add_argument("--namespace", required=True)
     p.add_argument("--seconds", type=float, required=True)
     args = p.parse_args()
-    key = keys.transitions(args.namespace, args.id)
+    key = routes.TRANSITIONS.key(args.namespace, args.id)
     sent, episode = 0, 0
     with ZenohTransport.open(make_zenoh_config(connect=[args.connect])) as t:
         probe = t.session.declare_publisher(key)  # wait until the learner's subscriber is known
@@ -53,7 +53,7 @@ def main() -> None:
             episode += 1
         # the same drain as actors.actor.Actor.drain: a session closed right after a put
         # drops what is still queued; the query's answer comes behind the transitions
-        t.query(keys.weights_latest(args.namespace), timeout=5.0)
+        t.query(routes.WEIGHTS_LATEST.key(args.namespace), timeout=5.0)
     print(json.dumps({"actor": args.id, "transitions_sent": sent}), flush=True)
 
 

@@ -1,4 +1,4 @@
-"""Learner update cost vs a bare PyTorch update (issue 7, benchmark 3).
+"""Learner update cost vs a bare PyTorch update.
 
 Figure: one learner update as the learner does it: sample 32 transitions from a full replay
 (rebuilding 2 x 4-frame stacks per transition from the frame ring), to tensors, `train_step`

@@ -1,4 +1,4 @@
-"""Weight publish -> all actors running the new version, vs a bare transfer (issue 7, #6).
+"""Weight publish -> all actors running the new version, vs a bare transfer.
 
 Figure: median time, over rounds, from the publish of a weights message on `ns/weights`
 (`ZenohTransport.publish`, BLOCK) until both of 2 actor processes run it (decoded, validated,
@@ -29,10 +29,10 @@ import time
 
 import zenoh
 
-from bench.procs import free_port, stop_all
-from common import keys, wire
 from common.network import QNetwork, named_arrays
-from common.zenoh_transport import ZenohTransport, make_zenoh_config
+from common.protocol import routes, wire
+from common.runtime import free_port, stop_processes
+from common.transport.zenoh_transport import ZenohTransport, make_zenoh_config
 
 RECEIVERS = 2  # per mode
 BLOCK = 5
@@ -85,7 +85,7 @@ def _measure(rounds: int, *, shared_memory: bool) -> dict[str, float]:
                                                env_steps=0, epsilon=0.1))
             start = time.perf_counter()
             encode_times.append(start - began)
-            t.publish(keys.weights(ns), payload, block=True)
+            t.publish(routes.WEIGHTS.key(ns), payload, block=True)
             return start
 
         filler = bytes(len(wire.encode(wire.Weights(version=1, tensors=named_arrays(model),
@@ -109,7 +109,7 @@ def _measure(rounds: int, *, shared_memory: bool) -> dict[str, float]:
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                  for mode, (_, ids) in modes.items() for i in ids]
         alive: set[str] = set()
-        watch = t.watch_tokens(keys.all_alive_actors(ns), alive.add, alive.discard)
+        watch = t.watch_tokens(routes.ALIVE_ACTOR.pattern(ns), alive.add, alive.discard)
         times: dict[str, list[float]] = {mode: [] for mode in modes}
         try:
             _wait(lambda: len(alive) == len(procs), 60)
@@ -135,7 +135,7 @@ def _measure(rounds: int, *, shared_memory: bool) -> dict[str, float]:
                     times[mode] += [round_trip(mode) for _ in range(BLOCK)]
         finally:
             watch.close()
-            stop_all(procs)
+            stop_processes(procs)
     return {**{mode: statistics.median(ts) for mode, ts in times.items()},
             "encode": statistics.median(encode_times)}
 

@@ -16,9 +16,10 @@ import argparse
 
 from actors.actor import Actor
 from bench.weights_bench import zenoh_config
-from common import cli, keys
+from common import cli
 from common.config import load_config
-from common.zenoh_transport import ZenohTransport
+from common.protocol import routes
+from common.transport.zenoh_transport import ZenohTransport
 
 
 def main() -> None:
@@ -46,7 +47,7 @@ def main() -> None:
                 t.publish(ack_key, payload[:16].split(b":")[0])  # the version prefix
 
             t.subscribe(f"{args.namespace}/bench/bare", on_bare)
-            t.declare_token(keys.alive_actor(args.namespace, args.id))
+            t.declare_token(routes.ALIVE_ACTOR.key(args.namespace, args.id))
         stop.wait()
         if args.mode == "actor":
             actor.close()

@@ -1,6 +1,6 @@
-"""Bytes on the wire per transition vs a naive message (issue 7, benchmark 2).
+"""Bytes on the wire per transition vs a naive message.
 
-Figure: the actor's real messages (`common.wire.TransitionBatch`, 16 steps a batch, each new
+Figure: the actor's real messages (`wire.TransitionBatch`, 16 steps a batch, each new
 frame once, the reset frame once per episode) over real flights, in bytes per transition.
 Reference: a naive msgpack map per transition of (obs, next_obs, action, reward, done), the
 stacks as raw uint8 bytes. `ratio` = reference / figure (how many times smaller; target >= 6).
@@ -11,8 +11,8 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 
-from common import wire
-from common.env import QuadNavEnv
+from common.protocol import wire
+from common.sim.env import QuadNavEnv
 
 
 def run(quick: bool = False) -> dict[str, float | str]:

@@ -1,13 +1,13 @@
-"""quadnav's shared library: the environment, the network, the wire format and transports.
+"""What the roles share, in parts that do not import each other's heavy dependencies.
 
-Importing it registers the Gymnasium environment `QuadNav-v0`, so both
-`gymnasium.make("QuadNav-v0")` after `import common` and `gymnasium.make("common:QuadNav-v0")`
-work.
+- `common.spec`: the facts every part agrees on (observation, actions, step limit, cameras);
+- `common.sim`: the simulation, `QuadNav-v0` (PyBullet, Gymnasium);
+- `common.protocol`: what crosses the network or the disk (wire format, routes, checkpoints);
+- `common.transport`: the network (Zenoh, and an in-memory bus for one-process clusters);
+- `common.contracts`: the interfaces between roles, on one screen;
+- `common.network`, `common.config`, `common.schedule`: the Q-network, the training
+  configuration, and the rules learner and actors share (replay ratio, pacing, ε);
+- `common.cli`, `common.runtime`: command lines and process plumbing.
+
+Importing `common` imports nothing else; `import common.sim` registers the environment.
 """
-
-import gymnasium as _gym
-
-ENV_ID = "QuadNav-v0"
-
-if ENV_ID not in _gym.registry:
-    _gym.register(id=ENV_ID, entry_point="common.env:QuadNavEnv")

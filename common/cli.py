@@ -1,23 +1,27 @@
-"""What every process's command line shares (SPEC §5): config, namespace, Zenoh endpoints.
+"""What every process's command line shares: config, namespace, Zenoh endpoints, exit codes.
 
-`learner`, `actor` (and later `evaluator`) all take `--preset NAME` / `--config FILE`,
-`--namespace`, `--listen ENDPOINT`, `--connect ENDPOINT` (repeatable) and `--zenoh-config FILE`
-(a Zenoh JSON5 file for anything else: TLS, auth, router). A user's mistake (bad config,
-unreadable file) exits 2 with one line on stderr, never a traceback (SPEC §5).
+`learner`, `actor` and `evaluator` all take `--preset NAME` / `--config FILE`, `--namespace`,
+`--listen ENDPOINT`, `--connect ENDPOINT` (repeatable) and `--zenoh-config FILE` (a Zenoh JSON5
+file for anything else: TLS, auth, router). A user's mistake (bad config, unreadable file)
+exits 2 with one line on stderr, never a traceback (docs/design.md §5).
 """
 
 from __future__ import annotations
 
 import argparse
+import atexit
 import logging
 import signal
 import sys
 import threading
 from collections.abc import Callable
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
-from common import keys
 from common.config import TrainConfig, load_config, preset_names
+from common.protocol import routes
+
+if TYPE_CHECKING:  # zenoh is imported only by the processes that open a session
+    from common.transport.zenoh_transport import ZenohTransport
 
 
 class UserError(Exception):
@@ -33,14 +37,38 @@ _stop_event: threading.Event | None = None
 """The event `stop_on_signals` made, so that `open_transport` can give up when it is set."""
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: an int >= 1."""
+    return _checked(int(text), 1, None)
+
+
+def non_negative_int(text: str) -> int:
+    """An argparse type: an int >= 0 (seeds, ids)."""
+    return _checked(int(text), 0, None)
+
+
+def probability(text: str) -> float:
+    """An argparse type: a float in [0, 1]."""
+    return _checked(float(text), 0.0, 1.0)
+
+
+def _checked(value: float, lo: float, hi: float | None) -> float:
+    if value < lo or (hi is not None and value > hi):
+        raise argparse.ArgumentTypeError(
+            f"must be >= {lo}, got {value}" if hi is None else f"must be in [{lo}, {hi}], got "
+            f"{value}")
+    return value
+
+
 def add_common_args(parser: argparse.ArgumentParser) -> None:
+    """--preset/--config, the network flags and --log-level."""
     g = parser.add_argument_group("configuration")
     g.add_argument("--preset", default="paper", choices=preset_names(),
                    help="training preset (default: paper, the paper's settings)")
     g.add_argument("--config", metavar="FILE",
                    help="TOML file overriding fields of the preset (see common/config.py)")
     z = parser.add_argument_group("network (Zenoh)")
-    z.add_argument("--namespace", default=keys.DEFAULT_NAMESPACE,
+    z.add_argument("--namespace", default=routes.DEFAULT_NAMESPACE,
                    help="key prefix; clusters with different namespaces never see each "
                         "other's data (default: quadnav)")
     z.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -56,17 +84,20 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The preset overridden by --config; a bad file is a `UserError`."""
     try:
         return load_config(args.preset, args.config)
     except ValueError as e:
         raise UserError(str(e)) from None
 
 
-def open_transport(args: argparse.Namespace):  # -> ZenohTransport
-    from common.zenoh_transport import ZenohTransport, make_zenoh_config
+def open_transport(args: argparse.Namespace) -> ZenohTransport:
+    """The process's Zenoh session from `--listen`, `--connect`, `--zenoh-config`; a bad
+    setting or a port in use is a `UserError`."""
+    from common.transport.zenoh_transport import ZenohTransport, make_zenoh_config
 
     try:
-        keys.check_namespace(args.namespace)
+        routes.check_namespace(args.namespace)
         config = make_zenoh_config(listen=args.listen, connect=args.connect,
                                    config_file=args.zenoh_config)
     except ValueError as e:
@@ -90,7 +121,16 @@ def stop_on_signals() -> threading.Event:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    atexit.register(_ignore_stop_signals)
     return stop
+
+
+def _ignore_stop_signals() -> None:
+    """At exit the work is done: a SIGTERM then (a supervisor stopping a process that is
+    already ending) must not turn exit code 0 into -15, as it would once Python has put the
+    default handlers back during shutdown. An ignored signal stays ignored through it."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
 
 
 def setup_logging(level: str, name: str) -> None:

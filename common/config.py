@@ -1,6 +1,7 @@
 """The training configuration: one frozen dataclass, presets as TOML files.
 
-Every field says where its default comes from: the paper's section, SPEC.md, or "our choice".
+Every field says where its default comes from: the paper's section, or "our choice"
+(docs/design.md §9 has them in one table).
 A preset file (`common/presets/NAME.toml`) or a user's `--config FILE` may set any field;
 an unknown field or a value of the wrong type is a `ValueError` (exit code 2 at the CLI).
 A preset may start from another with `extends = "NAME"` and set only what differs.
@@ -14,6 +15,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera
+
 PRESET_DIR = Path(__file__).with_name("presets")
 
 
@@ -21,11 +24,11 @@ PRESET_DIR = Path(__file__).with_name("presets")
 class TrainConfig:
     """Hyper-parameters shared by the learner and the actors."""
 
-    # --- DQN (paper §III-F, SPEC §2)
+    # --- DQN (paper §III-F, docs/design.md §2)
     gamma: float = 0.99
-    """Discount factor. Our choice (SPEC §2)."""
+    """Discount factor. Our choice."""
     batch_size: int = 32
-    """Mini-batch size. Our choice (SPEC §2)."""
+    """Mini-batch size. Our choice."""
     lr: float = 1e-4
     """Adam learning rate. Our choice."""
     update_every: int = 50
@@ -53,9 +56,10 @@ class TrainConfig:
     eps_decay_steps: int = 20_000
     """Env steps (all actors) over which ε decays linearly from start to end. Our choice."""
     per_actor_eps: bool = False
-    """Ape-X per-actor ε_i = ε^(1 + 7 i / (N - 1)) instead of one shared schedule (SPEC §2)."""
+    """Ape-X per-actor ε_i = ε^(1 + 7 i / (N - 1)) instead of one shared schedule (Horgan et
+    al. 2018; `common.schedule`)."""
 
-    # --- service (SPEC §3)
+    # --- service (docs/design.md §3)
     flights: int = 500
     """Stop training after this many training flights (paper §IV-C: 500)."""
     checkpoint_every: int = 100
@@ -68,14 +72,15 @@ class TrainConfig:
     """An actor warns when it has not seen a new weights version for this long. Our choice."""
     pace_actors: bool = False
     """Hold the replay ratio both ways: actors wait whenever training is more than
-    `2 * publish_every` updates behind (a rate limiter, like Reverb's SampleToInsertRatio).
-    Off in the paper preset, whose learner keeps up with its ratio of 1 update per 50 steps."""
+    `2 * publish_every` updates behind (`common.schedule`). Off in the paper preset, whose
+    learner keeps up with its ratio of 1 update per 50 steps."""
 
-    # --- environment (SPEC §1)
-    camera: str = "default"
-    """Depth camera mode: "default" renders 256x144 and resizes (the paper), "fast" 80x80."""
-    max_steps: int = 150
-    """Episode step limit (truncation). Our choice (SPEC §1)."""
+    # --- environment (docs/design.md §1)
+    camera: str = DEFAULT_CAMERA
+    """Depth camera mode (`common.spec.CAMERA_MODES`): "default" renders 256x144 and resizes
+    (the paper), "fast" renders 80x80."""
+    max_steps: int = MAX_STEPS
+    """Episode step limit (truncation). Our choice."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
@@ -85,16 +90,7 @@ class TrainConfig:
                      "transition_batch", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
-        if self.camera not in ("default", "fast"):
-            raise ValueError(f"camera must be 'default' or 'fast', not {self.camera!r}")
-
-    def epsilon(self, env_steps: int, actor_index: int = 0, num_actors: int = 1) -> float:
-        """ε after `env_steps` env steps over all actors (linear decay, paper §III-C)."""
-        frac = min(1.0, env_steps / self.eps_decay_steps)
-        eps = self.eps_start + frac * (self.eps_end - self.eps_start)
-        if self.per_actor_eps and num_actors > 1:
-            eps = eps ** (1 + 7 * actor_index / (num_actors - 1))
-        return eps
+        check_camera(self.camera)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:

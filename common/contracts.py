@@ -1,15 +1,18 @@
-"""The contracts between the roles, on one screen (STYLE.md §1).
+"""The contracts between the roles, on one screen.
 
-The Zenoh transport (`common.zenoh_transport`) and the in-memory transport
-(`common.transport`) implement `Transport`; the actor and the learner only ever see this
-interface, so a whole cluster can also run inside one process for tests (as Acme's
-`run_experiment` vs `make_distributed_experiment`).
+The Zenoh transport (`common.transport.zenoh_transport`) and the in-memory one
+(`common.transport.memory`) implement `Transport`; the roles only ever see this interface, so
+a whole cluster can also run inside one process (`deploy.inprocess`). The learner, the actor
+and the following evaluator are each a `Role`. The learner's weights publisher is the
+`WeightsSource` that late-joining actors query. The learner's trainer and ledger are each a
+`Saveable`, which makes up its checkpoint.
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 #: Called with (key, payload) for every message received on a subscription.
 MessageHandler = Callable[[str, bytes], None]
@@ -26,16 +29,13 @@ class Closeable(Protocol):
 class Transport(Protocol):
     """Publish/subscribe, request/reply and liveliness: all the roles need from a network.
 
-    Keys are plain strings built by `common.keys` (Zenoh key expressions: `/`-separated, `*`
-    matches one chunk, `**` any number). Payloads are `bytes` encoded by `common.wire`.
+    Keys are Zenoh key expressions built by `common.protocol.routes` (`/`-separated chunks,
+    `*` matches one chunk, `**` any number). Payloads are `bytes` from `common.protocol.wire`.
     """
 
     def publish(self, key: str, payload: bytes, *, block: bool = True) -> None:
-        """Send `payload` to every subscriber of `key`.
-
-        `block=True` applies backpressure instead of dropping when the network is congested
-        (Zenoh `CongestionControl.BLOCK`); used for data that must arrive (transitions).
-        """
+        """Send `payload` to every subscriber of `key`. `block=True` applies backpressure
+        instead of dropping when the network is congested (Zenoh `CongestionControl.BLOCK`)."""
 
     def subscribe(self, key_expr: str, handler: MessageHandler) -> Closeable:
         """Call `handler(key, payload)` for each message on `key_expr`, from a transport thread."""
@@ -56,3 +56,43 @@ class Transport(Protocol):
 
     def close(self) -> None:
         """Release everything this transport declared. Idempotent."""
+
+
+class Role(Protocol):
+    """A learner, an actor or a following evaluator: `start()`, `run(stop)`, `close()`."""
+
+    def start(self) -> None:
+        """Declare subscriptions, queryables and the liveliness token; returns at once."""
+
+    def run(self, stop: threading.Event) -> None:
+        """Do the role's work until `stop` is set or the work is done."""
+
+    def close(self) -> None:
+        """Flush and save what must survive, undeclare everything. Called once, always."""
+
+
+def run_role(role: Role, stop: threading.Event) -> None:
+    """A role's whole life: start, run until done or `stop`, and close, whatever happened."""
+    try:
+        role.start()
+        role.run(stop)
+    finally:
+        role.close()
+
+
+class WeightsSource(Protocol):
+    """Where the newest weights can be had (Acme's VariableSource)."""
+
+    def latest(self) -> bytes | None:
+        """The newest `wire.Weights` message, or None before the first one."""
+
+
+class Saveable(Protocol):
+    """A part whose state goes into a checkpoint and comes back with `--resume`."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """A consistent copy of the state: tensors, numbers, strings, lists and dicts only
+        (it must load with `torch.load(weights_only=True)`)."""
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore `state_dict()`'s output; raises `ValueError`/`KeyError` if it does not fit."""

@@ -1,10 +1,10 @@
-"""The Q-network of paper §III-B, exactly as SPEC §2 fixes it, and its wire helpers.
+"""The Q-network of paper §III-B (docs/design.md §2.1), and its wire helpers.
 
 Input: the 4-frame depth stack (B, 4, 80, 80), float in [0, 1] or the env's raw uint8.
 Three blocks conv (stride 2, TF "same" padding) -> ReLU -> max-pool (kernel 2, "same" padding);
-the paper's printed strides do not give its 1600 flat features, so SPEC §2 picks pool strides
+the paper's printed strides do not give its 1600 flat features, so we pick pool strides
 2, 1, 1: 80 -conv-> 40 -pool-> 20 -conv-> 10 -pool-> 10 -conv-> 5 -pool-> 5; 5 * 5 * 64 = 1600.
-Then FC 512 -> ReLU -> FC 13 (one Q-value per action, SPEC §1).
+Then FC 512 -> ReLU -> FC 13 (one Q-value per action of `common.spec.ACTIONS`).
 
 PyTorch's `padding="same"` refuses stride 2, so padding is explicit and TF-style: the output
 size is ceil(n / stride) and an odd total pad puts the extra pixel on the right/bottom.
@@ -20,13 +20,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.spec import NUM_ACTIONS, STACK
+
 #: Flattened size after the three conv/pool blocks (paper §III-B: "1600 nodes").
 FLAT_FEATURES = 1600
-#: Q-values out, one per action of the env's action table (SPEC §1: 12 + go forward).
-NUM_ACTIONS = 13
-#: Frames in a stacked observation and their side (paper §III-B: 80x80x4).
-STACK = 4
-FRAME_SIZE = 80
 
 
 def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
@@ -46,9 +43,9 @@ def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> t
 
 
 class QNetwork(nn.Module):
-    """Depth-stack -> 13 Q-values (paper §III-B, SPEC §2). 904,365 parameters."""
+    """Depth-stack -> 13 Q-values (paper §III-B). 904,365 parameters."""
 
-    #: (conv kernel, conv stride, pool stride) per block; pool kernel is always 2 (SPEC §2).
+    #: (conv kernel, conv stride, pool stride) per block; pool kernel is always 2.
     BLOCKS = ((8, 2, 2), (4, 2, 1), (3, 2, 1))
     POOL_KERNEL = 2
 
@@ -86,7 +83,7 @@ class QNetwork(nn.Module):
 
 
 def named_arrays(model: nn.Module) -> dict[str, np.ndarray]:
-    """The state_dict as contiguous float32 numpy copies: what the wire carries (SPEC §3)."""
+    """The state_dict as contiguous float32 numpy copies: what the wire carries."""
     return {
         name: tensor.detach().to("cpu", torch.float32).numpy().copy()
         for name, tensor in model.state_dict().items()
@@ -98,7 +95,7 @@ def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray], *,
     """Load wire weights into `model`; all checked before anything is written.
 
     Raises `ValueError` naming the tensor for a missing or unexpected name or a wrong shape,
-    so a bad weights message is dropped instead of half-loaded (SPEC §3, validation).
+    so a bad weights message is dropped instead of half-loaded.
 
     `share=True` loads without copying where it can: a parameter whose layout is the arrays'
     (C order: the fully connected layers and the biases, 91 % of the parameters) becomes a

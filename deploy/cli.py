@@ -13,8 +13,9 @@ import sys
 import time
 from pathlib import Path
 
-from common import keys
+from common.cli import positive_int
 from common.config import preset_names
+from common.protocol import routes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     u = sub.add_parser("up", help="run the local cluster: learner, actors, evaluator")
-    u.add_argument("--actors", type=int, default=2, help="actor processes (default 2)")
+    u.add_argument("--actors", type=positive_int, default=2, help="actor processes (default 2)")
     u.add_argument("--preset", default="quickstart", choices=preset_names(),
                    help="training preset (default quickstart: 200 flights, minutes)")
     u.add_argument("--config", type=Path, default=None, metavar="FILE",
@@ -31,20 +32,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="seed of the network initialisation and the actors' draws (default 0)")
     u.add_argument("--run-dir", type=Path, default=None,
                    help="where checkpoints, logs and the report go (default runs/<time>)")
-    u.add_argument("--eval-flights", type=int, default=100,
+    u.add_argument("--eval-flights", type=positive_int, default=100,
                    help="test flights per checkpoint (default 100; the paper: 1000)")
-    u.add_argument("--eval-workers", type=int, default=1,
+    u.add_argument("--eval-workers", type=positive_int, default=1,
                    help="evaluator worker processes (default 1: the actors need the cores)")
     u.add_argument("--namespace", default=None,
                    help="Zenoh key prefix (default: unique per run)")
     args = parser.parse_args(argv)
-    if args.actors < 1 or args.eval_flights < 1 or args.eval_workers < 1:
-        parser.error("--actors, --eval-flights and --eval-workers must be >= 1")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = args.run_dir or Path("runs") / stamp
     namespace = args.namespace or f"quadnav-{stamp}"
     try:
-        keys.check_namespace(namespace)
+        routes.check_namespace(namespace)
     except ValueError as e:
         parser.error(str(e))
     from deploy.cluster import up

@@ -1,4 +1,4 @@
-"""`quadnav up`: the whole cluster on one machine with one command (SPEC §5, §6).
+"""`quadnav up`: the whole cluster on one machine with one command (docs/design.md §6).
 
 Starts the learner, N actors and a following evaluator as separate OS processes. They talk
 over embedded Zenoh on loopback: the learner listens on a free 127.0.0.1 port, the others
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,8 +21,11 @@ from pathlib import Path
 from tqdm import tqdm
 
 from common.config import load_config
-from learner import checkpoint as ckpt
-from learner.service import STATS_FILE
+from common.protocol import checkpoint as ckpt
+from common.runtime import free_port, stop_processes
+from evaluator.metrics import Evaluation
+from evaluator.report import REPORT_JSON, format_table, is_evaluated, load_evaluations
+from learner.stats import STATS_FILE
 
 STOP_TIMEOUT_S = 30.0
 """How long a process may take to stop after SIGTERM before it is killed."""
@@ -49,7 +51,7 @@ class Cluster:
         return self.run_dir / "eval"
 
     def start(self) -> None:
-        self.port = _free_port()
+        self.port = free_port()
         endpoint = f"tcp/127.0.0.1:{self.port}"
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
@@ -81,24 +83,17 @@ class Cluster:
 
     def stop(self, names: list[str] | None = None) -> None:
         """SIGTERM, then wait; SIGKILL what does not stop in time. Never leaves a process."""
-        chosen = [self.procs[n] for n in (names or list(self.procs))]
-        for proc in chosen:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for proc in chosen:
-            try:
-                proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_processes([self.procs[n] for n in (names or list(self.procs))], STOP_TIMEOUT_S)
 
     def stats(self) -> dict | None:
-        return _read_json(self.run_dir / STATS_FILE)
+        """The learner's `learner_stats.json`, or None while there is none."""
+        try:
+            return json.loads((self.run_dir / STATS_FILE).read_text())
+        except (OSError, ValueError):
+            return None
 
-    def report(self) -> dict | None:
-        return _read_json(self.eval_dir / "report.json")
-
+    def evaluations(self) -> list[Evaluation]:
+        return load_evaluations(self.eval_dir)
 
 
 def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers: int,
@@ -145,8 +140,8 @@ def _watch_training(cluster: Cluster, flights: int) -> int:
             stats = cluster.stats()
             if stats:
                 bar.n = min(stats["flights"], flights)
-                report = cluster.report() or {}
-                collision = report.get("collision_rate")
+                evaluations = cluster.evaluations()
+                collision = evaluations[-1].collision_rate if evaluations else None
                 bar.set_postfix_str(
                     f"{stats['env_steps_per_s']:.0f} env steps/s, {stats['updates']} updates, "
                     f"collision {'-' if collision is None else f'{collision:.0%}'}")
@@ -163,8 +158,6 @@ def _watch_training(cluster: Cluster, flights: int) -> int:
 def _wait_final_evaluation(cluster: Cluster) -> int:
     """Actors stop; the evaluator finishes the final checkpoint, then stops too."""
     cluster.stop([n for n in cluster.procs if n.startswith("actor-")])
-    from evaluator.report import is_evaluated
-
     final = ckpt.list_checkpoints(cluster.run_dir)[-1]
     # the final save may rewrite a milestone's file: wait for *its* weights version
     version = ckpt.load_checkpoint(final)["weights_version"]
@@ -182,26 +175,11 @@ def _wait_final_evaluation(cluster: Cluster) -> int:
 
 
 def _print_table(cluster: Cluster, interrupted: bool) -> None:
-    report = cluster.report()
-    if not report:
+    evaluations = cluster.evaluations()
+    if not evaluations:
         print("no evaluation finished" + (" before the interruption" if interrupted else ""))
         return
-    from evaluator.report import format_table
-
     print()
-    print(format_table(report["evaluations"]))
-    print(f"\nreport: {cluster.eval_dir / 'report.md'} (and report.json, "
+    print(format_table(evaluations))
+    print(f"\nreport: {cluster.eval_dir / 'report.md'} (and {REPORT_JSON}, "
           f"fig3_collision.png, fig4_reward_per_step.png)")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None

@@ -1,4 +1,4 @@
-# quadnav as a containerised cluster (SPEC §6): one learner, N actors, the evaluator following
+# quadnav as a containerised cluster (docs/design.md §6): one learner, N actors, the evaluator following
 # the learner's checkpoints, and one named volume for the runs. From the repository root:
 #
 #   docker-compose -f deploy/docker-compose.yml up --build            # 2 actors, paper preset
@@ -13,7 +13,7 @@
 # Actor ids: replicas of one service are identical, so each actor takes its id from its own
 # address on the compose network (third and fourth octet: 256 * c + d, unique within the
 # network's /16 or smaller subnet); set ACTOR_ID to choose one yourself.
-# tests/test_deploy.py runs each service's command natively, so this file cannot drift from
+# tests/cluster/test_compose.py runs each service's command natively, so this file cannot drift from
 # the code.
 
 x-quadnav: &quadnav

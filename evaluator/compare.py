@@ -21,12 +21,13 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from evaluator.report import PROTOCOL_KEYS, load_evaluations
+from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
+from evaluator.report import load_evaluations, markdown_table
 
 COMPARED = tuple(k for k in PROTOCOL_KEYS if k not in ("camera", "max_steps"))
 """The report's protocol, less what each checkpoint flies with from its own training."""
-METRICS = ("collision_rate", "success_rate", "timeout_rate", "reward_per_step_mean",
-           "reward_per_step_stderr", "steps_mean")
+Series = dict[str, list[list[Evaluation]]]
+"""label -> one list of evaluations (by training flights) per run."""
 COLORS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
 
@@ -37,49 +38,50 @@ def _labelled(text: str) -> tuple[str, Path]:
     return label, Path(path)
 
 
-def load_series(pairs: list[tuple[str, Path]]) -> dict[str, list[list[dict[str, Any]]]]:
+def load_series(pairs: list[tuple[str, Path]]) -> Series:
     """label -> one list of evaluations (by training flights) per directory given."""
-    series: dict[str, list[list[dict[str, Any]]]] = defaultdict(list)
+    series: Series = defaultdict(list)
     for label, path in pairs:
         evaluations = load_evaluations(path)
         if not evaluations:
             raise ValueError(f"{path}: no report.json with evaluations")
-        series[label].append(sorted(evaluations, key=lambda e: e["flights_trained"]))
+        series[label].append(sorted(evaluations, key=lambda e: e.flights_trained))
     return dict(series)
 
 
-def check_protocol(*groups: dict[str, list[list[dict[str, Any]]]]) -> dict[str, Any]:
+def check_protocol(*groups: Series) -> dict[str, Any]:
     """The shared protocol of every evaluation, or `ValueError` naming the odd one out."""
     seen: dict[str, Any] | None = None
     for group in groups:
         for label, runs in group.items():
             for run in runs:
                 for e in run:
-                    protocol = {k: e[k] for k in COMPARED}
+                    protocol = {k: getattr(e, k) for k in COMPARED}
                     if seen is None:
                         seen = protocol
                     elif protocol != seen:
-                        raise ValueError(f"{label} ({e['checkpoint']}): protocol {protocol} "
+                        raise ValueError(f"{label} ({e.checkpoint}): protocol {protocol} "
                                          f"differs from {seen}")
     if seen is None:
         raise ValueError("nothing to compare")
     return seen
 
 
-def by_flights(runs: list[list[dict[str, Any]]], key: str) -> dict[int, list[float]]:
+def by_flights(runs: list[list[Evaluation]], key: str) -> dict[int, list[float]]:
     """training flights -> the value of `key` in each run that has that checkpoint."""
     out: dict[int, list[float]] = defaultdict(list)
     for run in runs:
         for e in run:
-            out[e["flights_trained"]].append(float(e[key]))
+            out[e.flights_trained].append(float(getattr(e, key)))
     return dict(sorted(out.items()))
 
 
-def markdown_table(series: dict[str, list[list[dict[str, Any]]]],
-                   baselines: dict[str, list[list[dict[str, Any]]]]) -> str:
+COLUMNS = ("configuration", "flights trained", "runs", "collision %", "success %",
+           "timeout %", "reward/step ± SE", "mean steps")
+
+
+def comparison_table(series: Series, baselines: Series) -> str:
     """Rows per (label, training flights): mean over runs, and the range when several."""
-    head = ("| configuration | flights trained | runs | collision % | success % | timeout % "
-            "| reward/step ± SE | mean steps |\n|---|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
 
     def cell(values: list[float], scale: float = 100.0, fmt: str = ".1f") -> str:
@@ -90,20 +92,19 @@ def markdown_table(series: dict[str, list[list[dict[str, Any]]]],
 
     for group in (baselines, series):
         for label, runs in group.items():
-            columns = {k: by_flights(runs, k) for k in METRICS}
+            columns = {k: by_flights(runs, k) for k in METRIC_KEYS}
             for flights in columns["collision_rate"]:
-                c = {k: columns[k][flights] for k in METRICS}
+                c = {k: columns[k][flights] for k in METRIC_KEYS}
                 se = statistics.fmean(c["reward_per_step_stderr"])
                 reward = f"{cell(c['reward_per_step_mean'], 1.0, '+.3f')} ± {se:.3f}"
-                rows.append(f"| {label} | {flights} | {len(c['collision_rate'])} "
-                            f"| {cell(c['collision_rate'])} | {cell(c['success_rate'])} "
-                            f"| {cell(c['timeout_rate'])} | {reward} "
-                            f"| {statistics.fmean(c['steps_mean']):.1f} |")
-    return "\n".join([head, *rows])
+                rows.append((label, str(flights), str(len(c["collision_rate"])),
+                             cell(c["collision_rate"]), cell(c["success_rate"]),
+                             cell(c["timeout_rate"]), reward,
+                             f"{statistics.fmean(c['steps_mean']):.1f}"))
+    return "\n".join(markdown_table(COLUMNS, rows))
 
 
-def plot(series: dict[str, list[list[dict[str, Any]]]],
-         baselines: dict[str, list[list[dict[str, Any]]]], protocol: dict[str, Any],
+def plot(series: Series, baselines: Series, protocol: dict[str, Any],
          out: Path) -> list[Path]:
     import matplotlib
 
@@ -130,10 +131,10 @@ def plot(series: dict[str, list[list[dict[str, Any]]]],
                                 [max(v) * scale for v in values.values()], color=color,
                                 alpha=0.15)
             if key == "reward_per_step_mean" and len(runs) == 1:
-                se = [e["reward_per_step_stderr"] for e in runs[0]]
+                se = [e.reward_per_step_stderr for e in runs[0]]
                 ax.errorbar(xs, means, yerr=se, fmt="none", ecolor=color, capsize=3)
         for (label, runs), style in zip(baselines.items(), ("--", ":", "-."), strict=False):
-            value = statistics.fmean(float(run[0][key]) for run in runs) * scale
+            value = statistics.fmean(float(getattr(run[0], key)) for run in runs) * scale
             ax.axhline(value, color="0.35", linestyle=style, linewidth=1.2,
                        label=f"{label} ({value:.0f}%)" if scale == 100 else
                        f"{label} ({value:+.2f})")
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as e:
         print(f"compare: error: {e}", file=sys.stderr)
         return 2
-    print(markdown_table(series, baselines))
+    print(comparison_table(series, baselines))
     for path in plot(series, baselines, protocol, args.out):
         print(f"wrote {path}")
     return 0

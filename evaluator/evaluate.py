@@ -1,4 +1,4 @@
-"""One evaluation, end to end: fly a policy's test flights, add them to a report (SPEC §4).
+"""One evaluation, end to end: fly a policy's test flights, add them to a report.
 
 Shared by `evaluator --ckpt`/`--baseline` (`evaluator.main`) and `evaluator --follow`
 (`evaluator.follow`), so both write exactly the same report format.
@@ -11,9 +11,9 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from evaluator import report
+from evaluator.metrics import Evaluation
 from evaluator.policy import Policy
 from evaluator.protocol import FlightSettings, run_flights
 
@@ -27,7 +27,7 @@ class EvalOptions:
     flights: int = 1000
     """Test flights per checkpoint (paper §IV-A: 1000)."""
     workers: int = 1
-    """Worker processes (SPEC §4: use the machine)."""
+    """Worker processes (one per core uses the machine)."""
     split: str = "test"
     """Places to fly (paper §IV-A: where the quadcopter has not flown before)."""
     scene: str | None = None
@@ -53,10 +53,10 @@ class EvalOptions:
 
 
 def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,
-             stop: threading.Event | None = None) -> list[dict[str, Any]]:
+             stop: threading.Event | None = None) -> tuple[Evaluation, list[Evaluation]]:
     """Fly `policy`'s test flights, merge the result into `out_dir`'s report and rewrite it.
 
-    Returns the report's evaluations (flights-trained order). Raises
+    Returns the new evaluation and all of the report's (flights-trained order). Raises
     `protocol.EvaluationInterrupted` (nothing written) when `stop` is set meanwhile.
     """
     settings = options.settings_for(policy)
@@ -72,14 +72,9 @@ def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,
                                         elapsed_s=time.monotonic() - start)
     evaluations = report.merge(report.load_evaluations(out_dir), evaluation)
     report.write_report(out_dir, evaluations)
+    e = evaluation
     log.info("%s: %d flights, collision %.1f %%, success %.1f %%, reward/step %+.3f ± %.3f "
-             "(%.2f flights/s)", label, evaluation["flights"],
-             100 * evaluation["collision_rate"], 100 * evaluation["success_rate"],
-             evaluation["reward_per_step_mean"], evaluation["reward_per_step_stderr"],
-             evaluation["flights_per_s"])
-    return evaluations
-
-
-def find_evaluation(evaluations: list[dict[str, Any]], name: str) -> dict[str, Any]:
-    """The evaluation of checkpoint `name` (a resolved path or ``baseline:<name>``)."""
-    return next(e for e in evaluations if e["checkpoint"] == name)
+             "(%.2f flights/s)", label, e.flights, 100 * e.collision_rate,
+             100 * e.success_rate, e.reward_per_step_mean, e.reward_per_step_stderr,
+             e.flights_per_s)
+    return evaluation, evaluations

@@ -1,4 +1,4 @@
-"""`evaluator --follow`: test each checkpoint of a running learner as it appears (SPEC §4).
+"""`evaluator --follow`: test each checkpoint of a running learner as it appears.
 
 The learner writes `RUN_DIR/checkpoints/flights-NNNNNN.pt` every 100 training flights
 (paper §IV-A) and announces it on `ns/checkpoints`. The follower:
@@ -28,18 +28,19 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from common import keys, wire
 from common.contracts import Closeable, Transport
+from common.protocol import routes, wire
+from common.protocol.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
+from common.runtime import RateLimitedLog
 from evaluator import report
-from evaluator.evaluate import EvalOptions, evaluate, find_evaluation
-from evaluator.metrics import METRIC_KEYS
+from evaluator.evaluate import EvalOptions, evaluate
+from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
 from evaluator.policy import from_checkpoint
 from evaluator.protocol import EvaluationInterrupted
-from learner.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
 
 log = logging.getLogger("quadnav.evaluator")
 
-#: The metrics an `EvalReport` carries (SPEC §4), as floats.
+#: The metrics an `EvalReport` carries, as floats.
 REPORT_METRICS = (*METRIC_KEYS, "flights")
 _FLIGHTS_IN_NAME = re.compile(r"^flights-(\d+)\.pt$")
 FRESH_S = 2.0
@@ -56,14 +57,14 @@ class FollowStats:
 
 
 class Follower:
-    """Evaluates a run directory's checkpoints as they come; `run(stop)` until `stop` is set."""
+    """A `common.contracts.Role` that evaluates a run directory's checkpoints as they come."""
 
     def __init__(self, run_dir: str | Path, out_dir: str | Path, options: EvalOptions,
-                 transport: Transport, *, namespace: str = keys.DEFAULT_NAMESPACE,
+                 transport: Transport, *, namespace: str = routes.DEFAULT_NAMESPACE,
                  poll_interval: float = 5.0) -> None:
         self.run_dir, self.out_dir = Path(run_dir), Path(out_dir)
         self.options, self.transport = options, transport
-        self.ns = keys.check_namespace(namespace)
+        self.ns = routes.check_namespace(namespace)
         self.poll_interval = poll_interval
         self.stats = FollowStats()
         self._lock = threading.Lock()
@@ -71,35 +72,40 @@ class Follower:
         self._wake = threading.Event()
         self._seen: dict[Path, tuple[int, int, int]] = {}  # file signature when last looked at
         self._retry_soon = False
+        self._log = RateLimitedLog(log)
+        self._handles: list[Closeable] = []
 
-    def run(self, stop: threading.Event) -> None:
-        handles: list[Closeable] = [
-            self.transport.subscribe(keys.checkpoints(self.ns), self._on_announcement),
-            self.transport.declare_token(keys.alive_evaluator(self.ns)),
+    def start(self) -> None:
+        t, ns = self.transport, self.ns
+        self._handles += [
+            routes.CHECKPOINTS.subscribe(t, ns, self._on_announcement, self._on_rejected),
+            routes.ALIVE_EVALUATOR.declare(t, ns),
         ]
         log.info("following %s (announcements on %s, polling every %g s)", self.run_dir,
-                 keys.checkpoints(self.ns), self.poll_interval)
-        try:
-            while not stop.is_set():
-                self._catch_up(stop)
-                self._wait(stop)
-        finally:
-            for handle in reversed(handles):
-                handle.close()
+                 routes.CHECKPOINTS.key(ns), self.poll_interval)
+
+    def run(self, stop: threading.Event) -> None:
+        """Evaluate checkpoints until `stop` is set."""
+        while not stop.is_set():
+            self._catch_up(stop)
+            self._wait(stop)
         log.info("stopped: %s", self.stats)
+
+    def close(self) -> None:
+        for handle in reversed(self._handles):
+            handle.close()
+        self._handles.clear()
 
     # --- finding checkpoints --------------------------------------------------------------
 
-    def _on_announcement(self, _key: str, payload: bytes) -> None:
-        try:
-            msg = wire.decode_checkpoint(payload)
-        except wire.WireError as e:
-            with self._lock:
-                self.stats.announcements_rejected += 1
-                n = self.stats.announcements_rejected
-            if n <= 3 or n % 100 == 0:  # rate-limited: a flood must not flood the log
-                log.warning("malformed checkpoint announcement dropped (%d so far): %s", n, e)
-            return
+    def _on_rejected(self, rejected: routes.Rejected) -> None:
+        with self._lock:
+            self.stats.announcements_rejected += 1
+            n = self.stats.announcements_rejected
+        self._log.warning("announcement", "malformed checkpoint announcement dropped (%d so "
+                          "far): %s", n, rejected.error)
+
+    def _on_announcement(self, msg: wire.CheckpointAnnouncement) -> None:
         path = Path(msg.path)
         if not path.is_file():
             path = checkpoint_dir(self.run_dir) / path.name
@@ -155,26 +161,25 @@ class Follower:
                 log.error("%s", e)
                 continue
             settings = self.options.settings_for(policy)
-            wanted = report.protocol_of(self.options.flights, settings)
-            if any(e.get("checkpoint") == policy.name
-                   and e.get("weights_version") == policy.weights_version
-                   and report.same_protocol(e, wanted)
-                   for e in report.load_evaluations(self.out_dir)):
+            wanted = {"flights": self.options.flights,
+                      **{k: getattr(settings, k) for k in PROTOCOL_KEYS if k != "flights"}}
+            if any(e.checkpoint == policy.name and e.weights_version == policy.weights_version
+                   and e.protocol() == wanted for e in report.load_evaluations(self.out_dir)):
                 continue  # already in the report (a restarted evaluator resumes)
             try:
-                evaluations = evaluate(policy, self.options, self.out_dir, stop)
+                evaluation, _ = evaluate(policy, self.options, self.out_dir, stop)
             except EvaluationInterrupted:
                 log.info("%s: evaluation abandoned", path.name)
                 del self._seen[path]
                 return
             self.stats.evaluated += 1
-            self._publish(find_evaluation(evaluations, policy.name))
+            self._publish(evaluation)
 
-    def _publish(self, evaluation: dict) -> None:
-        msg = wire.EvalReport(checkpoint=evaluation["checkpoint"],
-                              flights_trained=evaluation["flights_trained"],
-                              metrics={k: float(evaluation[k]) for k in REPORT_METRICS})
+    def _publish(self, evaluation: Evaluation) -> None:
+        msg = wire.EvalReport(checkpoint=evaluation.checkpoint,
+                              flights_trained=evaluation.flights_trained,
+                              metrics={k: float(getattr(evaluation, k)) for k in REPORT_METRICS})
         try:
-            self.transport.publish(keys.eval_reports(self.ns), wire.encode(msg), block=True)
+            routes.EVAL_REPORTS.publish(self.transport, self.ns, msg)
         except Exception as e:  # the report is on disk whatever the network does
             log.warning("evaluation report not published: %s", e)

@@ -1,4 +1,4 @@
-"""`evaluator`: the paper's test-flight protocol on checkpoints or baselines (SPEC §4, §5).
+"""`evaluator`: the paper's test-flight protocol on checkpoints or baselines (docs/design.md §4).
 
     evaluator --ckpt RUN_DIR/checkpoints/flights-000100.pt   # one checkpoint
     evaluator --ckpt RUN_DIR                                 # all of RUN_DIR's checkpoints
@@ -22,35 +22,17 @@ import threading
 from pathlib import Path
 
 from common import cli
-from common.scene import load_scene
+from common.contracts import run_role
+from common.protocol.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
+from common.sim.scene import SPLITS, load_scene
+from common.spec import CAMERA_MODES, MAX_STEPS
 from evaluator import report
 from evaluator.evaluate import EvalOptions, evaluate
+from evaluator.metrics import Evaluation
 from evaluator.policy import BASELINES, baseline, from_checkpoint
 from evaluator.protocol import EvaluationInterrupted
-from learner.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
 
 log = logging.getLogger("quadnav.evaluator")
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _probability(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {value}")
-    return value
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -64,21 +46,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     what.add_argument("--follow", action="store_true",
                       help="evaluate each checkpoint of --run-dir as the learner writes it")
     parser.add_argument("--run-dir", type=Path, metavar="DIR", help="the run to --follow")
-    parser.add_argument("--flights", type=_positive, default=1000,
+    parser.add_argument("--flights", type=cli.positive_int, default=1000,
                         help="test flights per checkpoint (default 1000, paper §IV-A)")
-    parser.add_argument("--workers", type=_positive, default=len(os.sched_getaffinity(0)),
+    parser.add_argument("--workers", type=cli.positive_int, default=len(os.sched_getaffinity(0)),
                         help="worker processes (default: one per CPU core)")
-    parser.add_argument("--split", choices=("train", "test"), default="test",
+    parser.add_argument("--split", choices=SPLITS, default="test",
                         help="places to fly (default test: never flown in training)")
     parser.add_argument("--scene", metavar="FILE", help="fly this scene file instead")
-    parser.add_argument("--seed", type=_seed, default=0,
+    parser.add_argument("--seed", type=cli.non_negative_int, default=0,
                         help="flight i is seeded from (seed, i) (default 0)")
-    parser.add_argument("--epsilon", type=_probability, default=0.0,
+    parser.add_argument("--epsilon", type=cli.probability, default=0.0,
                         help="ε of the test flights (default 0: greedy; e.g. 0.001)")
-    parser.add_argument("--camera", choices=("default", "fast"),
+    parser.add_argument("--camera", choices=CAMERA_MODES,
                         help="camera mode (default: the checkpoint's training camera)")
-    parser.add_argument("--max-steps", type=_positive,
-                        help="step limit (default: the checkpoint's training limit, else 150)")
+    parser.add_argument("--max-steps", type=cli.positive_int,
+                        help="step limit (default: the checkpoint's training limit, else "
+                             f"{MAX_STEPS})")
     parser.add_argument("--out", type=Path, metavar="DIR", help="where the report goes")
     parser.add_argument("--poll-interval", type=float, default=5.0, metavar="S",
                         help="--follow: list the run directory every S seconds (default 5)")
@@ -152,10 +135,10 @@ def main(argv: list[str] | None = None) -> None:
             except CheckpointError as e:
                 raise cli.UserError(str(e)) from None
         _make_folder(out)  # only now: a refused checkpoint leaves nothing behind
-        evaluations: list[dict] = []
+        evaluations: list[Evaluation] = []
         for policy in policies:
             try:
-                evaluations = evaluate(policy, options, out, stop)
+                _, evaluations = evaluate(policy, options, out, stop)
             except EvaluationInterrupted:
                 print("evaluator: interrupted; the report keeps the finished evaluations",
                       file=sys.stderr)
@@ -173,7 +156,7 @@ def _follow(args: argparse.Namespace, options: EvalOptions, out: Path,
     with cli.open_transport(args) as transport:
         follower = Follower(args.run_dir, out, options, transport, namespace=args.namespace,
                             poll_interval=args.poll_interval)
-        follower.run(stop)
+        run_role(follower, stop)
     evaluations = report.load_evaluations(out)
     if evaluations:
         _print_table(evaluations, out)
@@ -187,7 +170,7 @@ def _make_folder(out: Path) -> None:
         raise cli.UserError(f"cannot create the report folder {out}: {e.strerror}") from None
 
 
-def _print_table(evaluations: list[dict], out: Path) -> None:
+def _print_table(evaluations: list[Evaluation], out: Path) -> None:
     print(report.format_table(evaluations))
     print(f"\nreport: {out / report.REPORT_JSON} (and report.md, {report.FIG3}, {report.FIG4})")
 

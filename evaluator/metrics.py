@@ -1,7 +1,8 @@
-"""What one test flight yields, and the per-checkpoint metrics of paper §IV (SPEC §4).
+"""What test flights yield: one flight's result, the metrics of paper §IV, the record of one
+evaluation (docs/design.md §4).
 
-Pure functions of plain data, so the maths is unit-tested on hand-made flights
-(`tests/test_evaluator.py`), like the TD loss (STYLE.md §2).
+Pure functions of plain data, so the maths is unit-tested on hand-made flights, like the TD
+loss.
 
 - **collision rate**: the share of flights that ended in a collision (paper §IV-C, Fig. 3;
   "collision percentage refers to how many flights that has happened collision");
@@ -15,10 +16,14 @@ Pure functions of plain data, so the maths is unit-tested on hand-made flights
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
+
+from common.spec import DEFAULT_CAMERA, MAX_STEPS
 
 Outcome = Literal["collision", "goal", "timeout"]
 OUTCOMES: tuple[Outcome, ...] = ("collision", "goal", "timeout")
@@ -50,7 +55,7 @@ class FlightResult:
 
 
 def compute_metrics(flights: Sequence[FlightResult]) -> dict[str, float]:
-    """The SPEC §4 metrics of a set of test flights (see the module docstring)."""
+    """The metrics of a set of test flights (see the module docstring), `METRIC_KEYS`."""
     n = len(flights)
     if n == 0:
         raise ValueError("no flights to summarise")
@@ -70,3 +75,68 @@ def compute_metrics(flights: Sequence[FlightResult]) -> dict[str, float]:
         "reward_per_step_stderr": stderr,
         "steps_mean": math.fsum(f.steps for f in flights) / n,
     }
+
+
+#: Evaluations are comparable (one curve) only when these agree.
+PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", "camera", "max_steps")
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One policy's test flights: one entry of `report.json`, in its order. The first fields
+    are the report's required keys (rates are fractions in [0, 1]); `PROTOCOL_KEYS` say how
+    the flights were flown; the last say where the policy came from and how fast it flew."""
+
+    checkpoint: str
+    """The checkpoint's resolved path, or ``baseline:<name>``."""
+    flights_trained: int
+    flights: int
+    split: str
+    seed: int
+    epsilon: float
+    collision_rate: float
+    success_rate: float
+    timeout_rate: float
+    reward_per_step_mean: float
+    reward_per_step_stderr: float
+    steps_mean: float
+    scene: str | None = None
+    camera: str = DEFAULT_CAMERA
+    max_steps: int = MAX_STEPS
+    weights_version: int = -1
+    env_steps: int = 0
+    workers: int = 1
+    elapsed_s: float = 0.0
+    flights_per_s: float = 0.0
+
+    @property
+    def label(self) -> str:
+        """The checkpoint's file name, or ``baseline:<name>``."""
+        return self.checkpoint if self.is_baseline else Path(self.checkpoint).name
+
+    @property
+    def is_baseline(self) -> bool:
+        return self.checkpoint.startswith("baseline:")
+
+    def protocol(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in PROTOCOL_KEYS}
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Evaluation:
+        """From a report's JSON; unknown keys are ignored, a missing required one or a
+        wrong type is a `ValueError`."""
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        try:
+            evaluation = cls(**{k: v for k, v in data.items() if k in known})
+        except TypeError as e:
+            raise ValueError(f"not an evaluation: {e}") from None
+        for name in (*METRIC_KEYS, "epsilon"):
+            value = getattr(evaluation, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"evaluation field {name} must be a number, not {value!r}")
+        if not isinstance(evaluation.checkpoint, str):
+            raise ValueError(f"evaluation checkpoint must be a string: {evaluation.checkpoint!r}")
+        return evaluation

@@ -1,13 +1,13 @@
-"""What flies the test flights: a checkpoint's value network, or a baseline (SPEC §4).
+"""What flies the test flights: a checkpoint's value network, or a baseline.
 
 A `Policy` is plain, picklable data (named float32 arrays, as on the wire) so it can be handed
 to `spawn`ed worker processes. Loading a checkpoint checks everything a worker would trip on
 later -- readable file, a state dict that fits `QNetwork` exactly, finite weights, a sane
-camera and step limit -- so a bad file fails once, up front, with one line naming it (SPEC §5),
+camera and step limit -- so a bad file fails once, up front, with one line naming it,
 instead of as a traceback from a worker.
 
-Baselines (SPEC §4): `navigator` takes action 12 ("go forward": DQN turn 0, level) at every
-step, i.e. the navigator alone; `untrained` is a freshly initialised `QNetwork` (seeded, so
+Baselines (docs/design.md §4): `navigator` takes action 12 ("go forward": DQN turn 0, level)
+at every step, i.e. the navigator alone; `untrained` is a freshly initialised `QNetwork` (seeded, so
 every worker and every run flies the same untrained network).
 """
 
@@ -20,15 +20,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.config import TrainConfig
 from common.network import QNetwork, load_named_arrays, named_arrays
-from learner.checkpoint import CheckpointError, load_checkpoint
+from common.protocol.checkpoint import CheckpointError, load_checkpoint
+from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera
 
 BASELINES = ("navigator", "untrained")
-DEFAULT_CAMERA = TrainConfig.camera
-"""Camera of baselines (and of checkpoints whose config lacks one): the paper's 256x144."""
-MAX_STEPS = TrainConfig.max_steps
-"""Step limit of baselines (and of checkpoints whose config lacks one): 150 (SPEC §1)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,7 +53,8 @@ class Policy:
 
 
 def baseline(name: str, seed: int = 0) -> Policy:
-    """The `navigator` or `untrained` baseline, default camera and 150 steps (SPEC §1)."""
+    """The `navigator` or `untrained` baseline, with the default camera and step limit (the
+    ones of checkpoints whose config lacks them, too)."""
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})")
     weights = None
@@ -109,9 +106,10 @@ def _trained_env(path: Path, config: Any) -> tuple[str, int]:
     config = config if isinstance(config, dict) else {}
     camera = config.get("camera", DEFAULT_CAMERA)
     max_steps = config.get("max_steps", MAX_STEPS)
-    if camera not in ("default", "fast"):
-        raise CheckpointError(f"{path}: config camera must be 'default' or 'fast', "
-                              f"got {camera!r}")
+    try:
+        check_camera(camera)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: config {e}") from None
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise CheckpointError(f"{path}: config max_steps must be an int >= 1, got {max_steps!r}")
     return camera, max_steps

@@ -1,4 +1,4 @@
-"""The paper's test-flight protocol (paper §IV-A, SPEC §4), spread over worker processes.
+"""The paper's test-flight protocol (paper §IV-A, docs/design.md §4), spread over worker processes.
 
 A test phase flies `flights` flights (1000 in the paper) on places never used in training
 (`split="test"`) with ε = 0: the network's greedy action at every step (our choice; a small ε
@@ -13,7 +13,7 @@ included), so `--workers 2` gives exactly the numbers of `--workers 1`. Workers 
 PyTorch on one thread (`torch.set_num_threads(1)`), the single-threaded kernels being the same
 everywhere.
 
-**Workers** are `spawn`ed processes (never `fork`: the parent may hold a Zenoh session, SPEC §3),
+**Workers** are `spawn`ed processes (never `fork`: the parent may hold a Zenoh session),
 each with its own PyBullet env and network, fed chunks of flight indices. One worker flies
 in-process (no start-up cost). Batched inference over several envs per worker was measured
 and does not pay here: on this 2-core machine one forward pass costs 1.46 ms for one stack and
@@ -35,13 +35,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.actions import FORWARD, NUM_ACTIONS
 from common.network import QNetwork, greedy_actions
+from common.spec import DEFAULT_CAMERA, FORWARD, MAX_STEPS, NUM_ACTIONS
 from evaluator.metrics import FlightResult
 from evaluator.policy import Policy
 
 if TYPE_CHECKING:  # pybullet prints a banner on stderr when imported: only workers import it,
-    from common.env import QuadNavEnv  # so a bad checkpoint's error stays one line (SPEC §5)
+    from common.sim.env import QuadNavEnv  # so a bad checkpoint's error stays one line
 
 MAX_CHUNK = 10
 """Flights per worker task at most: small enough for a smooth progress bar and a quick stop."""
@@ -59,9 +59,9 @@ class FlightSettings:
     """Places to fly: "test" never appear in training (paper §IV-A)."""
     scene: str | None = None
     """A scene file to fly instead of procedural places."""
-    camera: str = "default"
+    camera: str = DEFAULT_CAMERA
     """Camera mode; the evaluator defaults it to the checkpoint's training camera."""
-    max_steps: int = 150
+    max_steps: int = MAX_STEPS
     """Step limit; the evaluator defaults it to the checkpoint's training limit."""
     epsilon: float = 0.0
     """Chance of a uniformly random action per step (our choice: 0, greedy)."""
@@ -101,7 +101,7 @@ class _Worker:
     """One env and one network, flying chunks of flights."""
 
     def __init__(self, settings: FlightSettings, policy: Policy) -> None:
-        from common.env import QuadNavEnv
+        from common.sim.env import QuadNavEnv
 
         self.settings = settings
         self.env = QuadNavEnv(split=settings.split, scene=settings.scene,
@@ -176,7 +176,7 @@ def _results(policy: Policy, settings: FlightSettings, flights: int, workers: in
             worker.close()
             torch.set_num_threads(threads)
         return
-    context = multiprocessing.get_context("spawn")  # never fork (Zenoh, SPEC §3)
+    context = multiprocessing.get_context("spawn")  # never fork after zenoh.open
     pool = context.Pool(min(workers, len(tasks)), _init_worker, (settings, policy))
     try:
         pending = pool.imap_unordered(_run_chunk, tasks)

@@ -1,10 +1,9 @@
-"""The evaluation report: `report.json`, `report.md`, the paper's Fig. 3 and Fig. 4 (SPEC §4).
+"""The evaluation report: `report.json`, `report.md`, the paper's Fig. 3 and Fig. 4.
 
-One *evaluation* is a flat dict: the SPEC §4 keys (`checkpoint`, `flights_trained`, `flights`,
-`split`, the rates, reward per step ± standard error, `steps_mean`, `seed`) plus how it was
-flown and how fast. `report.json` holds the evaluation of the most-trained checkpoint at top
-level -- so the file always has SPEC §4's keys -- and `"evaluations"`: every evaluation of the
-report in flights-trained order (the curves of Fig. 3 and 4).
+An evaluation is a `metrics.Evaluation`. `report.json` holds the evaluation of the
+most-trained checkpoint at top level -- so the file always has the required keys
+(docs/design.md §4) -- and `"evaluations"`: every evaluation of the report in flights-trained
+order (the curves of Fig. 3 and 4).
 
 A report accumulates: evaluating a checkpoint replaces its earlier evaluation and keeps the
 others, as long as they were flown under the same protocol (`PROTOCOL_KEYS`); evaluations
@@ -16,13 +15,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-from evaluator.metrics import FlightResult, compute_metrics
+from common.runtime import atomic_write
+from evaluator.metrics import PROTOCOL_KEYS, Evaluation, FlightResult, compute_metrics
 
 if TYPE_CHECKING:  # keep this module light: a supervisor may import it just to read reports
     from evaluator.policy import Policy
@@ -32,46 +30,29 @@ log = logging.getLogger("quadnav.evaluator")
 
 REPORT_JSON, REPORT_MD = "report.json", "report.md"
 FIG3, FIG4 = "fig3_collision.png", "fig4_reward_per_step.png"
-#: Evaluations are comparable (one curve) only when these agree.
-PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", "camera", "max_steps")
-
-
-def protocol_of(flights: int, settings: FlightSettings) -> dict[str, Any]:
-    """The `PROTOCOL_KEYS` of `flights` test flights flown with `settings`."""
-    return {"flights": flights, "split": settings.split, "scene": settings.scene,
-            "seed": settings.seed, "epsilon": settings.epsilon, "camera": settings.camera,
-            "max_steps": settings.max_steps}
 
 
 def make_evaluation(policy: Policy, settings: FlightSettings, results: Sequence[FlightResult],
-                    *, workers: int, elapsed_s: float) -> dict[str, Any]:
-    """The report entry of one policy's test flights (SPEC §4's keys first)."""
-    protocol = protocol_of(len(results), settings)
-    return {
-        "checkpoint": policy.name,
-        "flights_trained": policy.flights_trained,
-        **{k: protocol[k] for k in ("flights", "split", "seed", "epsilon")},
-        **compute_metrics(results),
-        **{k: protocol[k] for k in ("scene", "camera", "max_steps")},
-        "weights_version": policy.weights_version,
-        "env_steps": policy.env_steps,
-        "workers": workers,
-        "elapsed_s": round(elapsed_s, 3),
-        "flights_per_s": round(len(results) / max(elapsed_s, 1e-9), 3),
-    }
+                    *, workers: int, elapsed_s: float) -> Evaluation:
+    """The report entry of one policy's test flights."""
+    return Evaluation(
+        checkpoint=policy.name, flights_trained=policy.flights_trained, flights=len(results),
+        split=settings.split, seed=settings.seed, epsilon=settings.epsilon,
+        **compute_metrics(results), scene=settings.scene, camera=settings.camera,
+        max_steps=settings.max_steps, weights_version=policy.weights_version,
+        env_steps=policy.env_steps, workers=workers, elapsed_s=round(elapsed_s, 3),
+        flights_per_s=round(len(results) / max(elapsed_s, 1e-9), 3))
 
 
-def load_evaluations(out_dir: str | Path) -> list[dict[str, Any]]:
+def load_evaluations(out_dir: str | Path) -> list[Evaluation]:
     """The evaluations of `out_dir/report.json`; [] when there is none or it is unreadable."""
     path = Path(out_dir) / REPORT_JSON
     try:
         data = json.loads(path.read_text())
-        evaluations = data["evaluations"]
-        if isinstance(evaluations, list) and all(isinstance(e, dict) for e in evaluations):
-            return evaluations
+        return [Evaluation.from_dict(e) for e in data["evaluations"]]
     except FileNotFoundError:
         return []
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         pass
     log.warning("%s is unreadable; starting a new report", path)
     return []
@@ -82,32 +63,27 @@ def is_evaluated(out_dir: str | Path, checkpoint: str | Path,
     """Whether `out_dir/report.json` has an evaluation of `checkpoint` (of that weights
     version, if given): how a supervisor such as `quadnav up` tells the final checkpoint is in."""
     want = str(Path(checkpoint).resolve())
-    return any(e.get("checkpoint") == want and (weights_version is None
-                                                or e.get("weights_version") == weights_version)
+    return any(e.checkpoint == want and weights_version in (None, e.weights_version)
                for e in load_evaluations(out_dir))
 
 
-def same_protocol(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    return all(a.get(k) == b.get(k) for k in PROTOCOL_KEYS)
-
-
-def merge(existing: Iterable[dict[str, Any]], new: dict[str, Any]) -> list[dict[str, Any]]:
+def merge(existing: Iterable[Evaluation], new: Evaluation) -> list[Evaluation]:
     """`existing` with `new` added (replacing the same checkpoint), in flights-trained order."""
     kept, dropped = [], 0
     for e in existing:
-        if e.get("checkpoint") == new["checkpoint"]:
+        if e.checkpoint == new.checkpoint:
             continue
-        if same_protocol(e, new):
+        if e.protocol() == new.protocol():
             kept.append(e)
         else:
             dropped += 1
     if dropped:
         log.warning("dropping %d earlier evaluation(s) flown under another protocol (%s)",
                     dropped, ", ".join(PROTOCOL_KEYS))
-    return sorted([*kept, new], key=lambda e: (e.get("flights_trained", 0), e["checkpoint"]))
+    return sorted([*kept, new], key=lambda e: (e.flights_trained, e.checkpoint))
 
 
-def write_report(out_dir: str | Path, evaluations: Sequence[dict[str, Any]]) -> Path:
+def write_report(out_dir: str | Path, evaluations: Sequence[Evaluation]) -> Path:
     """Write report.json, report.md and the two figures; returns report.json's path."""
     if not evaluations:
         raise ValueError("no evaluations to report")
@@ -115,21 +91,9 @@ def write_report(out_dir: str | Path, evaluations: Sequence[dict[str, Any]]) -> 
     out.mkdir(parents=True, exist_ok=True)
     plot_collision(evaluations, out / FIG3)
     plot_reward_per_step(evaluations, out / FIG4)
-    _atomic_write(out / REPORT_MD, markdown(evaluations))
-    report = {**evaluations[-1], "evaluations": list(evaluations)}
-    return _atomic_write(out / REPORT_JSON, json.dumps(report, indent=2) + "\n")
-
-
-def _atomic_write(path: Path, text: str) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    atomic_write(out / REPORT_MD, markdown(evaluations))
+    report = {**evaluations[-1].to_dict(), "evaluations": [e.to_dict() for e in evaluations]}
+    return atomic_write(out / REPORT_JSON, json.dumps(report, indent=2) + "\n")
 
 
 # --- tables ---------------------------------------------------------------------------------
@@ -138,16 +102,20 @@ _COLUMNS = ("checkpoint", "flights trained", "collision %", "success %", "timeou
             "reward/step ± SE", "mean steps")
 
 
-def _row(e: dict[str, Any]) -> tuple[str, ...]:
-    name = e["checkpoint"]
-    short = name if name.startswith("baseline:") else Path(name).name
-    return (short, str(e["flights_trained"]), f"{100 * e['collision_rate']:.1f}",
-            f"{100 * e['success_rate']:.1f}", f"{100 * e['timeout_rate']:.1f}",
-            f"{e['reward_per_step_mean']:+.3f} ± {e['reward_per_step_stderr']:.3f}",
-            f"{e['steps_mean']:.1f}")
+def _row(e: Evaluation) -> tuple[str, ...]:
+    return (e.label, str(e.flights_trained), f"{100 * e.collision_rate:.1f}",
+            f"{100 * e.success_rate:.1f}", f"{100 * e.timeout_rate:.1f}",
+            f"{e.reward_per_step_mean:+.3f} ± {e.reward_per_step_stderr:.3f}",
+            f"{e.steps_mean:.1f}")
 
 
-def format_table(evaluations: Sequence[dict[str, Any]]) -> str:
+def markdown_table(columns: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    """A Markdown table's lines: the first column left-aligned, the others right-aligned."""
+    return ["| " + " | ".join(columns) + " |", "|---|" + "---:|" * (len(columns) - 1),
+            *("| " + " | ".join(row) + " |" for row in rows)]
+
+
+def format_table(evaluations: Sequence[Evaluation]) -> str:
     """The table printed at the end of a run (aligned plain text)."""
     rows = [_COLUMNS, *(_row(e) for e in evaluations)]
     widths = [max(len(r[i]) for r in rows) for i in range(len(_COLUMNS))]
@@ -158,22 +126,20 @@ def format_table(evaluations: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _protocol_line(e: dict[str, Any]) -> str:
-    where = f"scene {e['scene']}" if e.get("scene") else f"the {e['split']} split"
-    return (f"{e['flights']} flights per checkpoint on {where}, ε = {e['epsilon']:g}, "
-            f"seed {e['seed']}, camera {e['camera']}, step limit {e['max_steps']}")
+def _protocol_line(e: Evaluation) -> str:
+    where = f"scene {e.scene}" if e.scene else f"the {e.split} split"
+    return (f"{e.flights} flights per checkpoint on {where}, ε = {e.epsilon:g}, "
+            f"seed {e.seed}, camera {e.camera}, step limit {e.max_steps}")
 
 
-def markdown(evaluations: Sequence[dict[str, Any]]) -> str:
+def markdown(evaluations: Sequence[Evaluation]) -> str:
     """report.md: the protocol, the table and the figures."""
     lines = ["# quadnav evaluation", "",
-             f"Test-flight protocol (paper §IV, SPEC §4): {_protocol_line(evaluations[-1])}. "
+             f"Test-flight protocol (paper §IV): {_protocol_line(evaluations[-1])}. "
              "A flight ends at the goal, at a collision or at the step limit; reward per step "
              "is each flight's total reward over its steps, averaged over flights, ± its "
              "standard error.", "",
-             "| " + " | ".join(_COLUMNS) + " |",
-             "|---|" + "---:|" * (len(_COLUMNS) - 1)]
-    lines += ["| " + " | ".join(_row(e)) + " |" for e in evaluations]
+             *markdown_table(_COLUMNS, (_row(e) for e in evaluations))]
     lines += ["", f"![collision % vs training flights (paper Fig. 3)]({FIG3})", "",
               f"![reward per step ± SE vs training flights (paper Fig. 4)]({FIG4})", ""]
     return "\n".join(lines)
@@ -193,12 +159,12 @@ def _axes(title: str, ylabel: str):
     return plt, fig, ax
 
 
-def _finish(plt, fig, ax, evaluations: Sequence[dict[str, Any]], path: Path) -> None:
-    xs = sorted({e["flights_trained"] for e in evaluations})
+def _finish(plt, fig, ax, evaluations: Sequence[Evaluation], path: Path) -> None:
+    xs = sorted({e.flights_trained for e in evaluations})
     if len(xs) <= 12:
         ax.set_xticks(xs)
-    if all(e["checkpoint"].startswith("baseline:") for e in evaluations):
-        ax.set_xticks(xs, [" / ".join(e["checkpoint"] for e in evaluations)])
+    if all(e.is_baseline for e in evaluations):
+        ax.set_xticks(xs, [" / ".join(e.checkpoint for e in evaluations)])
     lo, hi = xs[0], xs[-1]
     pad = max((hi - lo) * 0.08, 0.5 if hi == lo else 0)
     ax.set_xlim(lo - pad, hi + pad)
@@ -209,11 +175,11 @@ def _finish(plt, fig, ax, evaluations: Sequence[dict[str, Any]], path: Path) -> 
     plt.close(fig)
 
 
-def plot_collision(evaluations: Sequence[dict[str, Any]], path: Path) -> None:
+def plot_collision(evaluations: Sequence[Evaluation], path: Path) -> None:
     """Collision % per checkpoint vs training flights (paper Fig. 3)."""
     plt, fig, ax = _axes("Collision percentage in test flights (paper Fig. 3)", "collision %")
-    xs = [e["flights_trained"] for e in evaluations]
-    ys = [100 * e["collision_rate"] for e in evaluations]
+    xs = [e.flights_trained for e in evaluations]
+    ys = [100 * e.collision_rate for e in evaluations]
     ax.plot(xs, ys, "o-", color="tab:red")
     for x, y in zip(xs, ys, strict=True):
         ax.annotate(f"{y:.0f}%", (x, y), textcoords="offset points", xytext=(0, 7),
@@ -222,13 +188,13 @@ def plot_collision(evaluations: Sequence[dict[str, Any]], path: Path) -> None:
     _finish(plt, fig, ax, evaluations, path)
 
 
-def plot_reward_per_step(evaluations: Sequence[dict[str, Any]], path: Path) -> None:
+def plot_reward_per_step(evaluations: Sequence[Evaluation], path: Path) -> None:
     """Average reward per step ± standard error vs training flights (paper Fig. 4)."""
     plt, fig, ax = _axes("Average reward per step in test flights (paper Fig. 4)",
                          "reward per step (mean ± SE)")
-    xs = [e["flights_trained"] for e in evaluations]
-    ys = [e["reward_per_step_mean"] for e in evaluations]
-    se = [e["reward_per_step_stderr"] for e in evaluations]
+    xs = [e.flights_trained for e in evaluations]
+    ys = [e.reward_per_step_mean for e in evaluations]
+    se = [e.reward_per_step_stderr for e in evaluations]
     ax.errorbar(xs, ys, yerr=se, fmt="o-", color="tab:blue", ecolor="0.3", capsize=4)
     for x, y, e in zip(xs, ys, se, strict=True):
         ax.annotate(f"{y:+.2f}", (x, y + e), textcoords="offset points", xytext=(0, 6),

@@ -1,9 +1,10 @@
-"""The DQN maths as pure functions of tensors (STYLE §2), unit-tested on hand-made batches.
+"""The DQN maths as pure functions of tensors, unit-tested on hand-made batches.
 
 Paper §III-F, eq. (5): loss = (y - Q(s, a))^2 with y = R + gamma * max_a' Q_target(s', a'),
-or y = R at a terminal state. Options of the `improved` preset (SPEC §2): Double DQN targets
-(van Hasselt et al. 2016), the Huber loss, n-step returns (the discount is then gamma^k per
-sample, k the steps actually summed, so the replay computes it and the loss just uses it).
+or y = R at a terminal state. Options of the `improved` preset (docs/design.md §2.2): Double
+DQN targets (van Hasselt et al. 2016), the Huber loss, n-step returns (the discount is then
+gamma^k per sample, k the steps actually summed, so the replay computes it and the loss just
+uses it).
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ def td_targets(
 
     a* = argmax_a Q_target(s', a) (paper eq. 5), or argmax_a Q_online(s', a) when
     `next_q_online` is given (Double DQN). `done` is 1.0 only for termination: a truncated
-    episode bootstraps (SPEC §1), so the replay stores done = 0 for it. `discount` is the
-    per-sample gamma^k of an n-step return.
+    episode bootstraps (docs/design.md §1.6), so the replay stores done = 0 for it.
+    `discount` is the per-sample gamma^k of an n-step return.
     """
     batch = reward.shape[0]
     if next_q_target.ndim != 2 or next_q_target.shape[0] != batch:

@@ -1,4 +1,4 @@
-"""`learner`: the learner process (SPEC §3, §5).
+"""`learner`: the learner process (docs/design.md §3.5, §5).
 
     learner --run-dir runs/exp1 --listen tcp/0.0.0.0:7447 [--preset paper] [--resume]
 
@@ -14,7 +14,8 @@ import logging
 import torch
 
 from common import cli
-from learner.checkpoint import CheckpointError
+from common.contracts import run_role
+from common.protocol.checkpoint import CheckpointError
 from learner.service import Learner
 
 
@@ -26,7 +27,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--resume", action="store_true",
                         help="continue from the run directory's latest checkpoint")
     parser.add_argument("--seed", type=int, default=0, help="network initialisation seed")
-    parser.add_argument("--torch-threads", type=int, default=1,
+    parser.add_argument("--torch-threads", type=cli.positive_int, default=1,
                         help="intra-op threads for training (default 1: actors need the rest)")
     cli.add_common_args(parser)
     return parser.parse_args(argv)
@@ -46,11 +47,7 @@ def main(argv: list[str] | None = None) -> None:
                                   resume=args.resume, seed=args.seed)
             except CheckpointError as e:
                 raise cli.UserError(str(e)) from None
-            learner.start()
-            try:
-                learner.run(stop)
-            finally:
-                learner.close()
+            run_role(learner, stop)
             stats = learner.stats()
         logging.getLogger("quadnav").info("learner done: %s", json.dumps(
             {k: stats[k] for k in ("flights", "env_steps", "updates", "weights_version",

@@ -1,14 +1,15 @@
 """The learner's experience replay (paper §III-F): bounded, preallocated, frames stored once.
 
-Actors send each new 80x80 frame once (SPEC §3); this buffer keeps every frame once in a ring
-and each transition keeps the ring slots of its obs and next_obs stacks, so a stack is rebuilt
-by indexing instead of being stored twice per transition (8x less memory than (obs, next_obs)).
+Actors send each new 80x80 frame once (`common.protocol.wire`); this buffer keeps every frame
+once in a ring and each transition keeps the ring slots of its obs and next_obs stacks, so a
+stack is rebuilt by indexing instead of being stored twice per transition (8x less memory
+than (obs, next_obs)).
 Transitions of several actors ("streams") arrive interleaved; each stream has its own open
 episode, whose frame queue starts as the first frame repeated `stack` times (paper §III-B).
 
 n-step returns are formed per stream at insertion; at episode end the remaining partial ones
 are flushed with k < n. Termination stores done = 1; truncation stores done = 0 with the final
-observation as next_obs, so the learner bootstraps through the step limit (SPEC §1).
+observation as next_obs, so the learner bootstraps through the step limit (docs/design.md §1.6).
 
 Memory, all allocated in `__init__` and never grown: a ring of
 `capacity + capacity // 4 + frame_slack` frames of 80 * 80 = 6400 bytes, plus 53 bytes of
@@ -28,6 +29,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+
+from common.spec import FRAME_SHAPE, STACK
 
 #: The preallocated arrays (attributes `_NAME`), as saved by `ReplayBuffer.state_dict`.
 _ARRAYS = tuple("frames obs_slots next_slots first_seq actions rewards discounts dones".split())
@@ -87,7 +90,7 @@ class ReplayBuffer:
     """Uniform replay over transitions from several interleaved streams (see module doc).
 
     Thread-safe: every public method holds one lock, so an ingest thread may `add` while a
-    training thread samples (SPEC §3, "ingests in its own thread").
+    training thread samples.
     """
 
     def __init__(
@@ -96,8 +99,8 @@ class ReplayBuffer:
         *,
         n_step: int = 1,
         gamma: float = 0.99,
-        stack: int = 4,
-        frame_shape: tuple[int, int] = (80, 80),
+        stack: int = STACK,
+        frame_shape: tuple[int, int] = FRAME_SHAPE,
         seed: int = 0,
         frame_slack: int = 256,
     ) -> None:
@@ -253,7 +256,7 @@ class ReplayBuffer:
                 discounts=self._discounts[idx],
             )
 
-    # --- snapshot (--resume, SPEC §3)
+    # --- snapshot (a checkpoint's replay, for a --resume that loses nothing)
 
     def state_dict(self) -> dict[str, Any]:
         """A snapshot of tensors, ints, floats, lists and dicts: `torch.load(weights_only=True)`

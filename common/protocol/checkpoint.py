@@ -1,0 +1,102 @@
+"""The checkpoint format, `RUN_DIR/checkpoints/flights-NNNNNN.pt`: atomic writes, safe reads.
+
+The learner writes checkpoints, the evaluator reads them; this module is the format both
+follow, the second one between roles after the wire. A checkpoint is a `torch.save`d dict of
+tensors, ints, floats and strings only, so it loads with `torch.load(weights_only=True)`: no
+pickle of arbitrary objects ever runs.
+
+- `format` (int, `FORMAT`), `flights`, `env_steps`, `weights_version` (ints);
+- `online`, `target`: state dicts of the value and target networks (`common.network.QNetwork`;
+  the tensors of the wire's weights message); `optimizer`: Adam's;
+- `counters`: the learner's counters (env_steps, flights, updates, weights_version,
+  transitions_received, _lost, _dropped, messages_rejected, trainable_steps, target_syncs);
+  `actor_seq`: the next transition number expected from each actor (str id -> int);
+- `config`: the `TrainConfig` as a dict.
+
+A *policy* file (`export_policy`; `python -m learner.checkpoint export SRC DST`) keeps only
+what the evaluator needs -- `online`, `config` and the counts, about 3.6 MB instead of ~11 --
+and cannot resume training (`resume_state` says so).
+
+Written to a temporary file in the same directory, fsynced, then renamed over the final name
+(`common.runtime.atomic_write`): a reader, or a learner killed mid-write, never sees half a file.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from common.runtime import atomic_write
+
+FORMAT = 1
+POLICY_KEYS = frozenset({"online", "config", "flights"})
+"""What every checkpoint holds: enough for `evaluator --ckpt`."""
+TRAINING_KEYS = frozenset({"target", "optimizer", "counters"})
+"""What `learner --resume` needs besides."""
+_NAME = re.compile(r"^flights-(\d{6,})\.pt$")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file."""
+
+
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def checkpoint_path(run_dir: str | Path, flights: int) -> Path:
+    return checkpoint_dir(run_dir) / f"flights-{flights:06d}.pt"
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """The run's checkpoints in training order (by flights)."""
+    found = [(int(m.group(1)), p) for p in checkpoint_dir(run_dir).glob("flights-*.pt")
+             if (m := _NAME.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
+    """Atomically and durably write `state` (plus `format`) to `path`."""
+    buffer = io.BytesIO()
+    torch.save({"format": FORMAT, **state}, buffer)
+    return atomic_write(path, buffer.getvalue(), durable=True)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint with `weights_only=True`; `CheckpointError` naming the file if it is
+    missing, truncated, corrupt, or not a quadnav checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, zip errors
+        raise CheckpointError(f"{path}: unreadable or corrupt checkpoint "
+                              f"({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a quadnav checkpoint (format {FORMAT})")
+    missing = POLICY_KEYS - set(state)
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {', '.join(sorted(missing))}")
+    return state
+
+
+def resume_state(path: str | Path) -> dict[str, Any]:
+    """`load_checkpoint`, and it must hold the training state too (not a policy file)."""
+    state = load_checkpoint(path)
+    missing = TRAINING_KEYS - set(state)
+    if missing:
+        raise CheckpointError(f"{path}: cannot resume training from it: it lacks "
+                              f"{', '.join(sorted(missing))} (a policy file?)")
+    return state
+
+
+def export_policy(src: str | Path, dst: str | Path) -> Path:
+    """Write the evaluation-only part of checkpoint `src` to `dst` (atomically)."""
+    state = load_checkpoint(src)
+    keep = POLICY_KEYS | {"env_steps", "weights_version"}
+    return save_checkpoint(dst, {k: v for k, v in state.items() if k in keep})

@@ -1,0 +1,351 @@
+"""The quadnav wire format, schema version 3: every byte that crosses the network.
+
+This docstring is the format's definition: a peer in any language can be written from it
+(`docs/design.md` §3 says why it is shaped so). The key each kind travels on is in
+`common.protocol.routes`.
+
+A message is ONE msgpack value (https://github.com/msgpack/msgpack/blob/master/spec.md; weights
+are a msgpack header and raw data, below): a map with string keys holding exactly the fields of
+its kind, no more and no fewer (a new field means a new `SCHEMA_VERSION`; decoders reject
+unknown fields rather than guess). Field order is not significant. No pickle, no extension
+types. Field types below:
+
+- ``int``: a msgpack integer in [0, 2**63 - 1] unless a range is given. Never a bool.
+- ``float``: a msgpack float (encoders write float 64; decoders also accept an integer); always
+  finite (NaN and +-inf are rejected).
+- ``bool``: msgpack true/false. ``str``: msgpack str, UTF-8. ``nil``: msgpack nil.
+- ``bin(N)``: msgpack bin of exactly N bytes. Arrays travel as raw bytes in C (row-major) order;
+  multi-byte numbers are little-endian (IEEE 754 binary32 for float32).
+
+Every message has ``"v"`` (int, = 3) and ``"kind"`` (str, one of the kinds below). The other
+fields, per kind (`MAX_BYTES` is the largest message of each kind a receiver accepts):
+
+``"transitions"`` (key ``ns/transitions/<actor>``, <= 1 MiB): n = 1..64 consecutive env steps of
+ONE episode of one actor. Let F = 80*80 = 6400 bytes: one depth frame, 80 rows of 80 uint8
+pixels, row-major, top row first; pixel p is a depth of p * 20 / 255 m along the camera axis
+(0 = nearest, 255 = 20 m or farther).
+  - ``actor`` int: the actor id (the key's id). ``episode`` int: the actor's episode counter.
+  - ``seq`` int: the actor's number of the first transition of this batch. An actor process
+    numbers its transitions 0, 1, 2, ... from its start; the next batch has seq + n. A receiver
+    that sees a seq above the one it expects has lost transitions; one below: the actor restarted.
+  - ``first_frame`` bin(F) or nil: the frame of the reset observation, present iff this batch
+    starts the episode.
+  - ``frames`` bin(n*F): frame i (bytes [i*F, (i+1)*F)) is the new frame seen after step i.
+    Each frame travels once; the receiver rebuilds the observations from the episode's frames.
+    Number the episode's frames f_0 = first_frame, then f_1, f_2, ... in the order they arrive
+    (the first batch's frame 0 is f_1). The observation after t steps is the stack of 4 frames
+    (f_{t-3}, f_{t-2}, f_{t-1}, f_t), oldest first, where f_j for j < 0 is f_0 (at reset the
+    first frame repeated 4 times). Step t + 1 goes from the observation after t steps to the
+    one after t + 1.
+  - ``actions`` bin(n): uint8 each, action i, in [0, 13) (the table in `common.spec`).
+  - ``rewards`` bin(4*n): float32 little-endian each, reward of step i, finite.
+  - ``terminated``, ``truncated`` bin(n) each: uint8 0 or 1 per step (Gymnasium's flags).
+    Only the last step of a batch may have either set; a batch that sets one ends the episode.
+
+``"episode"`` (key ``ns/episodes/<actor>``, <= 64 KiB): an actor's summary of a finished episode.
+  ``actor`` int, ``episode`` int, ``steps`` int (env steps in the episode), ``episode_return``
+  float (sum of rewards), ``collided``, ``reached_goal``, ``truncated`` bool, ``transitions_sent``
+  int (transitions this actor process published so far, this episode included),
+  ``weights_version`` int >= -1 (the weights the actor flew with; -1: none received yet),
+  ``epsilon`` float in [0, 1], ``steps_per_s`` float >= 0 (the actor's env steps per second),
+  ``weights_rejected`` int (malformed weights messages this actor process dropped so far).
+
+``"weights"`` (key ``ns/weights`` and query ``ns/weights/latest``, <= 16 MiB) is the one kind
+that is not a single msgpack value, so that its 3.6 MB of float32 are checked and loaded straight
+from the payload, never copied by a decoder: a msgpack map (the *header*, <= 2 MiB), then zero
+bytes up to the next multiple of 16 bytes from the start of the payload (0..15 of them, so that
+the data is aligned), then the tensors' data, concatenated in order, to the end of the payload.
+The header's fields:
+  - ``version`` int: 1 for a learner run's first publication, one more for each after it. A
+    learner resumed from a checkpoint (``--resume``) continues from the checkpoint's version;
+    one started afresh numbers from 1 again (its ``env_steps`` are then lower).
+  - ``env_steps`` int: the env steps of all actors the learner had received.
+  - ``epsilon`` float in [0, 1]: the ε of the learner's schedule now. An actor flies with it or,
+    when its preset sets ``per_actor_eps``, with epsilon ** (1 + 7 i / (N - 1)) for its rank i
+    of N actors (Ape-X; rank 0 explores most).
+  - ``env_steps_allowed`` int: the env-step count of all actors together beyond which training
+    would fall behind the replay ratio; 2**63 - 1 when the learner does not ask for pacing. An
+    actor that paces itself takes a step only while env_steps + N * s < env_steps_allowed, s
+    being its own steps since these weights reached it; otherwise it sends what it holds and
+    waits for newer weights.
+  - ``tensors``: array (at most 1024) of maps, each exactly ``{"name": str (1..256 chars, unique),
+    "shape": array of at most 8 ints in [0, 2**31)}``. Tensor i's data is the next
+    4 * product(shape) bytes after tensor i-1's: float32 little-endian, finite, C order. The
+    data of all tensors must end exactly at the end of the payload.
+  - ``checksum`` bin(8): XXH3-64 (seed 0) over, for each tensor in order: the name's length in
+    UTF-8 bytes (uint32 LE), the name's UTF-8 bytes, ndim (uint32 LE), each dim (uint64 LE),
+    then its data bytes; the 64-bit hash value is stored little-endian (Python's xxhash:
+    ``struct.pack("<Q", xxh3_64(...).intdigest())``, which is NOT its big-endian ``digest()``).
+    It catches corruption and truncation, not tampering: authenticity is the transport's job
+    (TLS and access control, docs/deployment.md). Version 1 used BLAKE2b-128, version 2 CRC-32
+    (and carried each tensor's data as a msgpack bin in its map); XXH3 checks 3.6 MB in 0.05 ms
+    against CRC-32's 0.85 ms (docs/benchmarks.md).
+  The learner's network (`common.network.QNetwork`, docs/design.md §2.1) has these 10 tensors,
+  in this order: ``conv1.weight`` (32, 4, 8, 8), ``conv1.bias`` (32), ``conv2.weight``
+  (64, 32, 4, 4), ``conv2.bias`` (64), ``conv3.weight`` (64, 64, 3, 3), ``conv3.bias`` (64),
+  ``fc1.weight`` (512, 1600), ``fc1.bias`` (512), ``fc2.weight`` (13, 512), ``fc2.bias`` (13).
+  Convolution weights are (out channels, in channels, kernel rows, kernel columns), whatever
+  memory layout a process computes in; a fully connected weight is (out, in): y = W x + b. The
+  1600 inputs of fc1 are the last pooled map (64 channels of 5x5) flattened channel by
+  channel, each channel row by row. The network's input is the observation divided by 255.
+
+``"checkpoint"`` (key ``ns/checkpoints``, <= 64 KiB): ``path`` str (1..4096 chars, where the
+learner wrote it), ``flights`` int (training flights so far), ``env_steps`` int,
+``weights_version`` int.
+
+``"eval_report"`` (key ``ns/eval_reports``, <= 256 KiB): ``checkpoint`` str (1..4096 chars),
+``flights_trained`` int, ``metrics`` map (at most 256) of str (1..128 chars) to float.
+
+The weights queryable ``ns/weights/latest`` answers with the learner's newest weights message,
+byte for byte. A learner publishes its first version before it declares the queryable, so it
+always has one to give; a query that no learner hears gets no reply at all.
+
+A decoder checks, in this order: size (before unpacking), msgpack well-formedness, top-level
+map (for weights: the header), version, kind, field set, then each field; the first failure
+raises `WireError` with one of these reasons, which receivers count (`REASONS`):
+  - ``oversized``: more bytes than `MAX_BYTES` allows the kind, or a msgpack item over a limit;
+  - ``garbage``: not msgpack, truncated, or non-zero weights padding;
+  - ``version``: ``"v"`` is not 3;
+  - ``kind``: ``"kind"`` is not the kind expected on the key;
+  - ``schema``: missing or extra fields, or a field of the wrong type;
+  - ``shape``: bytes or dims that do not fit (frames, rewards, tensor data, the network);
+  - ``value``: a value out of range, NaN or inf, or a message of one actor on another's key;
+  - ``checksum``: the weights' data does not match their checksum.
+Decoded arrays, `Weights.tensors` included, are read-only views over the payload's bytes:
+nothing is copied until a receiver loads them.
+"""
+from __future__ import annotations
+
+import io
+import math
+import struct
+from typing import Any
+
+import msgpack
+import numpy as np
+import xxhash
+
+from common.protocol.messages import (
+    MAX_BATCH,
+    MAX_INT,
+    MAX_METRICS,
+    MAX_NAME,
+    MAX_NDIM,
+    MAX_PATH,
+    MAX_TENSORS,
+    REASONS,
+    CheckpointAnnouncement,
+    EpisodeSummary,
+    EvalReport,
+    Message,
+    TransitionBatch,
+    Weights,
+    WireError,
+    check_int,
+    check_str,
+)
+from common.spec import FRAME_BYTES, FRAME_SHAPE
+
+__all__ = ["SCHEMA_VERSION", "MAX_BYTES", "MAX_BATCH", "MAX_INT", "REASONS", "WireError",
+           "Message", "TransitionBatch", "EpisodeSummary", "Weights", "CheckpointAnnouncement",
+           "EvalReport", "encode", "frame_weights", "decode_transitions", "decode_episode",
+           "decode_weights", "decode_checkpoint", "decode_eval_report"]
+
+SCHEMA_VERSION = 3
+MAX_BYTES = {"transitions": 1 << 20, "episode": 64 << 10, "weights": 16 << 20,
+             "checkpoint": 64 << 10, "eval_report": 256 << 10}
+"""The largest message of each kind a receiver accepts, in bytes."""
+_WEIGHTS_HEADER_MAX, _ALIGN = 2 << 20, 16
+_FIELDS = {
+    "transitions": ("actor", "seq", "episode", "first_frame", "frames", "actions", "rewards",
+                    "terminated", "truncated"),
+    "episode": ("actor", "episode", "steps", "episode_return", "collided", "reached_goal",
+                "truncated", "transitions_sent", "weights_version", "epsilon", "steps_per_s",
+                "weights_rejected"),
+    "weights": ("version", "env_steps", "epsilon", "env_steps_allowed", "tensors", "checksum"),
+    "checkpoint": ("path", "flights", "env_steps", "weights_version"),
+    "eval_report": ("checkpoint", "flights_trained", "metrics"),
+}
+
+
+def _checksum(tensors: list[tuple[str, tuple[int, ...], Any]]) -> bytes:
+    h = xxhash.xxh3_64()
+    for name, shape, data in tensors:
+        raw = name.encode("utf-8")
+        h.update(struct.pack("<I", len(raw)) + raw + struct.pack(
+            f"<I{len(shape)}Q", len(shape), *shape))
+        h.update(data)
+    return struct.pack("<Q", h.intdigest())
+
+
+def frame_weights(header: dict[str, Any], data: list[Any]) -> bytes:
+    """The weights framing: the msgpack `header`, zero padding to a multiple of 16 bytes, then
+    each of `data` (bytes-like) in order. `encode` uses it; tests build bad messages with it."""
+    head = msgpack.packb(header, use_bin_type=True)
+    return b"".join([head, bytes(-len(head) % _ALIGN), *data])
+
+
+def encode(msg: Message) -> bytes:
+    """The wire bytes of `msg` (validated when it was constructed)."""
+    head: dict[str, Any] = {"v": SCHEMA_VERSION}
+    if isinstance(msg, TransitionBatch):
+        first = None if msg.first_frame is None else msg.first_frame.tobytes()
+        rewards = msg.rewards.astype("<f4", copy=False).tobytes()
+        body = {"kind": "transitions", "actor": msg.actor, "seq": msg.seq,
+                "episode": msg.episode, "first_frame": first, "frames": msg.frames.tobytes(),
+                "actions": msg.actions.tobytes(), "rewards": rewards,
+                "terminated": msg.terminated.view(np.uint8).tobytes(),
+                "truncated": msg.truncated.view(np.uint8).tobytes()}
+    elif isinstance(msg, Weights):
+        # Views, not copies: the one copy of each tensor's bytes is into the payload.
+        raw = [(n, t.shape, memoryview(t.astype("<f4", copy=False).reshape(-1).view(np.uint8)))
+               for n, t in msg.tensors.items()]
+        return frame_weights({
+            **head, "kind": "weights", "version": msg.version, "env_steps": msg.env_steps,
+            "epsilon": msg.epsilon, "env_steps_allowed": msg.env_steps_allowed,
+            "checksum": _checksum(raw),
+            "tensors": [{"name": n, "shape": list(s)} for n, s, _ in raw]}, [d for *_, d in raw])
+    elif isinstance(msg, (EpisodeSummary, CheckpointAnnouncement, EvalReport)):
+        kind = {EpisodeSummary: "episode", CheckpointAnnouncement: "checkpoint",
+                EvalReport: "eval_report"}[type(msg)]
+        body = {"kind": kind, **{f: getattr(msg, f) for f in _FIELDS[kind]}}
+    else:
+        raise TypeError(f"not a wire message: {type(msg).__name__}")
+    return msgpack.packb({**head, **body}, use_bin_type=True)
+
+
+def _unpack(data: bytes, kind: str) -> dict[str, Any]:
+    """The checked top-level map of a `kind` message: size, msgpack, version, kind, fields."""
+    _check_size(data, kind)
+    try:
+        m = msgpack.unpackb(data, **_unpack_limits(MAX_BYTES[kind]))
+    except Exception as e:  # msgpack raises ValueError subclasses, TypeError, UnicodeError
+        raise _not_msgpack(e) from None
+    return _checked_map(m, kind)
+
+
+def _unpack_weights_header(data: bytes) -> tuple[dict[str, Any], int]:
+    """The checked header map of a weights message and the offset where it ends. Only the
+    header is read (from a stream over `data`, in chunks): the tensor data is not copied."""
+    _check_size(data, "weights")
+    unpacker = msgpack.Unpacker(io.BytesIO(data), read_size=16 << 10,
+                                **_unpack_limits(_WEIGHTS_HEADER_MAX))
+    try:
+        m = unpacker.unpack()
+    except Exception as e:  # as `_unpack`, plus OutOfData for a header cut short
+        raise _not_msgpack(e) from None
+    if unpacker.tell() > _WEIGHTS_HEADER_MAX:
+        raise WireError("oversized", f"weights header of {unpacker.tell()} bytes > "
+                                     f"{_WEIGHTS_HEADER_MAX}")
+    return _checked_map(m, "weights"), unpacker.tell()
+
+
+def _check_size(data: bytes, kind: str) -> None:
+    if len(data) > MAX_BYTES[kind]:
+        raise WireError("oversized", f"{kind} message of {len(data)} bytes > {MAX_BYTES[kind]}")
+
+
+def _unpack_limits(max_bin: int) -> dict[str, Any]:
+    return {"raw": False, "strict_map_key": True, "use_list": True, "max_bin_len": max_bin,
+            "max_str_len": 4 * MAX_PATH, "max_ext_len": 0, "max_array_len": MAX_TENSORS,
+            "max_map_len": MAX_METRICS}
+
+
+def _not_msgpack(e: Exception) -> WireError:
+    reason = "oversized" if "exceeds max" in str(e) else "garbage"
+    return WireError(reason, f"not a msgpack message: {type(e).__name__}: {e}")
+
+
+def _checked_map(m: Any, kind: str) -> dict[str, Any]:
+    if not isinstance(m, dict):
+        raise WireError("schema", f"top level is a {type(m).__name__}, not a map")
+    if type(m.get("v")) is not int:
+        raise WireError("schema", f"no int schema version 'v': {m.get('v')!r}")
+    if m["v"] != SCHEMA_VERSION:
+        raise WireError("version", f"schema version {m['v']}, this build reads {SCHEMA_VERSION}")
+    if m.get("kind") != kind:
+        raise WireError("kind", f"kind {m.get('kind')!r}, expected {kind!r}")
+    want = {"v", "kind", *_FIELDS[kind]}
+    if set(m) != want:
+        missing, extra = sorted(want - set(m)), sorted(set(m) - want, key=str)
+        raise WireError("schema", f"{kind}: missing fields {missing}, unexpected {extra}")
+    return m
+
+
+def _bin(m: dict[str, Any], name: str, size: int | None = None) -> bytes:
+    x = m[name]
+    if not isinstance(x, bytes):
+        raise WireError("schema", f"{name} must be bin, got {type(x).__name__}")
+    if size is not None and len(x) != size:
+        raise WireError("shape", f"{name} has {len(x)} bytes, want {size}")
+    return x
+
+
+def decode_transitions(data: bytes) -> TransitionBatch:
+    """A checked `TransitionBatch`, or `WireError`; its arrays are read-only views."""
+    m = _unpack(data, "transitions")
+    n = len(_bin(m, "actions"))
+    if not 1 <= n <= MAX_BATCH:
+        raise WireError("shape", f"batch of {n} transitions, want 1..{MAX_BATCH}")
+    first = None
+    if m["first_frame"] is not None:
+        first = np.frombuffer(_bin(m, "first_frame", FRAME_BYTES), np.uint8).reshape(FRAME_SHAPE)
+    frames = np.frombuffer(_bin(m, "frames", n * FRAME_BYTES), np.uint8)
+    return TransitionBatch(
+        actor=m["actor"], seq=m["seq"], episode=m["episode"], first_frame=first,
+        frames=frames.reshape(n, *FRAME_SHAPE), actions=np.frombuffer(m["actions"], np.uint8),
+        rewards=np.frombuffer(_bin(m, "rewards", 4 * n), "<f4"),
+        terminated=np.frombuffer(_bin(m, "terminated", n), np.uint8),
+        truncated=np.frombuffer(_bin(m, "truncated", n), np.uint8))
+
+
+def decode_episode(data: bytes) -> EpisodeSummary:
+    """A checked `EpisodeSummary`, or `WireError`."""
+    m = _unpack(data, "episode")
+    return EpisodeSummary(**{f: m[f] for f in _FIELDS["episode"]})
+
+
+def decode_weights(data: bytes) -> Weights:
+    """Checked `Weights` (checksum verified), or `WireError`. A receiver that loads them into
+    a network also calls `Weights.check_shapes`."""
+    m, end = _unpack_weights_header(data)
+    if not isinstance(m["tensors"], list):
+        raise WireError("schema", "tensors must be an array")
+    start = end + (-end % _ALIGN)
+    if data[end:start] != bytes(start - end):
+        raise WireError("garbage", "the padding after the header is not zero bytes")
+    view, offset = memoryview(data), start
+    raw: list[tuple[str, tuple[int, ...], memoryview]] = []
+    for i, t in enumerate(m["tensors"]):
+        if not isinstance(t, dict) or set(t) != {"name", "shape"}:
+            raise WireError("schema", f"tensor {i} must be a map of name, shape")
+        name = check_str(f"tensor {i} name", t["name"], MAX_NAME)
+        shape = t["shape"]
+        if not isinstance(shape, list) or len(shape) > MAX_NDIM:
+            raise WireError("schema", f"tensor {name!r} shape must be an array of <= {MAX_NDIM}")
+        shape = tuple(check_int(f"tensor {name!r} dim", d, hi=2**31 - 1) for d in shape)
+        size = 4 * math.prod(shape)
+        raw.append((name, shape, view[offset:offset + size]))
+        offset += size
+    if offset != len(data):
+        raise WireError("shape", f"{len(data) - start} bytes of tensor data, the shapes "
+                                 f"need {offset - start}")
+    if len({name for name, _, _ in raw}) != len(raw):
+        raise WireError("schema", "duplicate tensor names")
+    if _bin(m, "checksum", 8) != _checksum(raw):
+        raise WireError("checksum", "tensor data does not match the checksum")
+    tensors = {n: np.frombuffer(d, "<f4").reshape(s) for n, s, d in raw}
+    return Weights(version=m["version"], tensors=tensors, env_steps=m["env_steps"],
+                   epsilon=m["epsilon"], env_steps_allowed=m["env_steps_allowed"])
+
+
+def decode_checkpoint(data: bytes) -> CheckpointAnnouncement:
+    """A checked `CheckpointAnnouncement`, or `WireError`."""
+    m = _unpack(data, "checkpoint")
+    return CheckpointAnnouncement(**{f: m[f] for f in _FIELDS["checkpoint"]})
+
+
+def decode_eval_report(data: bytes) -> EvalReport:
+    """A checked `EvalReport`, or `WireError`."""
+    m = _unpack(data, "eval_report")
+    return EvalReport(**{f: m[f] for f in _FIELDS["eval_report"]})

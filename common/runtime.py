@@ -1,0 +1,101 @@
+"""Process plumbing every role needs: atomic files, rate-limited logs, ports, child processes."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import subprocess
+import tempfile
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
+
+
+def atomic_write(path: str | Path, data: bytes | str, *, durable: bool = False) -> Path:
+    """Write `data` to `path` so that a reader, or a process killed mid-write, never sees
+    half a file: a temporary file in the same directory, renamed over `path` (POSIX rename is
+    atomic). `durable` also fsyncs the file and the directory, so that the new file survives
+    a machine crash (checkpoints). The file is world-readable (0644), not mkstemp's 0600: an
+    evaluator may run as another user."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    raw = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, 0o644)
+        with os.fdopen(fd, "wb") as f:
+            f.write(raw)
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    if durable:
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)  # the rename itself survives a crash
+        finally:
+            os.close(dir_fd)
+    return path
+
+
+class RateLimitedLog:
+    """Log the first event of each kind at once, then at most one per `period` s, saying how
+    many were suppressed in between: a flood of bad messages must not flood the log."""
+
+    def __init__(self, logger: logging.Logger, period: float = 10.0) -> None:
+        self.logger, self.period = logger, period
+        self._lock = threading.Lock()
+        self._state: dict[str, tuple[float, int]] = {}  # what -> (last logged, suppressed)
+
+    def _due(self, what: str) -> str | None:
+        now = time.monotonic()
+        with self._lock:
+            last, suppressed = self._state.get(what, (-float("inf"), 0))
+            if now - last < self.period:
+                self._state[what] = (last, suppressed + 1)
+                return None
+            self._state[what] = (now, 0)
+        return f" ({suppressed} more since the last report)" if suppressed else ""
+
+    def warning(self, what: str, message: str, *args: object) -> None:
+        if (extra := self._due(what)) is not None:
+            self.logger.warning(message + "%s", *args, extra)
+
+    def exception(self, what: str) -> None:
+        """From an `except` block: the traceback of the first of its kind, then rate-limited."""
+        if (extra := self._due(what)) is not None:
+            self.logger.exception("%s raised; ignored%s", what, extra)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop_processes(procs: Iterable[subprocess.Popen], timeout: float = 30.0, *,
+                   sig: int = signal.SIGTERM) -> list[str]:
+    """Send `sig` to every process still running, wait up to `timeout` s for all of them
+    together, SIGKILL those still running. Never leaves a process behind; returns the
+    `args[0]` of each one that had to be killed."""
+    procs = list(procs)
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(sig)
+    deadline = time.monotonic() + timeout
+    killed = []
+    for proc in procs:
+        try:
+            proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            killed.append(str(proc.args[0] if isinstance(proc.args, list) else proc.args))
+    return killed

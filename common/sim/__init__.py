@@ -1,0 +1,18 @@
+"""The simulation: the paper's street task rebuilt in PyBullet, as Gymnasium's `QuadNav-v0`.
+
+- `env`: the environment (a template of small hooks: command, fly, observe, reward, end);
+- `scene`: street layouts, procedural from a place id or read from a scene file;
+- `quadcopter`: the force-driven rigid body and its cascaded velocity/yaw controller;
+- `camera`: the forward depth camera;
+- `navigator`: the turn that faces the goal.
+
+Importing this package registers the environment, so both `gymnasium.make("QuadNav-v0")`
+after `import common.sim` and `gymnasium.make("common.sim:QuadNav-v0")` work.
+"""
+
+import gymnasium as _gym
+
+ENV_ID = "QuadNav-v0"
+
+if ENV_ID not in _gym.registry:
+    _gym.register(id=ENV_ID, entry_point="common.sim.env:QuadNavEnv")

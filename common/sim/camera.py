@@ -1,0 +1,70 @@
+"""The forward depth camera (paper §III-B, docs/design.md §1.4).
+
+256x144 like AirSim, horizontal FOV 90°, near 0.1 m, far 20 m (our choice). PyBullet's depth
+buffer is non-linear; metric depth is `far*near / (far - (far-near)*buf)`, resized to 80x80
+with OpenCV's INTER_AREA and quantised to uint8 over [0, far]. The "fast" mode renders 80x80
+directly with the same 16:9 projection (non-square pixels): about 5x cheaper, not the default.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pybullet as p
+
+from common.spec import DEPTH_RANGE_M, FRAME_SIZE, check_camera
+
+WIDTH, HEIGHT = 256, 144
+"""AirSim's depth image size (paper §III-B)."""
+HFOV_DEG = 90.0
+NEAR, FAR = 0.1, DEPTH_RANGE_M
+IMAGE_RATIO = WIDTH / HEIGHT
+VFOV_DEG = math.degrees(2 * math.atan(math.tan(math.radians(HFOV_DEG) / 2) / IMAGE_RATIO))
+_PROJECTION = p.computeProjectionMatrixFOV(VFOV_DEG, IMAGE_RATIO, NEAR, FAR)
+
+
+def metric_depth(buffer: np.ndarray) -> np.ndarray:
+    """PyBullet's non-linear depth buffer in [0, 1] -> metres along the optical axis."""
+    return FAR * NEAR / (FAR - (FAR - NEAR) * buffer)
+
+
+def quantise(depth_m: np.ndarray) -> np.ndarray:
+    """Metres -> uint8 over [0, FAR] (255 = FAR or beyond)."""
+    return (np.minimum(depth_m, FAR) * (255.0 / FAR) + 0.5).astype(np.uint8)
+
+
+def to_metres(frame: np.ndarray) -> np.ndarray:
+    """Inverse of `quantise` (to within FAR/255 = 7.8 cm)."""
+    return frame.astype(np.float32) * (FAR / 255.0)
+
+
+class DepthCamera:
+    """Renders the drone's forward view and returns an 80x80 uint8 depth frame."""
+
+    def __init__(self, client: int, mode: str = "default") -> None:
+        check_camera(mode)
+        self.client = client
+        self.size = (WIDTH, HEIGHT) if mode == "default" else (FRAME_SIZE, FRAME_SIZE)
+        self.last_rgb: np.ndarray | None = None
+
+    def render_metric(self, eye: tuple[float, float, float], forward: tuple[float, float, float],
+                      up: tuple[float, float, float]) -> np.ndarray:
+        """Metric depth (H, W) float32 at the render resolution."""
+        target = (eye[0] + forward[0], eye[1] + forward[1], eye[2] + forward[2])
+        view = p.computeViewMatrix(eye, target, up, physicsClientId=self.client)
+        w, h = self.size
+        _, _, rgb, depth, _ = p.getCameraImage(
+            w, h, view, _PROJECTION, renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
+        self.last_rgb = rgb
+        return metric_depth(np.asarray(depth, dtype=np.float32).reshape(h, w))
+
+    def frame(self, eye: tuple[float, float, float], forward: tuple[float, float, float],
+              up: tuple[float, float, float]) -> np.ndarray:
+        """The 80x80 uint8 frame the network sees."""
+        depth = self.render_metric(eye, forward, up)
+        if depth.shape != (FRAME_SIZE, FRAME_SIZE):
+            depth = cv2.resize(depth, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
+        return quantise(depth)

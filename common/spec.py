@@ -1,0 +1,99 @@
+"""The facts every part of quadnav agrees on: observation, actions, step limit, camera modes.
+
+The environment produces observations of this shape and takes these actions, the Q-network
+has one output per action, the wire format checks frames and actions against them, and a
+policy flown outside this code base needs all of them. They are defined here once, in plain
+Python, so that importing them (the wire format does) imports neither the simulator nor torch.
+`docs/design.md` §1 explains each value and where it comes from.
+
+The action table (paper §III-C, §III-D; the turns and speeds are our choice):
+
+| index | altitude | DQN turn  |   | index | altitude | DQN turn        |
+|------:|----------|----------:|---|------:|----------|----------------:|
+|     0 | up       |  left 15° |   |     7 | level    |       right 15° |
+|     1 | up       |   left 5° |   |     8 | down     |        left 15° |
+|     2 | up       |  right 5° |   |     9 | down     |         left 5° |
+|     3 | up       | right 15° |   |    10 | down     |        right 5° |
+|     4 | level    |  left 15° |   |    11 | down     |       right 15° |
+|     5 | level    |   left 5° |   |    12 | level    | 0 (go forward)  |
+|     6 | level    |  right 5° |   |       |          |                 |
+
+Every action flies forward at `FORWARD_SPEED` for `DECISION_PERIOD`; "up" and "down" add
+±`VERTICAL_SPEED`. Left is a positive (counter-clockwise) yaw in the ENU frame. The turn a
+step flies is the navigator's turn (which faces the goal) plus the DQN's turn; the altitude is
+the DQN's alone (paper §III-D).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+# --- observation (paper §III-B)
+
+FRAME_SIZE = 80
+"""Side of one depth frame, pixels (paper §III-B: 80x80)."""
+FRAME_SHAPE = (FRAME_SIZE, FRAME_SIZE)
+FRAME_BYTES = FRAME_SIZE * FRAME_SIZE
+"""One frame as uint8: 80 rows of 80 pixels, row-major."""
+STACK = 4
+"""Frames in an observation, oldest first (paper §III-B: the last 4 depth images)."""
+OBS_SHAPE = (STACK, *FRAME_SHAPE)
+DEPTH_RANGE_M = 20.0
+"""A frame's pixel p means a depth of p * DEPTH_RANGE_M / 255 metres along the optical axis,
+255 meaning that far or farther (the camera's far plane; our choice)."""
+
+# --- actions (paper §III-C, §III-D)
+
+
+class Altitude(IntEnum):
+    UP = 1
+    LEVEL = 0
+    DOWN = -1
+
+
+@dataclass(frozen=True)
+class Action:
+    altitude: Altitude
+    turn_deg: float
+    """The DQN's turn; positive is left (counter-clockwise seen from above)."""
+
+    @property
+    def name(self) -> str:
+        if self.turn_deg == 0:
+            return "forward"
+        side = "left" if self.turn_deg > 0 else "right"
+        return f"{self.altitude.name.lower()}-{side}{abs(self.turn_deg):g}"
+
+
+_TURNS = (15.0, 5.0, -5.0, -15.0)
+ACTIONS: tuple[Action, ...] = tuple(
+    Action(alt, turn) for alt in (Altitude.UP, Altitude.LEVEL, Altitude.DOWN) for turn in _TURNS
+) + (Action(Altitude.LEVEL, 0.0),)
+NUM_ACTIONS = len(ACTIONS)
+"""13: altitude {up, level, down} x turn {left 15°, left 5°, right 5°, right 15°}, + forward."""
+FORWARD = NUM_ACTIONS - 1
+"""The 13th action: go forward, level, no DQN turn. Always taking it = the navigator alone."""
+
+FORWARD_SPEED = 2.0
+"""m/s along the commanded heading. Our choice."""
+VERTICAL_SPEED = 1.0
+"""m/s for "up" and "down". Our choice."""
+DECISION_PERIOD = 0.5
+"""Seconds of simulated flight per env step (one action). Our choice."""
+
+# --- episodes and camera
+
+MAX_STEPS = 150
+"""Episode step limit: a flight that has not ended by then is truncated. Our choice."""
+CAMERA_MODES = ("default", "fast")
+""""default" renders 256x144 like AirSim and resizes to 80x80 (the paper); "fast" renders
+80x80 directly with the same projection (our choice, about 4x cheaper)."""
+DEFAULT_CAMERA = "default"
+
+
+def check_camera(mode: object) -> str:
+    """`mode` if it is one of `CAMERA_MODES`, else `ValueError` saying which are."""
+    if mode not in CAMERA_MODES:
+        raise ValueError(f"camera mode must be one of {', '.join(CAMERA_MODES)}, not {mode!r}")
+    return mode  # type: ignore[return-value]

@@ -1,0 +1,94 @@
+"""`quadnav up`: the one-command local cluster."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from support.waits import read_json, wait_for
+
+from common.protocol import checkpoint as ckpt
+
+pytestmark = pytest.mark.slow
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Pids of live processes whose command line contains `text` (this test's run dir)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmdline:
+                found.append(int(entry.name))
+    return found
+
+
+def test_quadnav_up_smoke_ends_with_a_report_and_no_process_left(tmp_path):
+    run_dir = tmp_path / "run"
+    quadnav = Path(sys.executable).parent / "quadnav"
+    override = tmp_path / "override.toml"  # --config reaches the learner and the actors
+    override.write_text("flights = 4\ncheckpoint_every = 2\n")
+    try:
+        done = subprocess.run(
+            [str(quadnav), "up", "--preset", "smoke", "--config", str(override), "--seed", "3",
+             "--actors", "2", "--eval-flights", "4", "--run-dir", str(run_dir)],
+            capture_output=True, text=True, timeout=300)
+    finally:
+        leftovers = processes_mentioning(str(run_dir))
+        for pid in leftovers:  # never leave one behind, even when the assertion fails
+            os.kill(pid, 9)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert leftovers == []
+    assert [p.name for p in ckpt.list_checkpoints(run_dir)][:2] == ["flights-000002.pt",
+                                                                     "flights-000004.pt"]
+    assert "trained 4 flights in" in done.stdout
+    report = json.loads((run_dir / "eval" / "report.json").read_text())
+    final = ckpt.list_checkpoints(run_dir)[-1].resolve()
+    assert str(final) in {str(Path(e["checkpoint"]).resolve()) for e in report["evaluations"]}
+    assert (run_dir / "eval" / "fig3_collision.png").stat().st_size > 0
+    # it ends by printing the evaluation table and where the report is
+    assert "collision" in done.stdout and str(run_dir / "eval" / "report.md") in done.stdout
+
+
+@pytest.mark.parametrize("content", ["flights = 'many'\n", "no_such_field = 1\n", "[broken"])
+def test_a_bad_config_is_one_line_and_exit_2(tmp_path, content):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(content)
+    done = subprocess.run([str(Path(sys.executable).parent / "quadnav"), "up", "--config",
+                           str(bad), "--run-dir", str(tmp_path / "run")],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert done.stderr.startswith("quadnav: error: ") and done.stderr.count("\n") == 1
+    assert not (tmp_path / "run").exists()
+
+
+def test_ctrl_c_stops_every_process_and_keeps_the_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    quadnav = Path(sys.executable).parent / "quadnav"
+    up = subprocess.Popen([str(quadnav), "up", "--preset", "quickstart", "--eval-flights", "4",
+                           "--run-dir", str(run_dir)], stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: (s := read_json(run_dir / "learner_stats.json")) and s["env_steps"] > 0,
+                 120, "training under way")
+        up.send_signal(signal.SIGINT)  # what Ctrl-C sends
+        out, _ = up.communicate(timeout=90)
+    finally:
+        if up.poll() is None:
+            up.kill()
+        leftovers = processes_mentioning(str(run_dir))
+        for pid in leftovers:
+            os.kill(pid, 9)
+    assert up.returncode == 130, out[-3000:]
+    assert leftovers == []
+    assert "interrupted" in out
+    # the learner wrote its checkpoint on the way out
+    assert ckpt.list_checkpoints(run_dir)

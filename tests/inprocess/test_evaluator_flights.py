@@ -1,0 +1,147 @@
+"""Test flights in this process and in spawned workers: reproducible, stoppable, baselines and
+checkpoints, clear failures."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+import torch
+from support.evaluations import REPORT_KEYS, bad_checkpoints
+
+from common.protocol.checkpoint import CheckpointError
+from evaluator import main as cli_main
+from evaluator.policy import baseline, from_checkpoint
+from evaluator.protocol import (
+    EvaluationInterrupted,
+    FlightSettings,
+    fly,
+    run_flights,
+)
+
+FAST = FlightSettings(camera="fast", max_steps=40)
+
+
+def test_two_workers_give_exactly_the_numbers_of_one():
+    policy = baseline("untrained", seed=0)  # collides on some flights, reaches the goal on others
+    settings = FlightSettings(camera="fast", max_steps=40, epsilon=0.1, seed=3)
+    one = run_flights(policy, settings, 12, workers=1, progress=False)
+    two = run_flights(policy, settings, 12, workers=2, progress=False)
+    assert one == two
+    assert [r.index for r in two] == list(range(12))
+    assert len({r.outcome for r in one}) > 1, "a test that cannot tell outcomes apart"
+    other_seed = run_flights(policy, FlightSettings(camera="fast", max_steps=40, seed=4), 12,
+                             progress=False)
+    assert other_seed != one
+
+
+@pytest.fixture
+def one_torch_thread():
+    """As in a worker; a 2-thread forward pass on a busy 2-core machine is ~20x slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_a_flight_does_not_depend_on_the_flights_before_it(tmp_path, one_torch_thread):
+    """What makes any split across workers exact: here on one fixed scene, whose world the env
+    reuses between flights (procedural places are rebuilt at every reset)."""
+    from common.sim.env import QuadNavEnv
+
+    scene = {"version": 1, "goal": [30.0, 0.0, 2.0], "start": {"y_std": 3.0},
+             "obstacles": [{"kind": "column", "center": [12.0, 0.0], "radius": 0.4}],
+             "houses": [{"center": [10.0, 16.0], "size": [8.0, 8.0, 6.0]}]}
+    (tmp_path / "scene.json").write_text(json.dumps(scene))
+    settings = FlightSettings(scene=str(tmp_path / "scene.json"), camera="fast", max_steps=40,
+                              epsilon=0.3)
+    model = baseline("untrained").network()
+    envs = [QuadNavEnv(scene=settings.scene, camera="fast", max_steps=40) for _ in range(2)]
+    try:
+        in_order = [fly(envs[0], model, settings, i) for i in range(4)]
+        shuffled = {i: fly(envs[1], model, settings, i) for i in (3, 1, 0, 2)}
+    finally:
+        for env in envs:
+            env.close()
+    assert in_order == [shuffled[i] for i in range(4)]
+
+
+def test_a_set_stop_event_abandons_the_flights():
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(EvaluationInterrupted):
+        run_flights(baseline("navigator"), FAST, 5, stop=stop, progress=False)
+
+
+def test_navigator_baseline_collides_on_the_test_split():
+    results = run_flights(baseline("navigator"), FAST, 8, progress=False)
+    assert sum(r.outcome == "collision" for r in results) >= 6  # README: 100 % on 200 flights
+
+
+def test_untrained_baseline_is_the_same_network_every_time():
+    a, b = baseline("untrained", seed=1), baseline("untrained", seed=1)
+    assert all(np.array_equal(a.weights[k], b.weights[k]) for k in a.weights)
+    other = baseline("untrained", seed=2)
+    assert not np.array_equal(a.weights["fc2.weight"], other.weights["fc2.weight"])
+    assert baseline("navigator").network() is None
+
+
+def test_checkpoint_policy_keeps_its_training_settings(smoke_run_dir):
+    path = smoke_run_dir / "checkpoints" / "flights-000003.pt"
+    policy = from_checkpoint(path)
+    assert policy.flights_trained == 3 and policy.name == str(path.resolve())
+    assert (policy.camera, policy.max_steps) == ("fast", 40)  # the smoke preset's
+    assert policy.weights_version >= 1
+    assert cli_main.EvalOptions().settings_for(policy).camera == "fast"
+    assert cli_main.EvalOptions(camera="default").settings_for(policy).camera == "default"
+
+
+def test_an_exported_policy_flies_like_its_checkpoint_and_cannot_resume(smoke_run_dir,
+                                                                         tmp_path):
+    from common.protocol import checkpoint as ckpt
+    from learner.checkpoint import main as checkpoint_tool
+
+    full = smoke_run_dir / "checkpoints" / "flights-000003.pt"
+    run = tmp_path / "run"
+    exported = ckpt.checkpoint_path(run, 3)
+    assert checkpoint_tool(["export", str(full), str(exported)]) == 0
+    assert exported.stat().st_size < 0.4 * full.stat().st_size  # no target, no Adam state
+    a, b = from_checkpoint(full), from_checkpoint(exported)
+    assert (b.flights_trained, b.camera, b.max_steps, b.weights_version) == (
+        a.flights_trained, a.camera, a.max_steps, a.weights_version)
+    assert all(np.array_equal(a.weights[k], b.weights[k]) for k in a.weights)
+    with pytest.raises(CheckpointError, match="cannot resume training"):
+        ckpt.resume_state(exported)
+    assert checkpoint_tool(["export", str(tmp_path / "nope.pt"), str(tmp_path / "x.pt")]) == 2
+
+
+def test_bad_checkpoints_are_refused_naming_the_file(smoke_run_dir, tmp_path, capsys):
+    for name in bad_checkpoints(smoke_run_dir / "checkpoints" / "flights-000003.pt", tmp_path):
+        with pytest.raises(CheckpointError, match=name):
+            from_checkpoint(tmp_path / name)
+        with pytest.raises(SystemExit) as exit_info:
+            cli_main.main(["--ckpt", str(tmp_path / name), "--flights", "2"])
+        assert exit_info.value.code == 2, name
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and name in err[0] and err[0].startswith("evaluator: error:"), err
+
+
+def test_bad_scene_file_exits_2(tmp_path, capsys):
+    (tmp_path / "scene.json").write_text("{not json")
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main.main(["--baseline", "navigator", "--scene", str(tmp_path / "scene.json")])
+    assert exit_info.value.code == 2
+    assert "scene.json" in capsys.readouterr().err
+
+
+def test_baseline_report(tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main.main(["--baseline", "navigator", "--flights", "4", "--workers", "1",
+                       "--camera", "fast", "--out", str(tmp_path), "--no-progress"])
+    assert exit_info.value.code == 0
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert data["checkpoint"] == "baseline:navigator" and data["flights_trained"] == 0
+    assert REPORT_KEYS <= set(data) and len(data["evaluations"]) == 1
+    assert data["max_steps"] == 150 and data["camera"] == "fast"

@@ -1,0 +1,34 @@
+"""The shipped checkpoint: it loads, keeps its training settings, and still flies.
+
+docs/results.md has its full 1,000-flight evaluation (1.1 % collisions, 98.7 % successes);
+here its first 100 test flights, the same flights, as a regression guard with room for the
+sampling error of 100 flights.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from evaluator.metrics import compute_metrics
+from evaluator.policy import from_checkpoint
+from evaluator.protocol import FlightSettings, run_flights
+
+SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-500.pt"
+
+
+def test_the_shipped_checkpoint_is_the_improved_preset_at_500_flights():
+    policy = from_checkpoint(SHIPPED)
+    assert policy.flights_trained == 500
+    assert (policy.camera, policy.max_steps) == ("fast", 150)
+    assert SHIPPED.stat().st_size < 5_000_000
+
+
+@pytest.mark.slow
+def test_the_shipped_checkpoint_avoids_obstacles_on_unseen_places():
+    policy = from_checkpoint(SHIPPED)
+    settings = FlightSettings(split="test", camera=policy.camera, max_steps=policy.max_steps)
+    metrics = compute_metrics(run_flights(policy, settings, 100, workers=2, progress=False))
+    assert metrics["collision_rate"] <= 0.10
+    assert metrics["success_rate"] >= 0.85

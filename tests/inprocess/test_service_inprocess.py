@@ -1,0 +1,302 @@
+"""The whole actor/learner loop inside one process, over the in-memory transport."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+from support.waits import wait_for
+
+from actors.actor import Actor
+from common.config import load_config
+from common.network import QNetwork, named_arrays
+from common.protocol import checkpoint as ckpt
+from common.protocol import routes, wire
+from common.transport.memory import InMemoryBus, InMemoryTransport
+from deploy.inprocess import run_in_process
+from learner.service import Learner
+
+
+def run_cluster(tmp_path, cfg, actors=2):
+    """`deploy.inprocess.run_in_process`, waiting at the end for the actors (still flying) to
+    take the learner's newest weights; returns the learner, the actors and how many actors
+    the learner saw alive when training ended."""
+    alive_seen = []
+
+    def before_stop(learner, team):
+        alive_seen.append(learner.stats()["actors_alive"])
+        wait_for(lambda: all(a.stats.weights_version == learner.weights.version for a in team),
+                 30, "every actor to run the newest weights")
+
+    run = run_in_process(cfg, tmp_path, actors=actors, namespace="t", timeout=120,
+                         before_stop=before_stop)
+    return run.learner, run.actors, alive_seen[0] if alive_seen else None
+
+
+def test_in_process_cluster_trains_and_accounts_for_every_transition(tmp_path):
+    cfg = load_config("smoke")
+    learner, team, alive = run_cluster(tmp_path, cfg)
+    assert learner.finished, "the smoke preset's flights were not done in time"
+    stats = json.loads((tmp_path / "learner_stats.json").read_text())
+    sent = sum(a.stats.transitions_sent for a in team)
+    assert stats["transitions_received"] == sent > 0
+    assert stats["transitions_lost"] == 0 and stats["transitions_dropped"] == 0
+    assert stats["messages_rejected"] == 0
+    assert stats["flights"] >= cfg.flights
+    assert stats["weights_version"] > 1
+    assert alive == 2
+    # the replay ratio: never more updates than 1 per update_every trainable env steps
+    assert 0 < stats["updates"] <= stats["trainable_steps"] // cfg.update_every
+    assert all(a.stats.weights_version == stats["weights_version"] for a in team)
+    # checkpoints every checkpoint_every flights, loadable with weights_only=True
+    names = [p.name for p in ckpt.list_checkpoints(tmp_path)]
+    assert "flights-000003.pt" in names and "flights-000006.pt" in names
+    state = ckpt.load_checkpoint(ckpt.list_checkpoints(tmp_path)[-1])
+    assert state["counters"]["updates"] == stats["updates"]
+    # training curves for people who watch runs, as TensorBoard event files
+    tags = tensorboard_tags(tmp_path / "tensorboard")
+    assert {"train/loss", "train/q_mean", "train/epsilon", "actor/episode_return",
+            "actor/steps_per_s", "transport/transitions_lost"} <= tags
+
+
+def tensorboard_tags(log_dir) -> set[str]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(log_dir))
+    acc.Reload()
+    return set(acc.Tags()["scalars"])
+
+
+def test_learner_counts_gaps_and_rejects_bad_messages(tmp_path):
+    cfg = dataclasses.replace(load_config("smoke"), flights=10**6)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="g")
+    learner.start()
+    sender = InMemoryTransport(bus)
+
+    def batch(seq, first=True, n=3, episode=0, actor=1):
+        return wire.encode(wire.TransitionBatch(
+            actor=actor, seq=seq, episode=episode,
+            first_frame=np.zeros((80, 80), np.uint8) if first else None,
+            frames=np.ones((n, 80, 80), np.uint8), actions=np.zeros(n, np.uint8),
+            rewards=np.zeros(n, np.float32), terminated=np.zeros(n, bool),
+            truncated=np.zeros(n, bool)))
+
+    try:
+        key = routes.TRANSITIONS.key("g", 1)
+        sender.publish(key, batch(0))
+        sender.publish(key, batch(5, first=False))  # seq 3, 4 lost; this one is unusable
+        sender.publish(key, batch(8, first=False))  # same broken episode: dropped too
+        sender.publish(key, batch(11, first=True, episode=1))  # a new episode: usable
+        sender.publish(key, b"\x00garbage")
+        sender.publish(key, batch(14, first=True, actor=2))  # actor 2's batch on 1's key
+        sender.publish(routes.EPISODES.key("g", 1), b"\xc1")
+        sender.publish(routes.EVAL_REPORTS.key("g"), wire.encode(wire.EvalReport(
+            checkpoint="x.pt", flights_trained=100, metrics={"collision_rate": 0.25})))
+        learner.close()
+        assert "eval/collision_rate" in tensorboard_tags(tmp_path / "tensorboard")
+        s = learner.stats()
+        assert s["transitions_received"] == 12
+        assert s["transitions_lost"] == 2
+        assert s["transitions_dropped"] == 6
+        assert s["messages_rejected"] == 3
+        assert s["rejected_by_reason"] == {"garbage": 2, "value": 1}
+        assert s["replay_size"] == 0 or s["replay_size"] <= 6
+    finally:
+        sender.close()
+
+
+@pytest.mark.parametrize("preset", ["paper", "improved", "quickstart", "smoke"])
+def test_presets_load(preset):
+    cfg = load_config(preset)
+    if preset in ("paper", "smoke"):  # the paper's exploration (§III-C)
+        assert cfg.eps_start == 0.1 and cfg.eps_end == 0.001
+    if preset == "paper":
+        assert (cfg.update_every, cfg.target_every, cfg.flights) == (50, 500, 500)
+        assert not (cfg.double_dqn or cfg.huber or cfg.pace_actors) and cfg.n_step == 1
+    if preset in ("improved", "quickstart"):  # docs/results.md: what made it learn
+        assert (cfg.update_every, cfg.n_step, cfg.pace_actors) == (2, 3, True)
+
+
+def _batch(n=3, seq=0, actor=1) -> wire.TransitionBatch:
+    return wire.TransitionBatch(
+        actor=actor, seq=seq, episode=0, first_frame=np.zeros((80, 80), np.uint8),
+        frames=np.ones((n, 80, 80), np.uint8), actions=np.zeros(n, np.uint8),
+        rewards=np.zeros(n, np.float32), terminated=np.zeros(n, bool),
+        truncated=np.zeros(n, bool))
+
+
+def _tamper(**changes) -> bytes:
+    m = msgpack.unpackb(wire.encode(_batch()), raw=False)
+    return msgpack.packb({**m, **changes}, use_bin_type=True)
+
+
+MALFORMED = {
+    "garbage": (b"\x93\xff\x00garbage", "garbage"),
+    "truncated": (wire.encode(_batch())[:5000], "garbage"),
+    "wrong version": (_tamper(v=wire.SCHEMA_VERSION + 1), "version"),
+    # a transitions message on the episodes key is also rejected, as the wrong kind
+    "wrong shape": (_tamper(frames=b"\x01" * 6000), "shape", "kind"),
+    "NaN reward": (_tamper(rewards=np.array([0, np.nan, 0], "<f4").tobytes()), "value", "kind"),
+    "oversized": (msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "transitions",
+                                 "frames": bytes(2 << 20)}, use_bin_type=True), "oversized"),
+}
+
+
+@pytest.mark.parametrize("kind", list(MALFORMED))
+def test_every_malformed_message_kind_is_rejected_and_counted(tmp_path, kind):
+    payload, reason, *on_episodes = MALFORMED[kind]
+    cfg = dataclasses.replace(load_config("smoke"), flights=10**6)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="m")
+    learner.start()
+    with InMemoryTransport(bus) as sender:
+        sender.publish(routes.TRANSITIONS.key("m", 1), payload)
+        sender.publish(routes.EPISODES.key("m", 1), payload)
+        sender.publish(routes.TRANSITIONS.key("m", 1), wire.encode(_batch(seq=0)))  # still works
+    learner.close()
+    s = learner.stats()
+    assert s["messages_rejected"] == 2
+    expected = collections.Counter([reason, *(on_episodes or [reason])])
+    assert s["rejected_by_reason"] == dict(expected)
+    assert s["transitions_received"] == 3 and s["transitions_lost"] == 0
+
+
+def test_actor_rejects_bad_weights_and_keeps_flying(tmp_path):
+    cfg = load_config("smoke")
+    bus = InMemoryBus()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="w", max_episodes=1)
+    actor.start()
+    try:
+        with InMemoryTransport(bus) as learner_side:
+            good = wire.Weights(version=3, tensors=named_arrays(QNetwork()), env_steps=0,
+                                epsilon=0.1)
+            wrong = dict(good.tensors, **{"fc2.bias": np.zeros(7, np.float32)})
+            for payload in (b"garbage", wire.encode(good)[:-100],
+                            wire.encode(wire.Weights(version=4, tensors=wrong, env_steps=0,
+                                                     epsilon=0.1))):
+                learner_side.publish(routes.WEIGHTS.key("w"), payload)
+            assert actor.stats.weights_rejected == 3
+            learner_side.publish(routes.WEIGHTS.key("w"), wire.encode(good))
+        stop = threading.Event()
+        actor.run(stop)
+        assert actor.stats.weights_version == 3
+        assert actor.stats.episodes == 1
+    finally:
+        actor.close()
+
+
+def test_replay_rebuilds_exactly_the_stacks_the_env_produced(tmp_path):
+    """Frames travel once (actor -> wire -> learner); the replay's stacks are the env's."""
+    cfg = dataclasses.replace(load_config("smoke"), flights=10**6, learning_starts=10**6,
+                              transition_batch=5)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="r")
+    learner.start()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="r", max_episodes=3)
+    seen: list[np.ndarray] = []  # every observation the env produced, in order
+    pairs: set[tuple[bytes, bytes]] = set()
+    reset, step = actor.env.reset, actor.env.step
+
+    def record_reset(**kw):
+        obs, info = reset(**kw)
+        seen.append(obs)
+        return obs, info
+
+    def record_step(action):
+        out = step(action)
+        pairs.add((seen[-1].tobytes(), out[0].tobytes()))
+        seen.append(out[0])
+        return out
+
+    actor.env.reset, actor.env.step = record_reset, record_step
+    try:
+        actor.start()
+        assert actor.wait_for_weights(threading.Event())
+        actor.run(threading.Event())
+    finally:
+        actor.close()
+        learner.close()
+    assert len(learner.replay) == actor.stats.transitions_sent == len(seen) - 3  # 3 resets
+    batch = learner.replay.sample(512)
+    for obs, next_obs in zip(batch.obs, batch.next_obs, strict=True):
+        assert (obs.tobytes(), next_obs.tobytes()) in pairs
+    assert len({o.tobytes() for o in batch.obs}) > 10  # many different transitions sampled
+
+
+def test_paced_actor_waits_for_newer_weights_then_goes_on(tmp_path):
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True)
+    bus = InMemoryBus()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="p")
+    got = collections.Counter()
+    stop = threading.Event()
+    flying = threading.Thread(target=actor.run, args=(stop,), daemon=True)
+    tensors = named_arrays(QNetwork())
+    actor.start()
+    try:
+        with InMemoryTransport(bus) as learner_side:
+            learner_side.subscribe(routes.TRANSITIONS.pattern("p"),
+                                   lambda k, p: got.update(n=len(wire.decode_transitions(p))))
+
+            def weights(version: int, env_steps: int, allowed: int) -> None:
+                learner_side.publish(routes.WEIGHTS.key("p"), wire.encode(wire.Weights(
+                    version=version, tensors=tensors, env_steps=env_steps, epsilon=0.1,
+                    env_steps_allowed=allowed)))
+
+            weights(1, 0, 10)
+            flying.start()
+            # it stops before the 11th step, having sent all 10 for the learner to train on
+            wait_for(lambda: got["n"] == 10, 30, "the actor to flush its 10 allowed steps")
+            wait_for(lambda: actor.stats.paused_s > 0 or actor.stats.env_steps > 10, 30,
+                     "the actor to pause")
+            assert actor.stats.env_steps == 10
+            weights(2, 10, 25)  # training caught up: 15 more
+            wait_for(lambda: got["n"] == 25, 30, "the actor to take the next 15 steps")
+            assert actor.stats.env_steps == 25 and actor.stats.weights_version == 2
+    finally:
+        stop.set()
+        flying.join(timeout=30)
+        actor.close()
+
+
+def test_paced_actor_flies_on_when_the_learner_goes_silent(tmp_path):
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, max_weights_lag_s=0.5)
+    bus = InMemoryBus()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="q")
+    actor.start()
+    stop = threading.Event()
+    flying = threading.Thread(target=actor.run, args=(stop,), daemon=True)
+    try:
+        with InMemoryTransport(bus) as learner_side:
+            learner_side.publish(routes.WEIGHTS.key("q"), wire.encode(wire.Weights(
+                version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=0.1,
+                env_steps_allowed=5)))
+            flying.start()
+            wait_for(lambda: actor.stats.env_steps > 20, 60, "the actor to fly on unpaced")
+            assert actor.stats.paused_s > 0  # it did wait first
+    finally:
+        stop.set()
+        flying.join(timeout=30)
+        actor.close()
+
+
+def test_paced_cluster_holds_the_replay_ratio(tmp_path):
+    # Unpaced, this cluster ends ~90 % behind its ratio (the actors outrun the updates).
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, flights=20,
+                              transition_batch=4)
+    learner, team, alive = run_cluster(tmp_path, cfg)
+    assert learner.finished
+    stats = learner.stats()
+    due = stats["trainable_steps"] // cfg.update_every
+    # Behind by at most the pacing lag (2 * publish_every updates) plus what the other actor
+    # had not flushed yet when the weights were made; never ahead of the ratio.
+    slack = 2 * cfg.publish_every + len(team) * cfg.transition_batch // cfg.update_every + 1
+    assert due >= 3 * slack
+    assert due - slack <= stats["updates"] <= due
+    assert stats["transitions_received"] == sum(a.stats.transitions_sent for a in team)
+    assert any(a.stats.paused_s > 0 for a in team)

@@ -1,0 +1,76 @@
+"""Commands run as separate OS processes, each one stopped by its pid when the test ends."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from common.runtime import stop_processes
+
+BIN = Path(sys.executable).parent
+"""Where the project's commands (`learner`, `actor`, `evaluator`, `quadnav`) are installed."""
+
+
+class Processes:
+    """Start commands as separate OS processes; every one is stopped by its pid at teardown."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        exe = BIN / args[0]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        out = open(self.log_dir / f"{name}.out", "w")
+        err = open(self.log_dir / f"{name}.err", "w")
+        proc = subprocess.Popen([str(exe), *args[1:]], stdout=out, stderr=err, env=env,
+                                start_new_session=True)
+        proc.name = name  # type: ignore[attr-defined]
+        self.procs.append(proc)
+        return proc
+
+    def stop(self, proc: subprocess.Popen, sig: int = signal.SIGTERM,
+             timeout: float = 30) -> int:
+        """Stop `proc` with `sig` (SIGTERM: the way users stop a process) and return its exit
+        code; a process that does not stop within `timeout` s is killed, and the test fails."""
+        if stop_processes([proc], timeout, sig=sig):
+            raise AssertionError(f"{proc.name} did not stop within {timeout} s")
+        return proc.returncode
+
+    def output(self, proc: subprocess.Popen, stream: str = "out") -> str:
+        return (self.log_dir / f"{proc.name}.{stream}").read_text()
+
+    def kill_all(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                proc.wait(10)
+
+
+def start_command(processes: Processes, name: str, argv: list[str],
+                  env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Like `Processes.start`, for any command line (`ip netns exec ...`, `sh -c ...`); the
+    process is killed at teardown like the others."""
+    out = open(processes.log_dir / f"{name}.out", "w")
+    err = open(processes.log_dir / f"{name}.err", "w")
+    full_env = {**os.environ, "PYTHONUNBUFFERED": "1",
+                "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}", **(env or {})}
+    proc = subprocess.Popen(argv, stdout=out, stderr=err, env=full_env, start_new_session=True)
+    proc.name = name  # type: ignore[attr-defined]
+    processes.procs.append(proc)
+    return proc
+
+
+def last_json_line(text: str) -> dict:
+    """The last line of a process's stdout that is a JSON object (an actor's exit summary)."""
+    for line in reversed(text.strip().splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)
+    raise AssertionError(f"no JSON line in output: {text[-500:]!r}")

@@ -1,0 +1,54 @@
+"""`python -m evaluator.compare`: runs side by side, mean and range over seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from support.evaluations import an_evaluation
+
+from evaluator import compare
+from evaluator.metrics import Evaluation
+from evaluator.report import write_report
+
+
+def evaluation(flights_trained: int, collision: float, seed: int = 0, flights: int = 1000,
+               checkpoint: str | None = None) -> Evaluation:
+    return an_evaluation(checkpoint or f"run/checkpoints/flights-{flights_trained:06d}.pt",
+                         flights_trained, collision, seed=seed, flights=flights,
+                         steps_mean=30.0, reward_per_step_stderr=0.01)
+
+
+def test_two_seeds_give_mean_and_range_and_baselines_a_line(tmp_path, capsys):
+    for name, rates in (("a", (0.5, 0.2)), ("b", (0.3, 0.1))):
+        write_report(tmp_path / name, [evaluation(100, rates[0]), evaluation(200, rates[1])])
+    write_report(tmp_path / "nav", [evaluation(0, 1.0, checkpoint="baseline:navigator")])
+    code = compare.main(["--run", f"improved={tmp_path / 'a'}", "--run",
+                         f"improved={tmp_path / 'b'}", "--baseline",
+                         f"navigator={tmp_path / 'nav'}", "--out", str(tmp_path / "fig")])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "| improved | 100 | 2 | 40.0 (30.0–50.0) |" in out
+    assert "| improved | 200 | 2 | 15.0 (10.0–20.0) |" in out
+    assert "| navigator | 0 | 1 | 100.0 |" in out
+    for name in ("compare_collision.png", "compare_reward_per_step.png"):
+        assert (tmp_path / "fig" / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_different_protocols_are_refused(tmp_path, capsys):
+    write_report(tmp_path / "a", [evaluation(100, 0.5)])
+    write_report(tmp_path / "b", [evaluation(100, 0.5, flights=200)])
+    code = compare.main(["--run", f"x={tmp_path / 'a'}", "--run", f"y={tmp_path / 'b'}",
+                         "--out", str(tmp_path)])
+    assert code == 2
+    assert "protocol" in capsys.readouterr().err
+    # a scene file's flights are not the test split's, whatever the other keys say
+    write_report(tmp_path / "c", [dataclasses.replace(evaluation(100, 0.5), scene="street.json")])
+    code = compare.main(["--run", f"x={tmp_path / 'a'}", "--run", f"y={tmp_path / 'c'}",
+                         "--out", str(tmp_path)])
+    assert code == 2
+    assert "street.json" in capsys.readouterr().err
+
+
+def test_a_directory_without_a_report_is_an_error(tmp_path, capsys):
+    assert compare.main(["--run", f"x={tmp_path}", "--out", str(tmp_path)]) == 2
+    assert "no report.json" in capsys.readouterr().err

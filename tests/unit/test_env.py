@@ -1,0 +1,174 @@
+"""The PyBullet street environment (docs/design.md §1), each behaviour shown by a real flight."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import common.sim
+from common.sim.camera import FAR, to_metres
+from common.sim.env import CAMERA_OFFSET, COLLISION_PENALTY, QuadNavEnv
+from common.sim.scene import Obstacle, Scene, Start
+from common.spec import ACTIONS, FORWARD, NUM_ACTIONS, Altitude
+
+
+def open_street(goal=(30.0, 0.0, 2.0), obstacles=()) -> Scene:
+    """A street with no houses in the way: start at (0, 0, 2) facing +x."""
+    return Scene(goal=goal, start=Start(y_std=0.0), obstacles=tuple(obstacles))
+
+
+def fly(env: QuadNavEnv, action: int = FORWARD, limit: int = 200):
+    rewards, infos = [], []
+    for _ in range(limit):
+        _, reward, terminated, truncated, info = env.step(action)
+        rewards.append(reward)
+        infos.append(info)
+        if terminated or truncated:
+            return rewards, infos, terminated, truncated
+    raise AssertionError("flight did not end")
+
+
+@pytest.fixture
+def make_env():
+    envs = []
+
+    def make(**kwargs) -> QuadNavEnv:
+        envs.append(QuadNavEnv(**kwargs))
+        return envs[-1]
+
+    yield make
+    for env in envs:
+        env.close()
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+def test_check_env_passes(split):
+    env = gym.make("QuadNav-v0", split=split, scene=None)
+    try:
+        check_env(env.unwrapped, skip_render_check=True)
+    finally:
+        env.close()
+
+
+def test_spaces_and_registration():
+    for env_id in (common.sim.ENV_ID, "common.sim:QuadNav-v0"):
+        env = gym.make(env_id)
+        try:
+            assert env.observation_space == gym.spaces.Box(0, 255, (4, 80, 80), np.uint8)
+            assert env.action_space == gym.spaces.Discrete(13)
+            obs, info = env.reset(seed=0)
+            assert obs.shape == (4, 80, 80) and obs.dtype == np.uint8
+            # the paper's queue starts as the first frame repeated
+            assert all(np.array_equal(obs[0], obs[i]) for i in range(4))
+            assert {"position", "distance", "collided", "reached_goal",
+                    "navigator_turn_deg"} <= info.keys()
+        finally:
+            env.close()
+
+
+def test_action_table():
+    assert NUM_ACTIONS == len(ACTIONS) == 13
+    assert ACTIONS[FORWARD].turn_deg == 0 and ACTIONS[FORWARD].altitude is Altitude.LEVEL
+    grid = {(a.altitude, a.turn_deg) for a in ACTIONS[:12]}
+    assert grid == {(alt, t) for alt in Altitude for t in (15.0, 5.0, -5.0, -15.0)}
+
+
+@pytest.mark.parametrize("obstacle", [
+    Obstacle("wall", (12.0, 0.0), length=16.0, height=4.0, thickness=0.4),
+    Obstacle("column", (12.0, 0.0), radius=0.4),
+    Obstacle("cube", (12.0, 0.2), size=2.8),
+], ids=["wall", "column", "cube"])
+def test_flying_into_an_obstacle_collides_and_terminates(make_env, obstacle):
+    env = make_env(scene=open_street(obstacles=[obstacle]))
+    _, info0 = env.reset(seed=0)
+    rewards, infos, terminated, truncated = fly(env)
+    assert terminated and not truncated
+    assert infos[-1]["collided"] and not infos[-1]["reached_goal"]
+    # stopped at the obstacle, not beyond it
+    assert infos[-1]["position"][0] < obstacle.center[0]
+    # last reward = progress during that step - 50
+    progress = infos[-2]["distance"] - infos[-1]["distance"]
+    assert rewards[-1] == pytest.approx(progress - COLLISION_PENALTY, abs=1e-6)
+    assert -0.5 < progress < 1.5
+    assert sum(rewards) == pytest.approx(info0["distance"] - infos[-1]["distance"]
+                                         - COLLISION_PENALTY, abs=1e-6)
+
+
+def test_navigator_alone_reaches_an_unobstructed_goal(make_env):
+    env = make_env(scene=open_street(goal=(30.0, 8.0, 2.0)))
+    env.reset(seed=0)
+    rewards, infos, terminated, truncated = fly(env)
+    assert terminated and not truncated
+    assert infos[-1]["reached_goal"] and not infos[-1]["collided"]
+    assert infos[-1]["distance"] <= 2.0
+    # approaching the goal earns a positive reward every step
+    assert all(r > 0 for r in rewards)
+    assert sum(rewards) == pytest.approx(np.hypot(30.0, 8.0) - infos[-1]["distance"], abs=0.1)
+
+
+def test_metric_depth_of_a_wall_at_known_distance(make_env):
+    wall_x, thickness = 10.0, 0.4
+    wall = Obstacle("wall", (wall_x, 0.0), length=30.0, height=7.5, thickness=thickness)
+    env = make_env(scene=open_street(obstacles=[wall]))
+    obs, info = env.reset(seed=0)
+    expected = wall_x - thickness / 2 - (info["position"][0] + CAMERA_OFFSET)
+    centre = to_metres(obs[-1][30:50, 30:50])
+    assert np.all(np.abs(centre - expected) <= 0.05 * expected)
+    # the full-resolution metric depth too, before quantisation
+    depth = env.camera.render_metric((CAMERA_OFFSET, 0.0, 2.0), (1, 0, 0), (0, 0, 1))
+    assert abs(depth[72, 128] - expected) <= 0.05 * expected
+    # nothing within the far plane reads as FAR (255) in the frame
+    empty = make_env(scene=open_street())
+    obs, _ = empty.reset(seed=0)
+    assert obs[-1][40, 40] == 255
+    assert to_metres(obs[-1]).max() == pytest.approx(FAR)
+
+
+def test_same_seed_same_observations(make_env):
+    a, b = make_env(split="train"), make_env(split="train")
+    actions = np.random.default_rng(0).integers(0, NUM_ACTIONS, 30)
+    for env_seed in (3, 4):
+        obs_a, _ = a.reset(seed=env_seed)
+        obs_b, _ = b.reset(seed=env_seed)
+        assert np.array_equal(obs_a, obs_b)
+        for action in actions:
+            ra, rb = a.step(int(action)), b.step(int(action))
+            assert np.array_equal(ra[0], rb[0]) and ra[1:4] == rb[1:4]
+            if ra[2] or ra[3]:
+                break
+    other, _ = a.reset(seed=5)
+    assert not np.array_equal(other, b.reset(seed=4)[0])
+
+
+def test_scene_file_flies(make_env, tmp_path):
+    scene = open_street(obstacles=[Obstacle("column", (12.0, 0.0), radius=0.4)])
+    path = tmp_path / "street.json"
+    path.write_text(json.dumps(scene.to_dict()))
+    env = gym.make("QuadNav-v0", scene=str(path))
+    try:
+        env.reset(seed=0)
+        *_, terminated, _ = fly(env.unwrapped)
+        assert terminated
+        assert env.unwrapped.scene == scene
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_navigator_alone_collides_in_most_test_flights(make_env):
+    """The obstacles really are on the path (>= 80 % of 200 test-split flights).
+
+    The navigator-only policy ignores the observation, so the fast camera gives the very same
+    flights as the default one, in a fifth of the time.
+    """
+    env = make_env(split="test", camera="fast")
+    env.reset(seed=2024)
+    collided = 0
+    for _ in range(200):
+        env.reset()
+        collided += fly(env)[1][-1]["collided"]
+    assert collided >= 160

@@ -1,0 +1,151 @@
+"""The Q-network (docs/design.md §2.1): shapes, parameter count, padding, wire helpers."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from common.network import (
+    FLAT_FEATURES,
+    NUM_ACTIONS,
+    QNetwork,
+    greedy_actions,
+    load_named_arrays,
+    named_arrays,
+    pad_same,
+    same_padding,
+)
+
+
+@pytest.fixture
+def model() -> QNetwork:
+    torch.manual_seed(0)
+    return QNetwork()
+
+
+def test_output_and_flatten_shapes(model: QNetwork) -> None:
+    x = torch.rand(3, 4, 80, 80)
+    flat = model.features(x)  # the real tensor that enters fc1
+    assert FLAT_FEATURES == 1600 and NUM_ACTIONS == 13
+    assert flat.shape == (3, FLAT_FEATURES)
+    assert model(x).shape == (3, NUM_ACTIONS)
+
+
+def test_parameter_count_is_hand_computed(model: QNetwork) -> None:
+    # conv1 8*8*4*32 + 32    =   8,224
+    # conv2 4*4*32*64 + 64   =  32,832
+    # conv3 3*3*64*64 + 64   =  36,928
+    # fc1   1600*512 + 512   = 819,712
+    # fc2   512*13 + 13      =   6,669
+    # total                  = 904,365
+    assert sum(p.numel() for p in model.parameters()) == 904_365
+
+
+@pytest.mark.parametrize(
+    ("size", "kernel", "stride", "expected"),
+    [
+        (80, 8, 2, (3, 3)),  # conv1: 80 -> 40
+        (40, 2, 2, (0, 0)),  # pool1: 40 -> 20
+        (20, 4, 2, (1, 1)),  # conv2: 20 -> 10
+        (10, 2, 1, (0, 1)),  # pool2: 10 -> 10, the extra pad on the right (TF)
+        (10, 3, 2, (0, 1)),  # conv3: 10 -> 5
+        (5, 2, 1, (0, 1)),  # pool3: 5 -> 5
+    ],
+)
+def test_tf_same_padding(size: int, kernel: int, stride: int, expected: tuple[int, int]) -> None:
+    assert same_padding(size, kernel, stride) == expected
+
+
+def test_pool_padding_never_wins_the_max() -> None:
+    x = -torch.ones(1, 1, 5, 5)  # all negative: a zero pad would leak into the max
+    padded = pad_same(x, 2, 1, value=-float("inf"))
+    assert padded.shape == (1, 1, 6, 6)
+    out = torch.nn.functional.max_pool2d(padded, 2, 1)
+    assert out.shape == (1, 1, 5, 5) and torch.all(out == -1)
+
+
+def test_uint8_and_float_inputs_agree(model: QNetwork) -> None:
+    rng = np.random.default_rng(1)
+    obs = rng.integers(0, 256, (2, 4, 80, 80), dtype=np.uint8)
+    q_uint8 = model(torch.from_numpy(obs))
+    q_float = model(torch.from_numpy(obs).float() / 255.0)
+    torch.testing.assert_close(q_uint8, q_float)
+
+
+def test_greedy_actions(model: QNetwork) -> None:
+    obs = np.random.default_rng(2).integers(0, 256, (5, 4, 80, 80), dtype=np.uint8)
+    obs.flags.writeable = False  # as when decoded from wire bytes
+    actions = greedy_actions(model, obs)
+    assert actions.dtype == np.int64 and actions.shape == (5,)
+    expected = model(torch.from_numpy(obs.copy())).argmax(1).numpy()
+    np.testing.assert_array_equal(actions, expected)
+    with pytest.raises(ValueError):
+        greedy_actions(model, obs.astype(np.float32))
+
+
+def test_named_arrays_round_trip(model: QNetwork) -> None:
+    arrays = named_arrays(model)
+    assert set(arrays) == set(model.state_dict())
+    assert all(a.dtype == np.float32 and a.flags.c_contiguous for a in arrays.values())
+    torch.manual_seed(99)
+    other = QNetwork()
+    load_named_arrays(other, arrays)
+    x = torch.rand(2, 4, 80, 80)
+    torch.testing.assert_close(other(x), model(x), rtol=0, atol=0)
+    # They are copies: changing them does not touch either model.
+    arrays["fc2.bias"][:] = 123.0
+    assert not torch.any(model.fc2.bias == 123.0) and not torch.any(other.fc2.bias == 123.0)
+
+
+def test_load_named_arrays_accepts_read_only_arrays(model: QNetwork) -> None:
+    arrays = {}
+    for name, a in named_arrays(model).items():
+        view = np.frombuffer(a.tobytes(), np.float32).reshape(a.shape)  # read-only, as off the wire
+        arrays[name] = view
+    other = QNetwork()
+    load_named_arrays(other, arrays)
+    torch.testing.assert_close(other.conv1.weight, model.conv1.weight, rtol=0, atol=0)
+
+
+
+def test_load_named_arrays_can_share_the_decoded_message(model: QNetwork) -> None:
+    """`share=True` (an actor's load): the fully connected layers become views of the decoded
+    payload, the channels-last conv weights are copied in their layout; same outputs."""
+    from common.protocol import wire
+
+    w = wire.decode_weights(wire.encode(wire.Weights(1, named_arrays(model), 0, 0.1)))
+    other = QNetwork().eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch's read-only warning stays inside
+        load_named_arrays(other, w.tensors, share=True)
+    x = torch.rand(2, 4, 80, 80)
+    torch.testing.assert_close(other(x), model(x), rtol=0, atol=0)
+    assert other.fc1.weight.data_ptr() == w.tensors["fc1.weight"].ctypes.data
+    assert other.conv1.weight.data_ptr() != w.tensors["conv1.weight"].ctypes.data
+    assert other.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    fresh = QNetwork()
+    load_named_arrays(other, named_arrays(fresh))  # a copy again, into its own memory
+    assert other.fc1.weight.data_ptr() != w.tensors["fc1.weight"].ctypes.data
+    np.testing.assert_array_equal(w.tensors["fc1.weight"], named_arrays(model)["fc1.weight"])
+    torch.testing.assert_close(other(x), fresh(x), rtol=0, atol=0)
+
+@pytest.mark.parametrize("fault", ["shape", "missing", "extra"])
+def test_load_named_arrays_rejects_bad_weights(model: QNetwork, fault: str) -> None:
+    arrays = named_arrays(model)
+    before = named_arrays(model)
+    if fault == "shape":
+        arrays["conv2.weight"] = np.zeros((64, 32, 4, 5), np.float32)
+        name = "conv2.weight"
+    elif fault == "missing":
+        del arrays["fc1.bias"]
+        name = "fc1.bias"
+    else:
+        arrays["fc3.weight"] = np.zeros((1,), np.float32)
+        name = "fc3.weight"
+    with pytest.raises(ValueError, match=name.replace(".", r"\.")):
+        load_named_arrays(model, arrays)
+    after = named_arrays(model)  # nothing was half-loaded
+    assert all(np.array_equal(before[k], after[k]) for k in before)

@@ -1,0 +1,60 @@
+"""The rules learner and actors share (common/schedule.py): ε, the replay ratio, pacing."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from common.config import load_config
+from common.schedule import NO_LIMIT, Pacer, ReplayRatio, actor_epsilon, cluster_epsilon
+
+
+def test_epsilon_decays_linearly_then_stays():
+    cfg = dataclasses.replace(load_config("paper"), eps_start=0.1, eps_end=0.001,
+                              eps_decay_steps=1000)
+    assert cluster_epsilon(cfg, 0) == 0.1
+    assert cluster_epsilon(cfg, 500) == pytest.approx(0.0505)
+    assert cluster_epsilon(cfg, 1000) == cluster_epsilon(cfg, 10**6) == pytest.approx(0.001)
+
+
+def test_ape_x_epsilon_per_rank():
+    eps = 0.4
+    assert actor_epsilon(eps, 0, 8, per_actor=True) == eps
+    assert actor_epsilon(eps, 7, 8, per_actor=True) == pytest.approx(eps ** 8)
+    assert actor_epsilon(eps, 1, 3, per_actor=True) == pytest.approx(eps ** 4.5)
+    assert actor_epsilon(eps, 5, 8, per_actor=False) == eps
+    assert actor_epsilon(eps, 0, 1, per_actor=True) == eps  # one actor: the schedule's
+
+
+def test_updates_due_follow_the_clock():
+    ratio = ReplayRatio(update_every=50, learning_starts=500, lag=20, pace=False)
+    assert ratio.updates_due(trainable_steps=0, updates=0) == 0
+    assert ratio.updates_due(trainable_steps=149, updates=0) == 2
+    assert ratio.updates_due(trainable_steps=149, updates=2) == 0
+    assert not ratio.is_trainable(499) and ratio.is_trainable(500)
+    assert ratio.env_steps_allowed(1000, 900, 10, 5000) == NO_LIMIT  # no pacing asked
+
+
+def test_pacing_allows_the_lag_and_the_warm_up():
+    ratio = ReplayRatio(update_every=2, learning_starts=100, lag=20, pace=True)
+    # learning started, training caught up: the lag's worth of env steps more
+    assert ratio.env_steps_allowed(env_steps=1000, trainable_steps=900, updates=450,
+                                   replay_size=5000) == 1040
+    # 10 updates behind: only 10 updates' worth of steps left
+    assert ratio.env_steps_allowed(1000, 900, 440, 5000) == 1020
+    # the replay still lacks 30 transitions before learning starts: those on top
+    assert ratio.env_steps_allowed(70, 0, 0, 70) == 70 + 30 + 40
+
+
+def test_a_pacer_estimates_the_cluster_and_waits_at_the_limit():
+    pacer = Pacer()
+    assert pacer.may_step(own_steps=10**9, cluster_size=8)  # no weights yet: no limit
+    pacer.on_weights(learner_steps=100, allowed=110, own_steps=20)
+    assert pacer.cluster_estimate(own_steps=22, cluster_size=2) == 104
+    steps = 20
+    while pacer.may_step(steps, cluster_size=2):
+        steps += 1
+    assert steps == 25  # 5 own steps x 2 actors = the 10 allowed
+    pacer.release()
+    assert pacer.may_step(steps, cluster_size=2)
