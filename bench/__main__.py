@@ -17,6 +17,7 @@ from bench import (
     weights_bench,
     wire_bench,
 )
+from common.runtime import reuse_large_buffers
 
 BENCHMARKS = {
     "env_step": env_bench.run,
@@ -37,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"benchmarks to run (default: all of {', '.join(BENCHMARKS)})")
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
     args = parser.parse_args(argv)
+    reuse_large_buffers()  # as every quadnav process does (common.cli.run_main)
     for name in args.names or list(BENCHMARKS):
         result = BENCHMARKS[name](quick=args.quick)
         print(json.dumps({"name": name, **result}), flush=True)

@@ -19,6 +19,7 @@ from bench.weights_bench import zenoh_config
 from common import cli
 from common.config import load_config
 from common.protocol import routes
+from common.runtime import reuse_large_buffers
 from common.transport.zenoh_transport import ZenohTransport
 
 
@@ -30,6 +31,7 @@ def main() -> None:
     p.add_argument("--namespace", required=True)
     p.add_argument("--no-shared-memory", action="store_true")
     args = p.parse_args()
+    reuse_large_buffers()  # as an actor process does (common.cli.run_main)
     stop = cli.stop_on_signals()
     ack_key = f"{args.namespace}/bench/ack/{args.id}"
     config = zenoh_config(not args.no_shared_memory, connect=[args.connect])

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, NoReturn
 
 from common.config import TrainConfig, load_config, preset_names
 from common.protocol import routes
+from common.runtime import reuse_large_buffers
 
 if TYPE_CHECKING:  # zenoh is imported only by the processes that open a session
     from common.transport.zenoh_transport import ZenohTransport
@@ -140,6 +141,7 @@ def setup_logging(level: str, name: str) -> None:
 
 def run_main(prog: str, body: Callable[[], int]) -> NoReturn:
     """Run a process's main: a `UserError` (or `ValueError` from a config) exits 2."""
+    reuse_large_buffers()
     try:
         code = body()
     except UserError as e:

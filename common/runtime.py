@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import os
 import signal
@@ -71,6 +73,28 @@ class RateLimitedLog:
         """From an `except` block: the traceback of the first of its kind, then rate-limited."""
         if (extra := self._due(what)) is not None:
             self.logger.exception("%s raised; ignored%s", what, extra)
+
+
+def reuse_large_buffers() -> None:
+    """Have the C allocator serve buffers of up to 32 MiB from the heap and keep up to 64 MiB
+    of freed heap, instead of mapping and unmapping every large buffer.
+
+    A weights message is 3.6 MB, made (learner) or received (actors) several times a second.
+    glibc maps each allocation above its threshold afresh: a page fault per 4 KiB on first use,
+    and unmapping it stalls the other cores (TLB shootdown). Its threshold starts at 128 KiB and
+    rises only with what a process happens to have freed before, so whether a process pays
+    depends on its import order: `bench weights_latency` measured 1.8 ms more to make a weights
+    message, and 2 ms more from publish to the actors running it, in a process that paid. A
+    no-op where the C library is not glibc."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's <malloc.h>
+    mallopt(m_mmap_threshold, 32 << 20)
+    mallopt(m_trim_threshold, 64 << 20)
 
 
 def free_port() -> int:
