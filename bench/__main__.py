@@ -12,6 +12,7 @@ from bench import (
     env_bench,
     eval_bench,
     ingest_bench,
+    policy_bench,
     soak,
     update_bench,
     weights_bench,
@@ -27,6 +28,7 @@ BENCHMARKS = {
     "ingest": ingest_bench.run,
     "weights_latency": weights_bench.run,
     "evaluator_workers": eval_bench.run,
+    "policy_latency": policy_bench.run,
     "cluster": cluster_bench.run,
     "soak": soak.run,
 }

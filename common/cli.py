@@ -68,6 +68,11 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
                    help="training preset (default: paper, the paper's settings)")
     g.add_argument("--config", metavar="FILE",
                    help="TOML file overriding fields of the preset (see common/config.py)")
+    add_network_args(parser)
+
+
+def add_network_args(parser: argparse.ArgumentParser) -> None:
+    """--namespace, --listen, --connect, --zenoh-config and --log-level."""
     z = parser.add_argument_group("network (Zenoh)")
     z.add_argument("--namespace", default=routes.DEFAULT_NAMESPACE,
                    help="key prefix; clusters with different namespaces never see each "

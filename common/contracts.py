@@ -18,8 +18,9 @@ from typing import Any, Protocol
 MessageHandler = Callable[[str, bytes], None]
 #: Called with the key of a liveliness token that appeared or disappeared.
 TokenHandler = Callable[[str], None]
-#: Answers a query: returns the payload to reply with, or None for "nothing yet".
-QueryHandler = Callable[[], "bytes | None"]
+#: Answers a query, given its payload (None: the query carried none): returns the payload to
+#: reply with, or None for no reply ("nothing yet").
+QueryHandler = Callable[["bytes | None"], "bytes | None"]
 
 
 class Closeable(Protocol):
@@ -41,10 +42,12 @@ class Transport(Protocol):
         """Call `handler(key, payload)` for each message on `key_expr`, from a transport thread."""
 
     def serve(self, key: str, handler: QueryHandler) -> Closeable:
-        """Answer queries on `key` with `handler()` (a Zenoh queryable)."""
+        """Answer queries on `key` with `handler(request)` (a Zenoh queryable). Handlers may
+        be called from several transport threads at once."""
 
-    def query(self, key: str, timeout: float) -> bytes | None:
-        """Ask the server of `key` for its payload; None when nobody answered in `timeout` s."""
+    def query(self, key: str, timeout: float, payload: bytes | None = None) -> bytes | None:
+        """Ask the server of `key`, sending `payload`; its reply, or None when nobody answered
+        in `timeout` s."""
 
     def declare_token(self, key: str) -> Closeable:
         """Announce this process as alive under `key` until the token is closed."""

@@ -12,15 +12,19 @@ size is ceil(n / stride) and an odd total pad puts the extra pixel on the right/
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.spec import NUM_ACTIONS, STACK
+from common.spec import NUM_ACTIONS, OBS_SHAPE, STACK
 
 #: Flattened size after the three conv/pool blocks (paper §III-B: "1600 nodes").
 FLAT_FEATURES = 1600
@@ -147,3 +151,29 @@ def greedy_actions(model: nn.Module, obs: np.ndarray) -> np.ndarray:
     with torch.inference_mode():
         q = model(torch.from_numpy(obs).to(device))
         return q.argmax(dim=1).cpu().numpy().astype(np.int64)
+
+
+def export_onnx(model: QNetwork, path: str | Path) -> Path:
+    """Write `model` to `path` as ONNX (opset 20, PyTorch's torch.export-based exporter): input
+    ``obs`` uint8 (N, 4, 80, 80), output ``q_values`` float32 (N, 13), N dynamic. The /255
+    scaling is inside, as in `forward`. Needs the `onnx` extra; `RuntimeError` says so."""
+    try:
+        import onnxscript  # noqa: F401  (the exporter's own dependency)
+    except ImportError:
+        raise RuntimeError("exporting to ONNX needs the onnx extra: "
+                           "pip install 'quadnav[onnx]'") from None
+    example = torch.zeros((2, *OBS_SHAPE), dtype=torch.uint8)
+    batch = torch.export.Dim("batch", min=1, max=1 << 16)
+    exporter_log = logging.getLogger("torch.onnx")
+    level = exporter_log.level
+    exporter_log.setLevel(logging.ERROR)  # it warns about operator sets this model never uses
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(model.eval(), (example,), input_names=["obs"],
+                                        output_names=["q_values"], dynamic_shapes=({0: batch},),
+                                        dynamo=True, verbose=False)
+    finally:
+        exporter_log.setLevel(level)
+    program.save(str(path))
+    return Path(path)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any
 
 # --- observation (paper §III-B)
 
@@ -82,14 +83,45 @@ VERTICAL_SPEED = 1.0
 DECISION_PERIOD = 0.5
 """Seconds of simulated flight per env step (one action). Our choice."""
 
+
+
+@dataclass(frozen=True)
+class Command:
+    """What one action commands for one decision period, the navigator's turn included."""
+
+    turn_deg: float
+    """The heading change: the navigator's turn plus the DQN's (left positive)."""
+    yaw_rate_deg_s: float
+    """`turn_deg` spread over the decision period."""
+    climb_m_s: float
+    forward_m_s: float
+
+
+def command(action: int, navigator_turn_deg: float) -> Command:
+    """The final turn is the navigator's turn plus the DQN's; the altitude is the DQN's alone
+    (paper §III-D)."""
+    a = ACTIONS[action]
+    turn = navigator_turn_deg + a.turn_deg
+    return Command(turn_deg=turn, yaw_rate_deg_s=turn / DECISION_PERIOD,
+                   climb_m_s=VERTICAL_SPEED * int(a.altitude), forward_m_s=FORWARD_SPEED)
+
+
 # --- episodes and camera
 
 MAX_STEPS = 150
 """Episode step limit: a flight that has not ended by then is truncated. Our choice."""
+GOAL_RADIUS = 2.0
+"""Reaching within this 3-D distance of the goal ends the flight. Our choice."""
 CAMERA_MODES = ("default", "fast")
 """"default" renders 256x144 like AirSim and resizes to 80x80 (the paper); "fast" renders
 80x80 directly with the same projection (our choice, about 4x cheaper)."""
 DEFAULT_CAMERA = "default"
+CAMERA_SIZE = (256, 144)
+"""Width and height of the "default" camera's image: AirSim's depth image (paper §III-B)."""
+HFOV_DEG = 90.0
+"""The camera's horizontal field of view; the vertical one follows from the 16:9 image. Our
+choice, as is the near plane."""
+NEAR_M = 0.1
 
 
 def check_camera(mode: object) -> str:
@@ -97,3 +129,34 @@ def check_camera(mode: object) -> str:
     if mode not in CAMERA_MODES:
         raise ValueError(f"camera mode must be one of {', '.join(CAMERA_MODES)}, not {mode!r}")
     return mode  # type: ignore[return-value]
+
+
+def policy_card(camera: str, max_steps: int) -> dict[str, Any]:
+    """How to fly a policy trained with `camera` and `max_steps` outside this code base: what
+    its network takes and gives, what each action commands, how the navigator's turn joins in.
+    The JSON sidecar of an exported network, and what `quadnav serve` tells its clients."""
+    width, height = CAMERA_SIZE if check_camera(camera) == "default" else FRAME_SHAPE
+    return {
+        "format": 1,
+        "input": {"name": "obs", "dtype": "uint8", "shape": ["batch", STACK, *FRAME_SHAPE],
+                  "frames": "the last 4 depth frames, oldest first; at the start of a flight "
+                            "its first frame 4 times",
+                  "pixel": f"depth along the camera axis: p * {DEPTH_RANGE_M:g} / 255 m "
+                           f"(255: {DEPTH_RANGE_M:g} m or farther)"},
+        "output": {"name": "q_values", "dtype": "float32", "shape": ["batch", NUM_ACTIONS],
+                   "action": "the argmax"},
+        "camera": {"mode": camera, "image_px": [width, height], "hfov_deg": HFOV_DEG,
+                   "aspect": CAMERA_SIZE[0] / CAMERA_SIZE[1], "near_m": NEAR_M,
+                   "far_m": DEPTH_RANGE_M, "to_80x80": "area-average resize (OpenCV INTER_AREA)"
+                   if camera == "default" else "rendered at 80x80"},
+        "actions": [{"index": i, "name": a.name, "altitude": a.altitude.name.lower(),
+                     "climb_m_s": VERTICAL_SPEED * int(a.altitude), "turn_deg": a.turn_deg}
+                    for i, a in enumerate(ACTIONS)],
+        "forward_m_s": FORWARD_SPEED,
+        "decision_period_s": DECISION_PERIOD,
+        "navigator": "each step turns by navigator_turn_deg + the action's turn_deg, where "
+                     "navigator_turn_deg (left positive) would face the goal in the horizontal "
+                     "plane; the altitude follows the action alone",
+        "max_steps": max_steps,
+        "goal_radius_m": GOAL_RADIUS,
+    }

@@ -1,9 +1,11 @@
 """`quadnav`: the user's front door.
 
     quadnav up [--actors N] [--preset NAME] [--config FILE] [--seed N] [--run-dir DIR]
+    quadnav serve --ckpt FILE [--onnx] [--listen ENDPOINT]
 
-starts the local cluster (learner, N actors, evaluator) on this machine and ends with the
-evaluation table; see `deploy/cluster.py`.
+`up` starts the local cluster (learner, N actors, evaluator) on this machine and ends with the
+evaluation table (`deploy/cluster.py`); `serve` answers policy requests over Zenoh for flight
+stacks of your own (`deploy/policy_service.py`, docs/policy.md).
 """
 
 from __future__ import annotations
@@ -13,9 +15,12 @@ import sys
 import time
 from pathlib import Path
 
-from common.cli import positive_int
+from common.cli import add_network_args, positive_int
 from common.config import preset_names
 from common.protocol import routes
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+"""Where `quadnav serve` listens when no endpoint is given."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,7 +43,20 @@ def main(argv: list[str] | None = None) -> int:
                    help="evaluator worker processes (default 1: the actors need the cores)")
     u.add_argument("--namespace", default=None,
                    help="Zenoh key prefix (default: unique per run)")
+    s = sub.add_parser("serve", help="answer policy requests over Zenoh (docs/policy.md)",
+                       description="Serve a trained policy over Zenoh: queryables ns/policy "
+                                   "(requests in, actions out) and ns/policy/info (its card). "
+                                   f"Listens on {DEFAULT_LISTEN} unless told otherwise.")
+    s.add_argument("--ckpt", type=Path, required=True, metavar="FILE",
+                   help="a checkpoint or policy file to serve")
+    s.add_argument("--onnx", action="store_true",
+                   help="run the network with ONNX Runtime (the onnx extra)")
+    add_network_args(s)
     args = parser.parse_args(argv)
+    if args.command == "serve":
+        from deploy.policy_service import main as serve
+
+        serve(args)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = args.run_dir or Path("runs") / stamp
     namespace = args.namespace or f"quadnav-{stamp}"

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from evaluator import report
-from evaluator.metrics import Evaluation
+from evaluator.metrics import Evaluation, short_name
 from evaluator.policy import Policy
 from evaluator.protocol import FlightSettings, run_flights
 
@@ -60,7 +60,7 @@ def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,
     `protocol.EvaluationInterrupted` (nothing written) when `stop` is set meanwhile.
     """
     settings = options.settings_for(policy)
-    label = policy.name if policy.name.startswith("baseline:") else Path(policy.name).name
+    label = short_name(policy.name)
     log.info("%s: %d test flights on the %s, %d worker(s), camera %s, step limit %d, ε %g",
              label, options.flights, f"scene {settings.scene}" if settings.scene
              else f"{settings.split} split", options.workers, settings.camera,

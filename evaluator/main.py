@@ -4,12 +4,14 @@
     evaluator --ckpt RUN_DIR                                 # all of RUN_DIR's checkpoints
     evaluator --baseline navigator                           # or: untrained
     evaluator --follow --run-dir RUN_DIR --connect tcp/LEARNER:7447
+    evaluator --policy-service tcp/127.0.0.1:7447            # actions from quadnav serve
 
 Each checkpoint flies --flights test flights (paper §IV-A: 1000) on places never used in
 training, greedy (ε = 0), with the camera and step limit it was trained with. Writes
 report.json, report.md, fig3_collision.png and fig4_reward_per_step.png to --out (default
 RUN_DIR/eval; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
-baseline) and prints a table. A missing, corrupt or mismatched checkpoint exits 2 with one line.
+baseline; ./eval/policy-service for a service) and prints a table. A missing, corrupt or
+mismatched checkpoint exits 2 with one line.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from common.spec import CAMERA_MODES, MAX_STEPS
 from evaluator import report
 from evaluator.evaluate import EvalOptions, evaluate
 from evaluator.metrics import Evaluation
-from evaluator.policy import BASELINES, baseline, from_checkpoint
+from evaluator.policy import BASELINES, baseline, from_checkpoint, from_service
 from evaluator.protocol import EvaluationInterrupted
 
 log = logging.getLogger("quadnav.evaluator")
@@ -45,6 +47,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                       help="evaluate a baseline: the navigator alone, or an untrained network")
     what.add_argument("--follow", action="store_true",
                       help="evaluate each checkpoint of --run-dir as the learner writes it")
+    what.add_argument("--policy-service", metavar="ENDPOINT",
+                      help="fly with every action from the policy service (quadnav serve) at "
+                           "this Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--run-dir", type=Path, metavar="DIR", help="the run to --follow")
     parser.add_argument("--flights", type=cli.positive_int, default=1000,
                         help="test flights per checkpoint (default 1000, paper §IV-A)")
@@ -85,6 +90,8 @@ def default_out(args: argparse.Namespace) -> Path:
                       f"-{Path(args.scene).stem}" if args.scene else ""])
     if args.baseline:
         return Path("eval") / f"baseline-{args.baseline}{suffix}"
+    if args.policy_service:
+        return Path("eval") / f"policy-service{suffix}"
     run_dir = args.run_dir if args.follow else _run_dir_of(args.ckpt)
     return (run_dir / f"eval{suffix}") if run_dir else Path(f"eval{suffix}")
 
@@ -129,6 +136,11 @@ def main(argv: list[str] | None = None) -> None:
             if args.baseline == "navigator" and args.epsilon > 0:
                 log.warning("the navigator baseline has no network: --epsilon ignored")
             policies = [baseline(args.baseline, args.seed)]
+        elif args.policy_service:
+            try:
+                policies = [from_service(args.policy_service, args.namespace)]
+            except (ConnectionError, ValueError) as e:
+                raise cli.UserError(str(e)) from None
         else:
             try:  # every checkpoint checked before hours of flights are spent on the first
                 policies = [from_checkpoint(p) for p in checkpoint_files(args.ckpt)]

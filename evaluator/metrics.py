@@ -77,6 +77,13 @@ def compute_metrics(flights: Sequence[FlightResult]) -> dict[str, float]:
     }
 
 
+def short_name(checkpoint: str) -> str:
+    """A checkpoint path's file name; a baseline's or a service's name as it is."""
+    if checkpoint.startswith(("baseline:", "service:")):
+        return checkpoint
+    return Path(checkpoint).name
+
+
 #: Evaluations are comparable (one curve) only when these agree.
 PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", "camera", "max_steps")
 
@@ -88,7 +95,7 @@ class Evaluation:
     the flights were flown; the last say where the policy came from and how fast it flew."""
 
     checkpoint: str
-    """The checkpoint's resolved path, or ``baseline:<name>``."""
+    """The checkpoint's resolved path, ``baseline:<name>`` or ``service:<endpoint>``."""
     flights_trained: int
     flights: int
     split: str
@@ -111,8 +118,8 @@ class Evaluation:
 
     @property
     def label(self) -> str:
-        """The checkpoint's file name, or ``baseline:<name>``."""
-        return self.checkpoint if self.is_baseline else Path(self.checkpoint).name
+        """The checkpoint's file name, ``baseline:<name>`` or ``service:<endpoint>``."""
+        return short_name(self.checkpoint)
 
     @property
     def is_baseline(self) -> bool:

@@ -35,10 +35,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.network import QNetwork, greedy_actions
-from common.spec import DEFAULT_CAMERA, FORWARD, MAX_STEPS, NUM_ACTIONS
+from common.sim.navigator import navigator_turn_deg
+from common.spec import DEFAULT_CAMERA, MAX_STEPS, NUM_ACTIONS
 from evaluator.metrics import FlightResult
-from evaluator.policy import Policy
+from evaluator.policy import Pilot, Policy
 
 if TYPE_CHECKING:  # pybullet prints a banner on stderr when imported: only workers import it,
     from common.sim.env import QuadNavEnv  # so a bad checkpoint's error stays one line
@@ -75,20 +75,17 @@ def flight_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
     return int(env_seq.generate_state(1)[0]), np.random.default_rng(eps_seq)
 
 
-def fly(env: QuadNavEnv, model: QNetwork | None, settings: FlightSettings,
-        index: int) -> FlightResult:
-    """Flight `index`: greedy (ε-greedy if asked) actions of `model`, or the navigator alone
-    (always "go forward", action 12) when `model` is None; until goal, collision or limit."""
+def fly(env: QuadNavEnv, pilot: Pilot, settings: FlightSettings, index: int) -> FlightResult:
+    """Flight `index`: the pilot's actions (ε-greedy if asked; the pilot sees every step all
+    the same), until goal, collision or step limit."""
     env_seed, rng = flight_seeds(settings.seed, index)
-    obs, _ = env.reset(seed=env_seed)
+    obs, info = env.reset(seed=env_seed)
     total, steps = 0.0, 0
     while True:
-        if model is None:
-            action = FORWARD
-        elif settings.epsilon > 0 and rng.random() < settings.epsilon:
+        turn = navigator_turn_deg(info["position"], math.radians(info["yaw_deg"]), env.scene.goal)
+        action = pilot.act(obs, turn, new_flight=steps == 0)
+        if settings.epsilon > 0 and rng.random() < settings.epsilon:
             action = int(rng.integers(NUM_ACTIONS))
-        else:
-            action = int(greedy_actions(model, obs[None])[0])
         obs, reward, terminated, truncated, info = env.step(action)
         total, steps = total + reward, steps + 1
         if terminated or truncated:
@@ -106,12 +103,13 @@ class _Worker:
         self.settings = settings
         self.env = QuadNavEnv(split=settings.split, scene=settings.scene,
                               camera=settings.camera, max_steps=settings.max_steps)
-        self.model = policy.network()
+        self.pilot = policy.pilot()
 
     def run(self, indices: range) -> list[FlightResult]:
-        return [fly(self.env, self.model, self.settings, i) for i in indices]
+        return [fly(self.env, self.pilot, self.settings, i) for i in indices]
 
     def close(self) -> None:
+        self.pilot.close()
         self.env.close()
 
 
@@ -170,7 +168,7 @@ def _results(policy: Policy, settings: FlightSettings, flights: int, workers: in
                 for i in task:  # check between flights: stop within one flight's time
                     if stop.is_set():
                         raise EvaluationInterrupted()
-                    part.append(fly(worker.env, worker.model, settings, i))
+                    part.append(fly(worker.env, worker.pilot, settings, i))
                 yield part
         finally:
             worker.close()

@@ -80,7 +80,7 @@ class Learner:
             routes.TRANSITIONS.subscribe(t, ns, self._inbox.put, self._reject),
             routes.EPISODES.subscribe(t, ns, self._inbox.put, self._reject),
             routes.EVAL_REPORTS.subscribe(t, ns, self.stats_out.on_eval_report, self._reject),
-            routes.WEIGHTS_LATEST.serve(t, ns, self.weights),
+            routes.WEIGHTS_LATEST.serve_latest(t, ns, self.weights),
             routes.ALIVE_ACTOR.watch(t, ns, self._on_join, self._on_leave),
             routes.ALIVE_LEARNER.declare(t, ns),
         ]

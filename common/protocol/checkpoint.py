@@ -25,12 +25,16 @@ from __future__ import annotations
 
 import io
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from common.network import QNetwork, named_arrays
 from common.runtime import atomic_write
+from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera, policy_card
 
 FORMAT = 1
 POLICY_KEYS = frozenset({"online", "config", "flights"})
@@ -100,3 +104,81 @@ def export_policy(src: str | Path, dst: str | Path) -> Path:
     state = load_checkpoint(src)
     keep = POLICY_KEYS | {"env_steps", "weights_version"}
     return save_checkpoint(dst, {k: v for k, v in state.items() if k in keep})
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyCheckpoint:
+    """What flies: a checkpoint's value network, checked, with the settings it was trained
+    with and its counts."""
+
+    path: Path
+    weights: dict[str, np.ndarray]
+    """The `online` network as named float32 arrays (the wire's tensors)."""
+    camera: str
+    max_steps: int
+    flights_trained: int
+    weights_version: int
+    env_steps: int
+
+    def network(self) -> QNetwork:
+        """A `QNetwork` in eval mode holding the weights."""
+        model = QNetwork().eval()
+        model.load_state_dict({k: torch.from_numpy(v) for k, v in self.weights.items()})
+        return model
+
+    def card(self) -> dict[str, Any]:
+        """How to fly it elsewhere (`common.spec.policy_card`) and where it came from."""
+        return {**policy_card(self.camera, self.max_steps), "checkpoint": self.path.name,
+                "flights_trained": self.flights_trained,
+                "weights_version": self.weights_version}
+
+
+def load_policy(path: str | Path) -> PolicyCheckpoint:
+    """The value network (`online`) of a checkpoint or policy file, and its training camera
+    and step limit; `CheckpointError` naming the file when it is missing, truncated, corrupt,
+    does not fit `QNetwork`, or holds non-finite weights."""
+    path = Path(path)
+    state = load_checkpoint(path)
+    model = QNetwork()
+    online = state["online"]
+    try:
+        if not isinstance(online, dict):
+            raise TypeError(f"'online' is a {type(online).__name__}, not a state dict")
+        model.load_state_dict(online, strict=True)
+    except Exception as e:  # RuntimeError for names/shapes, TypeError/AttributeError for junk
+        first = str(e).strip().splitlines()
+        detail = " ".join(line.strip() for line in first[:3])[:200]
+        raise CheckpointError(f"{path}: network does not match QNetwork ({detail})") from None
+    weights = named_arrays(model)
+    bad = [name for name, a in weights.items() if not np.isfinite(a).all()]
+    if bad:
+        raise CheckpointError(f"{path}: non-finite weights in {', '.join(bad)}")
+    camera, max_steps = _trained_env(path, state.get("config"))
+    return PolicyCheckpoint(path=path, weights=weights, camera=camera, max_steps=max_steps,
+                            flights_trained=_count(path, state, "flights"),
+                            weights_version=_count(path, state, "weights_version"),
+                            env_steps=_count(path, state, "env_steps"))
+
+
+def _count(path: Path, state: dict[str, Any], key: str) -> int:
+    value = state.get(key, 0)
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise CheckpointError(f"{path}: {key} must be an int >= 0, got {value!r}")
+    return value
+
+
+def _trained_env(path: Path, config: Any) -> tuple[str, int]:
+    """(camera, max_steps) of the checkpoint's `TrainConfig` dict; the defaults where absent
+    (those of baselines, too)."""
+    config = config if isinstance(config, dict) else {}
+    camera = config.get("camera", DEFAULT_CAMERA)
+    max_steps = config.get("max_steps", MAX_STEPS)
+    try:
+        check_camera(camera)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: config {e}") from None
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise CheckpointError(f"{path}: config max_steps must be an int >= 1, got {max_steps!r}")
+    return camera, max_steps

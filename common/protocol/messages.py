@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from common.spec import FRAME_SHAPE, NUM_ACTIONS
+from common.spec import FRAME_SHAPE, NUM_ACTIONS, STACK
 
 MAX_BATCH = 64
 """Most transitions in one batch."""
@@ -25,8 +25,9 @@ MAX_INT = 2**63 - 1
 REASONS = frozenset({"garbage", "version", "kind", "schema", "shape", "value", "oversized",
                      "checksum"})
 MAX_TENSORS, MAX_NDIM, MAX_NAME, MAX_PATH, MAX_METRICS = 1024, 8, 256, 4096, 256
+MAX_STREAM, MAX_DETAIL, MAX_CARD = 128, 1024, 16_000
 """Limits: tensors in a weights message, dims of a tensor, chars of a tensor name, of a path,
-metrics in a report."""
+metrics in a report; chars of a stream name, an error's detail, a policy card."""
 
 
 class WireError(ValueError):
@@ -255,4 +256,88 @@ class EvalReport:
         object.__setattr__(self, "metrics", metrics)
 
 
-Message = TransitionBatch | EpisodeSummary | Weights | CheckpointAnnouncement | EvalReport
+@dataclass(frozen=True, eq=False)
+class PolicyRequest:
+    """A question to the policy service: which action, for this stack (or this stream's)?"""
+
+    frames: np.ndarray
+    """uint8 (k, 80, 80): a whole stack (k = 4, oldest first), or a stream's new frame (k = 1)."""
+    navigator_turn_deg: float
+    """The navigator's turn to face the goal now, degrees, left positive."""
+    stream: str | None = None
+    """A name the client gives one flight; the service keeps its stack. None: no stream."""
+    reset: bool = False
+    """The stream starts afresh: its stack becomes this frame 4 times (a flight's start)."""
+
+    def __post_init__(self) -> None:
+        put = object.__setattr__
+        frames = np.asarray(self.frames)
+        if frames.dtype != np.uint8:
+            raise WireError("schema", f"frames have dtype {frames.dtype}, want uint8")
+        if frames.ndim != 3 or frames.shape[1:] != FRAME_SHAPE or len(frames) not in (1, STACK):
+            raise WireError("shape", f"frames shape {frames.shape}, want 1 or {STACK} frames")
+        put(self, "frames", frames)
+        put(self, "navigator_turn_deg",
+            check_float("navigator_turn_deg", self.navigator_turn_deg, -180.0, 180.0))
+        put(self, "reset", check_bool("reset", self.reset))
+        if self.stream is None:
+            if len(frames) != STACK or self.reset:
+                raise WireError("value", f"without a stream, send all {STACK} frames, no reset")
+        else:
+            put(self, "stream", check_str("stream", self.stream, MAX_STREAM))
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyReply:
+    """The policy service's answer: the action, its Q-values, and what the drone should do."""
+
+    action: int
+    q_values: np.ndarray
+    """float32 (13,): Q(s, a) for every action."""
+    turn_deg: float
+    yaw_rate_deg_s: float
+    climb_m_s: float
+    forward_m_s: float
+    policy_version: int
+    """The weights version of the checkpoint the service flies (0: an untrained network)."""
+
+    def __post_init__(self) -> None:
+        put = object.__setattr__
+        put(self, "action", check_int("action", self.action, 0, NUM_ACTIONS - 1))
+        with np.errstate(over="ignore"):
+            q = check_array("q_values", self.q_values, "f", (NUM_ACTIONS,)).astype(np.float32)
+        if not np.isfinite(q).all():
+            raise WireError("value", "non-finite Q-values")
+        put(self, "q_values", q)
+        for name in ("turn_deg", "yaw_rate_deg_s", "climb_m_s", "forward_m_s"):
+            put(self, name, check_float(name, getattr(self, name)))
+        put(self, "policy_version", check_int("policy_version", self.policy_version))
+
+
+@dataclass(frozen=True)
+class PolicyError:
+    """The policy service could not answer a request: why (one of `REASONS`) and a detail."""
+
+    reason: str
+    detail: str
+
+    def __post_init__(self) -> None:
+        if self.reason not in REASONS:
+            raise WireError("value", f"reason {self.reason!r} is not one of {sorted(REASONS)}")
+        detail = self.detail[:MAX_DETAIL] if isinstance(self.detail, str) else self.detail
+        object.__setattr__(self, "detail", check_str("detail", detail, MAX_DETAIL))
+
+
+@dataclass(frozen=True)
+class PolicyInfo:
+    """What the policy service flies: `card` is the JSON of `common.spec.policy_card` plus
+    where the policy came from."""
+
+    card: str
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "card", check_str("card", self.card, MAX_CARD))
+
+
+Message = (TransitionBatch | EpisodeSummary | Weights | CheckpointAnnouncement | EvalReport
+           | PolicyRequest | PolicyReply | PolicyError | PolicyInfo)

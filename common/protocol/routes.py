@@ -12,9 +12,12 @@ key                                 carries                 published by        
 ``ns/weights/latest`` (queryable)   `wire.Weights`          the learner           (reply)
 ``ns/checkpoints``                  `wire.CheckpointAnn..`  the learner           BLOCK
 ``ns/eval_reports``                 `wire.EvalReport`       the evaluator         BLOCK
+``ns/policy`` (queryable)           `wire.PolicyRequest`    the policy service    (reply)
+``ns/policy/info`` (queryable)      `wire.PolicyInfo`       the policy service    (reply)
 ``ns/alive/learner``                liveliness token        the learner
 ``ns/alive/actor/<actor id>``       liveliness token        each actor
 ``ns/alive/evaluator``              liveliness token        the evaluator
+``ns/alive/policy``                 liveliness token        the policy service
 ==================================  ======================  ====================  ==========
 
 BLOCK is Zenoh's `CongestionControl.BLOCK`: a congested publisher waits instead of dropping
@@ -143,9 +146,15 @@ class Route(_Topic, Generic[M]):
         """Receive this topic's messages (every actor's, on a per-actor topic), checked."""
         return transport.subscribe(self.pattern(ns), self.handler(ns, on_message, on_reject))
 
-    def serve(self, transport: Transport, ns: str, source: WeightsSource) -> Closeable:
-        """Answer queries on this key with the source's newest message (none: no reply)."""
-        return transport.serve(self.key(ns), source.latest)
+    def serve(self, transport: Transport, ns: str,
+              answer: Callable[[bytes | None], bytes | None]) -> Closeable:
+        """Answer queries on this key with `answer(request payload)` (None: no reply)."""
+        return transport.serve(self.key(ns), answer)
+
+    def serve_latest(self, transport: Transport, ns: str, source: WeightsSource) -> Closeable:
+        """Answer every query on this key with the source's newest message (none yet: no
+        reply); the request's payload, if any, is ignored."""
+        return self.serve(transport, ns, lambda _request: source.latest())
 
 
 @dataclass(frozen=True)
@@ -183,6 +192,11 @@ WEIGHTS_LATEST: Route[wire.Weights] = Route("weights/latest", decode=wire.decode
 CHECKPOINTS: Route[wire.CheckpointAnnouncement] = Route(
     "checkpoints", decode=wire.decode_checkpoint)
 EVAL_REPORTS: Route[wire.EvalReport] = Route("eval_reports", decode=wire.decode_eval_report)
+POLICY: Route[wire.PolicyRequest] = Route("policy", decode=wire.decode_policy_request)
+"""The policy service's queryable: a request in, a `PolicyReply` or `PolicyError` out."""
+POLICY_INFO: Route[wire.PolicyInfo] = Route("policy/info", decode=wire.decode_policy_info)
+"""The policy service's queryable for what it flies (no request payload)."""
 ALIVE_LEARNER = Token("alive/learner")
 ALIVE_ACTOR = Token("alive/actor", per_actor=True)
 ALIVE_EVALUATOR = Token("alive/evaluator")
+ALIVE_POLICY = Token("alive/policy")

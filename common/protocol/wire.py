@@ -96,6 +96,29 @@ learner wrote it), ``flights`` int (training flights so far), ``env_steps`` int,
 ``"eval_report"`` (key ``ns/eval_reports``, <= 256 KiB): ``checkpoint`` str (1..4096 chars),
 ``flights_trained`` int, ``metrics`` map (at most 256) of str (1..128 chars) to float.
 
+The policy service (`quadnav serve`) answers queries on ``ns/policy`` (the query's payload is a
+request, the reply an answer) and ``ns/policy/info`` (no payload; the reply is an info):
+
+``"policy_request"`` (<= 64 KiB): ``frames`` bin(k*F), k = 4 (a whole observation, oldest frame
+first) or 1 (a stream's new frame); ``navigator_turn_deg`` float in [-180, 180] (the turn that
+would face the goal now, left positive); ``stream`` str (1..128 chars) or nil; ``reset`` bool.
+With a stream, the service keeps that stream's stack: k = 1 pushes the frame (``reset``: the
+stack becomes the frame 4 times, as at a flight's start; a stream it does not know must be
+reset), k = 4 replaces the stack. Without a stream, k must be 4 and ``reset`` false. A client
+names a stream per flight; the service forgets the least recently used beyond 1,024.
+
+``"policy_reply"`` (<= 4 KiB): ``action`` int in [0, 13), ``q_values`` bin(52) (13 float32 LE),
+``turn_deg`` float (navigator_turn_deg plus the action's turn), ``yaw_rate_deg_s`` float
+(turn_deg over the 0.5 s decision period), ``climb_m_s`` float, ``forward_m_s`` float,
+``policy_version`` int (the weights version of the checkpoint served).
+
+``"policy_error"`` (<= 4 KiB), the answer to a request that cannot be answered: ``reason`` str
+(one of the reasons below), ``detail`` str (1..1024 chars).
+
+``"policy_info"`` (<= 64 KiB): ``card`` str, a JSON object: the input, output, camera, action
+table, speeds, decision period and step limit the policy needs (the sidecar file of an exported
+network, docs/policy.md), plus ``checkpoint``, ``flights_trained``, ``weights_version``.
+
 The weights queryable ``ns/weights/latest`` answers with the learner's newest weights message,
 byte for byte. A learner publishes its first version before it declares the queryable, so it
 always has one to give; a query that no learner hears gets no reply at all.
@@ -138,22 +161,29 @@ from common.protocol.messages import (
     EpisodeSummary,
     EvalReport,
     Message,
+    PolicyError,
+    PolicyInfo,
+    PolicyReply,
+    PolicyRequest,
     TransitionBatch,
     Weights,
     WireError,
     check_int,
     check_str,
 )
-from common.spec import FRAME_BYTES, FRAME_SHAPE
+from common.spec import FRAME_BYTES, FRAME_SHAPE, NUM_ACTIONS
 
 __all__ = ["SCHEMA_VERSION", "MAX_BYTES", "MAX_BATCH", "MAX_INT", "REASONS", "WireError",
            "Message", "TransitionBatch", "EpisodeSummary", "Weights", "CheckpointAnnouncement",
-           "EvalReport", "encode", "frame_weights", "decode_transitions", "decode_episode",
-           "decode_weights", "decode_checkpoint", "decode_eval_report"]
+           "EvalReport", "PolicyRequest", "PolicyReply", "PolicyError", "PolicyInfo", "encode",
+           "frame_weights", "decode_transitions", "decode_episode", "decode_weights",
+           "decode_checkpoint", "decode_eval_report", "decode_policy_request",
+           "decode_policy_answer", "decode_policy_info"]
 
 SCHEMA_VERSION = 3
 MAX_BYTES = {"transitions": 1 << 20, "episode": 64 << 10, "weights": 16 << 20,
-             "checkpoint": 64 << 10, "eval_report": 256 << 10}
+             "checkpoint": 64 << 10, "eval_report": 256 << 10, "policy_request": 64 << 10,
+             "policy_reply": 4 << 10, "policy_error": 4 << 10, "policy_info": 64 << 10}
 """The largest message of each kind a receiver accepts, in bytes."""
 _WEIGHTS_HEADER_MAX, _ALIGN = 2 << 20, 16
 _FIELDS = {
@@ -165,7 +195,15 @@ _FIELDS = {
     "weights": ("version", "env_steps", "epsilon", "env_steps_allowed", "tensors", "checksum"),
     "checkpoint": ("path", "flights", "env_steps", "weights_version"),
     "eval_report": ("checkpoint", "flights_trained", "metrics"),
+    "policy_request": ("frames", "navigator_turn_deg", "stream", "reset"),
+    "policy_reply": ("action", "q_values", "turn_deg", "yaw_rate_deg_s", "climb_m_s",
+                     "forward_m_s", "policy_version"),
+    "policy_error": ("reason", "detail"),
+    "policy_info": ("card",),
 }
+_KINDS = {EpisodeSummary: "episode", CheckpointAnnouncement: "checkpoint",
+          EvalReport: "eval_report", PolicyError: "policy_error", PolicyInfo: "policy_info"}
+"""The kinds whose fields are plain msgpack values, as they are."""
 
 
 def _checksum(tensors: list[tuple[str, tuple[int, ...], Any]]) -> bytes:
@@ -205,22 +243,31 @@ def encode(msg: Message) -> bytes:
             "epsilon": msg.epsilon, "env_steps_allowed": msg.env_steps_allowed,
             "checksum": _checksum(raw),
             "tensors": [{"name": n, "shape": list(s)} for n, s, _ in raw]}, [d for *_, d in raw])
-    elif isinstance(msg, (EpisodeSummary, CheckpointAnnouncement, EvalReport)):
-        kind = {EpisodeSummary: "episode", CheckpointAnnouncement: "checkpoint",
-                EvalReport: "eval_report"}[type(msg)]
+    elif isinstance(msg, PolicyRequest):
+        body = {"kind": "policy_request", "frames": msg.frames.tobytes(),
+                "navigator_turn_deg": msg.navigator_turn_deg, "stream": msg.stream,
+                "reset": msg.reset}
+    elif isinstance(msg, PolicyReply):
+        body = {"kind": "policy_reply", **{f: getattr(msg, f) for f in _FIELDS["policy_reply"]},
+                "q_values": msg.q_values.astype("<f4", copy=False).tobytes()}
+    elif type(msg) in _KINDS:
+        kind = _KINDS[type(msg)]
         body = {"kind": kind, **{f: getattr(msg, f) for f in _FIELDS[kind]}}
     else:
         raise TypeError(f"not a wire message: {type(msg).__name__}")
     return msgpack.packb({**head, **body}, use_bin_type=True)
 
 
-def _unpack(data: bytes, kind: str) -> dict[str, Any]:
-    """The checked top-level map of a `kind` message: size, msgpack, version, kind, fields."""
+def _unpack(data: bytes, kind: str, *or_kinds: str) -> dict[str, Any]:
+    """The checked top-level map of a `kind` message (or of one of `or_kinds`, as its "kind"
+    says): size, msgpack, version, kind, fields."""
     _check_size(data, kind)
     try:
         m = msgpack.unpackb(data, **_unpack_limits(MAX_BYTES[kind]))
     except Exception as e:  # msgpack raises ValueError subclasses, TypeError, UnicodeError
         raise _not_msgpack(e) from None
+    if or_kinds and isinstance(m, dict) and m.get("kind") in or_kinds:
+        kind = m["kind"]
     return _checked_map(m, kind)
 
 
@@ -349,3 +396,28 @@ def decode_eval_report(data: bytes) -> EvalReport:
     """A checked `EvalReport`, or `WireError`."""
     m = _unpack(data, "eval_report")
     return EvalReport(**{f: m[f] for f in _FIELDS["eval_report"]})
+
+
+def decode_policy_request(data: bytes) -> PolicyRequest:
+    """A checked `PolicyRequest`, or `WireError`; its frames are a read-only view."""
+    m = _unpack(data, "policy_request")
+    frames = _bin(m, "frames")
+    if len(frames) % FRAME_BYTES:
+        raise WireError("shape", f"frames of {len(frames)} bytes, not whole frames")
+    return PolicyRequest(
+        frames=np.frombuffer(frames, np.uint8).reshape(-1, *FRAME_SHAPE),
+        navigator_turn_deg=m["navigator_turn_deg"], stream=m["stream"], reset=m["reset"])
+
+
+def decode_policy_answer(data: bytes) -> PolicyReply | PolicyError:
+    """The service's answer to a request: a checked reply or error, or `WireError`."""
+    m = _unpack(data, "policy_reply", "policy_error")
+    if m["kind"] == "policy_error":
+        return PolicyError(reason=m["reason"], detail=m["detail"])
+    q_values = np.frombuffer(_bin(m, "q_values", 4 * NUM_ACTIONS), "<f4")
+    return PolicyReply(**{**{f: m[f] for f in _FIELDS["policy_reply"]}, "q_values": q_values})
+
+
+def decode_policy_info(data: bytes) -> PolicyInfo:
+    """A checked `PolicyInfo`, or `WireError`."""
+    return PolicyInfo(card=_unpack(data, "policy_info")["card"])

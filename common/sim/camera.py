@@ -14,12 +14,10 @@ import cv2
 import numpy as np
 import pybullet as p
 
-from common.spec import DEPTH_RANGE_M, FRAME_SIZE, check_camera
+from common.spec import CAMERA_SIZE, DEPTH_RANGE_M, FRAME_SIZE, HFOV_DEG, NEAR_M, check_camera
 
-WIDTH, HEIGHT = 256, 144
-"""AirSim's depth image size (paper §III-B)."""
-HFOV_DEG = 90.0
-NEAR, FAR = 0.1, DEPTH_RANGE_M
+WIDTH, HEIGHT = CAMERA_SIZE
+NEAR, FAR = NEAR_M, DEPTH_RANGE_M
 IMAGE_RATIO = WIDTH / HEIGHT
 VFOV_DEG = math.degrees(2 * math.atan(math.tan(math.radians(HFOV_DEG) / 2) / IMAGE_RATIO))
 _PROJECTION = p.computeProjectionMatrixFOV(VFOV_DEG, IMAGE_RATIO, NEAR, FAR)

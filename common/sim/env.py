@@ -23,19 +23,16 @@ from common.sim.camera import DepthCamera
 from common.sim.navigator import navigator_turn_deg
 from common.sim.scene import Obstacle, Scene, check_split, generate, load_scene
 from common.spec import (
-    ACTIONS,
     DECISION_PERIOD,
     DEFAULT_CAMERA,
-    FORWARD_SPEED,
+    GOAL_RADIUS,
     MAX_STEPS,
     NUM_ACTIONS,
     OBS_SHAPE,
     STACK,
-    VERTICAL_SPEED,
+    command,
 )
 
-GOAL_RADIUS = 2.0
-"""Reaching within this 3-D distance of the goal ends the flight. Our choice."""
 COLLISION_PENALTY = 50.0
 """Reward eq. (9)."""
 SUBSTEPS = round(DECISION_PERIOD * quad.PHYSICS_HZ)
@@ -138,11 +135,12 @@ class QuadNavEnv(gym.Env):
 
     def _command(self, action: int) -> tuple[tuple[float, float, float], float]:
         """Final turn = navigator turn + DQN turn; altitude from the DQN alone (§III-D)."""
-        s, a = self.state, ACTIONS[action]
+        s = self.state
         s.navigator_turn_deg = navigator_turn_deg(s.position, s.yaw, self.scene.goal)
-        yaw_des = s.yaw + math.radians(s.navigator_turn_deg + a.turn_deg)
-        v_des = (FORWARD_SPEED * math.cos(yaw_des), FORWARD_SPEED * math.sin(yaw_des),
-                 VERTICAL_SPEED * int(a.altitude))
+        c = command(action, s.navigator_turn_deg)
+        yaw_des = s.yaw + math.radians(c.turn_deg)
+        v_des = (c.forward_m_s * math.cos(yaw_des), c.forward_m_s * math.sin(yaw_des),
+                 c.climb_m_s)
         return v_des, yaw_des
 
     def _fly(self, v_des: tuple[float, float, float], yaw_des: float) -> None:

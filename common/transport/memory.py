@@ -97,12 +97,12 @@ class InMemoryBus:
         for callback in targets:
             _safe_call(f"subscriber of {key}", callback, key, payload)
 
-    def query(self, key: str) -> bytes | None:
+    def query(self, key: str, payload: bytes | None) -> bytes | None:
         concrete = parse_key_expr(key, concrete=True)
         with self._lock:
             targets = [e.callback for e in self._queryables.values() if e.matches(concrete)]
         for callback in targets:
-            reply = _safe_call(f"queryable for {key}", callback)
+            reply = _safe_call(f"queryable for {key}", callback, payload)
             if reply is not None:
                 return bytes(reply)
         return None
@@ -191,12 +191,14 @@ class InMemoryTransport:
         ident = self.bus.serve(key, handler)
         return self._track(lambda: self.bus.remove(ident))
 
-    def query(self, key: str, timeout: float) -> bytes | None:
+    def query(self, key: str, timeout: float, payload: bytes | None = None) -> bytes | None:
         """The first matching queryable's answer; never waits (it is all in this process)."""
         self._check_open()
         if timeout <= 0:
             raise ValueError(f"timeout must be > 0, got {timeout}")
-        return self.bus.query(key)
+        if payload is not None and not isinstance(payload, bytes):
+            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        return self.bus.query(key, payload)
 
     def declare_token(self, key: str) -> Closeable:
         self._check_open()

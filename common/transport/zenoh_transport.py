@@ -277,7 +277,8 @@ class ZenohTransport:
         def on_query(query: zenoh.Query) -> None:
             with query:  # dropping the query tells the asker there are no more replies
                 try:
-                    payload = handler()
+                    request = None if query.payload is None else query.payload.to_bytes()
+                    payload = handler(request)
                 except Exception:
                     self._errors.exception(what)
                     return
@@ -287,11 +288,13 @@ class ZenohTransport:
         self._check_open()
         return self._track(self._session.declare_queryable(key, on_query))
 
-    def query(self, key: str, timeout: float) -> bytes | None:
+    def query(self, key: str, timeout: float, payload: bytes | None = None) -> bytes | None:
         """The first reply's payload; None after `timeout` s or when no queryable answered."""
         self._check_open()
+        if payload is not None and not isinstance(payload, bytes):
+            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
         # No consolidation: the default would hold replies back until the query completes.
-        replies = self._session.get(key, timeout=timeout,
+        replies = self._session.get(key, timeout=timeout, payload=payload,
                                     consolidation=zenoh.ConsolidationMode.NONE)
         for reply in replies:
             if reply.ok is not None:

@@ -57,11 +57,11 @@ def test_a_flight_does_not_depend_on_the_flights_before_it(tmp_path, one_torch_t
     (tmp_path / "scene.json").write_text(json.dumps(scene))
     settings = FlightSettings(scene=str(tmp_path / "scene.json"), camera="fast", max_steps=40,
                               epsilon=0.3)
-    model = baseline("untrained").network()
+    pilot = baseline("untrained").pilot()
     envs = [QuadNavEnv(scene=settings.scene, camera="fast", max_steps=40) for _ in range(2)]
     try:
-        in_order = [fly(envs[0], model, settings, i) for i in range(4)]
-        shuffled = {i: fly(envs[1], model, settings, i) for i in (3, 1, 0, 2)}
+        in_order = [fly(envs[0], pilot, settings, i) for i in range(4)]
+        shuffled = {i: fly(envs[1], pilot, settings, i) for i in (3, 1, 0, 2)}
     finally:
         for env in envs:
             env.close()

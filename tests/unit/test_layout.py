@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -39,10 +40,29 @@ def test_each_layer_imports_only_downwards(package, forbidden):
     assert not {m: n for m, n in wrong.items() if n}
 
 
-def test_the_wire_format_imports_neither_the_simulator_nor_torch():
-    code = ("import sys, common.protocol.wire, common.protocol.routes; "
-            "print(sorted(m for m in ('gymnasium', 'pybullet', 'torch', 'cv2') "
-            "if m in sys.modules))")
+def heavy_modules_after(imports: str, heavy: tuple[str, ...]) -> list[str]:
+    """Which of `heavy` a fresh interpreter has imported after `import <imports>`."""
+    code = (f"import json, sys, {imports}; "
+            f"print(json.dumps(sorted(m for m in {heavy!r} if m in sys.modules)))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=60, check=True, cwd=ROOT)
-    assert done.stdout.strip() == "[]"
+                          timeout=120, check=True, cwd=ROOT)
+    return json.loads(done.stdout)
+
+
+def test_the_wire_format_imports_neither_the_simulator_nor_torch():
+    assert heavy_modules_after("common.protocol.wire, common.protocol.routes",
+                               ("gymnasium", "pybullet", "torch", "cv2")) == []
+
+
+def test_the_torch_path_never_needs_onnx():
+    """ONNX is an optional extra: importing every role, the service and the export command
+    imports neither onnxruntime nor onnxscript (only `--onnx` and `export-onnx` do)."""
+    roles = ("actors.main, learner.main, learner.checkpoint, evaluator.main, deploy.cli, "
+             "deploy.policy_service")
+    assert heavy_modules_after(roles, ("onnxruntime", "onnxscript", "onnx")) == []
+
+
+def test_test_files_have_unique_names():
+    """The tiers are plain folders: pytest imports each test file by its name alone."""
+    names = [p.name for p in (ROOT / "tests").rglob("test_*.py")]
+    assert len(names) == len(set(names)), sorted(n for n in names if names.count(n) > 1)

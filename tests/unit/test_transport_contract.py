@@ -123,13 +123,25 @@ def test_queries_get_the_served_payload_or_none(net):
     key = routes.WEIGHTS_LATEST.key(net.ns)
     assert actor.query(key, 1.0) is None  # nobody serves it
     served: dict[str, bytes | None] = {"w": None}
-    learner.serve(key, lambda: served["w"])
-    learner.serve(f"{net.ns}/broken", lambda: 1 / 0)
+    learner.serve(key, lambda request: served["w"])
+    learner.serve(f"{net.ns}/broken", lambda request: 1 / 0)
     served["w"] = b"v1" * 1000
     net.until(lambda: actor.query(key, 2.0) == b"v1" * 1000, "the queryable to answer")
     served["w"] = None
     assert actor.query(key, 2.0) is None  # it has nothing (yet): no reply
     assert actor.query(f"{net.ns}/broken", 2.0) is None  # its handler raised: no reply
+
+
+def test_a_query_carries_its_payload_to_the_server(net):
+    server, client = net.join(), net.join()
+    key = f"{net.ns}/echo"
+    server.serve(key, lambda request: b"none" if request is None else request[::-1])
+    net.until(lambda: client.query(key, 2.0) == b"none", "the queryable to answer")
+    assert client.query(key, 2.0, b"abc") == b"cba"
+    big = bytes(range(256)) * 100  # a stack of four frames is 25.6 KB
+    assert client.query(key, 2.0, big) == big[::-1]
+    with pytest.raises(TypeError):
+        client.query(key, 2.0, memoryview(b"x"))  # type: ignore[arg-type]
 
 
 def test_liveliness_reports_tokens_alive_before_and_after_and_their_leaving(net):
@@ -155,7 +167,7 @@ def test_close_is_idempotent_and_final(net):
     got: list[tuple[str, bytes]] = []
     receiver.subscribe(f"{net.ns}/x", lambda k, p: got.append((k, p)))
     sub = sender.subscribe(f"{net.ns}/x", lambda k, p: None)
-    sender.serve(f"{net.ns}/q", lambda: b"r")
+    sender.serve(f"{net.ns}/q", lambda request: b"r")
     sender.declare_token(f"{net.ns}/alive")
     sender.close()
     sender.close()

@@ -357,3 +357,37 @@ def test_senders_bugs_are_caught_at_construction():
 def test_wire_error_is_a_value_error_with_reason():
     err = WireError("shape", "frames too short")
     assert isinstance(err, ValueError) and str(err) == "shape: frames too short"
+
+
+# --- the policy service's kinds
+
+def test_policy_messages_round_trip():
+    frame = np.arange(6400, dtype=np.uint32).astype(np.uint8).reshape(1, 80, 80)
+    req = wire.decode_policy_request(wire.encode(wire.PolicyRequest(
+        frames=frame, navigator_turn_deg=-33.5, stream="flight-1", reset=True)))
+    assert (req.stream, req.reset, req.navigator_turn_deg) == ("flight-1", True, -33.5)
+    np.testing.assert_array_equal(req.frames, frame)
+    q = np.linspace(-1, 1, 13, dtype=np.float32)
+    reply = wire.decode_policy_answer(wire.encode(wire.PolicyReply(
+        action=4, q_values=q, turn_deg=-18.5, yaw_rate_deg_s=-37.0, climb_m_s=0.0,
+        forward_m_s=2.0, policy_version=9)))
+    assert isinstance(reply, wire.PolicyReply) and reply.action == 4
+    np.testing.assert_array_equal(reply.q_values, q)
+    error = wire.decode_policy_answer(wire.encode(wire.PolicyError("shape", "bad frames")))
+    assert error == wire.PolicyError("shape", "bad frames")
+    assert wire.decode_policy_info(wire.encode(wire.PolicyInfo('{"x": 1}'))).card == '{"x": 1}'
+
+
+def test_bad_policy_messages_are_refused():
+    with pytest.raises(WireError, match="stream"):  # one frame without a stream
+        wire.PolicyRequest(frames=np.zeros((1, 80, 80), np.uint8), navigator_turn_deg=0.0)
+    with pytest.raises(WireError):
+        wire.PolicyReply(action=13, q_values=np.zeros(13, np.float32), turn_deg=0,
+                         yaw_rate_deg_s=0, climb_m_s=0, forward_m_s=2, policy_version=0)
+    with pytest.raises(WireError):
+        wire.PolicyError("mood", "a reason receivers do not count")
+    reply = wire.encode(wire.PolicyReply(
+        action=1, q_values=np.zeros(13, np.float32), turn_deg=0, yaw_rate_deg_s=0,
+        climb_m_s=0, forward_m_s=2, policy_version=0))
+    assert reason_of(wire.decode_policy_answer, repack(reply, q_values=bytes(51))) == "shape"
+    assert reason_of(wire.decode_policy_answer, repack(reply, kind="policy_info")) == "kind"

@@ -172,7 +172,7 @@ def test_zenoh_session_left_open_does_not_hang_the_interpreter(endpoint):
         "from common.transport.zenoh_transport import ZenohTransport, make_zenoh_config\n"
         f"t = ZenohTransport.open(make_zenoh_config(listen=['{endpoint}']))\n"
         "t.subscribe('x/**', lambda k, p: None)\n"
-        "t.serve('x/q', lambda: None)\n"
+        "t.serve('x/q', lambda request: None)\n"
         "t.watch_tokens('x/**', print, print)\n"
     )
     root = Path(__file__).resolve().parents[2]

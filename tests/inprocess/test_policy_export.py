@@ -1,0 +1,56 @@
+"""The network exported to ONNX (`python -m learner.checkpoint export-onnx`) acts as the
+checkpoint does on recorded observations, and its sidecar says how to fly it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+from support.observations import recorded_observations
+
+from common.protocol.checkpoint import load_policy
+from common.spec import ACTIONS, NUM_ACTIONS
+from learner.checkpoint import main as checkpoint_tool
+
+SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-500.pt"
+"""A trained network: its greedy actions differ from one observation to the next."""
+TOLERANCE = {"rtol": 1e-4, "atol": 1e-5}
+"""How close ONNX Runtime's Q-values are to PyTorch's (float32, different kernels)."""
+
+
+def test_the_exported_network_acts_as_the_checkpoint(tmp_path):
+    src = SHIPPED
+    out = tmp_path / "exported" / "policy.onnx"
+    assert checkpoint_tool(["export-onnx", str(src), str(out)]) == 0
+    policy = load_policy(src)
+    model = policy.network()
+    obs = recorded_observations(model, policy.camera, 60)
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    (inp,), (outp,) = session.get_inputs(), session.get_outputs()
+    assert (inp.name, inp.type, inp.shape[1:]) == ("obs", "tensor(uint8)", [4, 80, 80])
+    assert (outp.name, outp.shape[1:]) == ("q_values", [NUM_ACTIONS])
+    with torch.inference_mode():
+        want = model(torch.from_numpy(obs)).numpy()
+    for rows in (slice(None), slice(0, 1), slice(7, 10)):  # the batch size is dynamic
+        got, expected = session.run(None, {"obs": obs[rows]})[0], want[rows]
+        np.testing.assert_allclose(got, expected, **TOLERANCE)
+        assert (got.argmax(1) == expected.argmax(1)).all()
+    assert len({int(a) for a in want.argmax(1)}) > 1, "the observations all want one action"
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert card["camera"]["mode"] == policy.camera == "fast" and card["max_steps"] == 150
+    assert card["flights_trained"] == 500 and card["weights_version"] == policy.weights_version
+    assert [(a["turn_deg"], a["climb_m_s"]) for a in card["actions"]] == [
+        (a.turn_deg, float(int(a.altitude))) for a in ACTIONS]
+    assert card["input"]["name"] == inp.name and card["output"]["name"] == outp.name
+
+
+def test_a_bad_checkpoint_is_refused_in_one_line(tmp_path, capsys):
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert checkpoint_tool(["export-onnx", str(tmp_path / "junk.pt"),
+                            str(tmp_path / "x.onnx")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "junk.pt" in err[0]
+    assert not (tmp_path / "x.onnx").exists()
