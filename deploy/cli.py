@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "serve":
         from deploy.policy_service import main as serve
 
+        if not (args.listen or args.connect or args.zenoh_config):
+            args.listen = [DEFAULT_LISTEN]
+
         serve(args)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = args.run_dir or Path("runs") / stamp

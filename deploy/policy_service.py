@@ -156,10 +156,6 @@ def main(args: argparse.Namespace) -> None:
         except (CheckpointError, RuntimeError) as e:
             raise cli.UserError(str(e)) from None
         torch.set_num_threads(1)
-        if not (args.listen or args.connect or args.zenoh_config):
-            from deploy.cli import DEFAULT_LISTEN
-
-            args.listen = [DEFAULT_LISTEN]
         stop = cli.stop_on_signals()
         with cli.open_transport(args) as transport:
             server = PolicyServer(policy, q_values, transport, namespace=args.namespace,

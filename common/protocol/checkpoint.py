@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.network import QNetwork, named_arrays
+from common.network import QNetwork, load_named_arrays, named_arrays
 from common.runtime import atomic_write
 from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera, policy_card
 
@@ -123,7 +123,7 @@ class PolicyCheckpoint:
     def network(self) -> QNetwork:
         """A `QNetwork` in eval mode holding the weights."""
         model = QNetwork().eval()
-        model.load_state_dict({k: torch.from_numpy(v) for k, v in self.weights.items()})
+        load_named_arrays(model, self.weights)
         return model
 
     def card(self) -> dict[str, Any]:

@@ -22,3 +22,10 @@ def parse_key_expr(expr: str, *, concrete: bool = False) -> zenoh.KeyExpr:
     if concrete and "*" in expr:
         raise ValueError(f"{expr!r} has wildcards: not a concrete key")
     return parsed
+
+
+def check_payload(payload: object, *, optional: bool = False) -> None:
+    """`TypeError` unless `payload` is bytes (or None, when `optional`): Zenoh takes bytes,
+    and a memoryview there is an error deep inside it."""
+    if not (isinstance(payload, bytes) or (optional and payload is None)):
+        raise TypeError(f"payload must be bytes, got {type(payload).__name__}")

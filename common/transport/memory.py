@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from common.contracts import Closeable, MessageHandler, QueryHandler, TokenHandler
-from common.transport import parse_key_expr
+from common.transport import check_payload, parse_key_expr
 
 log = logging.getLogger(__name__)
 
@@ -177,8 +177,7 @@ class InMemoryTransport:
     def publish(self, key: str, payload: bytes, *, block: bool = True) -> None:
         """Deliver to every matching subscriber now (`block` is moot: nothing is ever dropped)."""
         self._check_open()
-        if not isinstance(payload, bytes):
-            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        check_payload(payload)
         self.bus.publish(key, payload)
 
     def subscribe(self, key_expr: str, handler: MessageHandler) -> Closeable:
@@ -196,8 +195,7 @@ class InMemoryTransport:
         self._check_open()
         if timeout <= 0:
             raise ValueError(f"timeout must be > 0, got {timeout}")
-        if payload is not None and not isinstance(payload, bytes):
-            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        check_payload(payload, optional=True)
         return self.bus.query(key, payload)
 
     def declare_token(self, key: str) -> Closeable:

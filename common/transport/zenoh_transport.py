@@ -39,7 +39,7 @@ import zenoh.shm
 
 from common.contracts import Closeable, MessageHandler, QueryHandler, TokenHandler
 from common.runtime import RateLimitedLog
-from common.transport import parse_key_expr
+from common.transport import check_payload, parse_key_expr
 
 log = logging.getLogger(__name__)
 
@@ -229,8 +229,7 @@ class ZenohTransport:
 
     def publish(self, key: str, payload: bytes, *, block: bool = True) -> None:
         """Put `payload` on `key`; with `block`, wait for queue space rather than drop."""
-        if not isinstance(payload, bytes):  # Zenoh takes bytes; a memoryview is an error there
-            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        check_payload(payload)
         publisher = self._publisher(key, block)
         shared = self._shared_copy(payload) if len(payload) >= SHM_MIN_BYTES else None
         publisher.put(payload if shared is None else shared)
@@ -291,8 +290,7 @@ class ZenohTransport:
     def query(self, key: str, timeout: float, payload: bytes | None = None) -> bytes | None:
         """The first reply's payload; None after `timeout` s or when no queryable answered."""
         self._check_open()
-        if payload is not None and not isinstance(payload, bytes):
-            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        check_payload(payload, optional=True)
         # No consolidation: the default would hold replies back until the query completes.
         replies = self._session.get(key, timeout=timeout, payload=payload,
                                     consolidation=zenoh.ConsolidationMode.NONE)
