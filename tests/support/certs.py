@@ -1,38 +1,51 @@
-"""Certificates for the secured deployment, made the way docs/deployment.md tells users to."""
+"""A secured cluster's files for the tests, made by `python -m deploy.secure` as users make
+them (docs/deployment.md, "Secured"), and the Zenoh configs it wrote, read and varied."""
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
+ROOT = Path(__file__).resolve().parents[2]
 
-def make_certificates(directory: Path, names: list[str], ca_name: str = "ca") -> Path:
-    """A CA (`<ca_name>.pem`/`.key`) and, for each name, `<name>.pem`/`.key` signed by it with
-    CN = name and subjectAltNames localhost, 127.0.0.1 and the name (what docs/deployment.md
-    tells users to run). Returns `directory`."""
+
+def run_secure(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """`python -m deploy.secure ARGS` from the repository root; skips without openssl."""
     if not shutil.which("openssl"):
-        pytest.skip("openssl is not installed")
-    directory.mkdir(parents=True, exist_ok=True)
+        pytest.skip("openssl is not installed (Debian: apt-get install openssl)")
+    return subprocess.run([sys.executable, "-m", "deploy.secure", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
 
-    def ssl(*argv: str) -> None:
-        subprocess.run(["openssl", *argv], check=True, capture_output=True, timeout=60,
-                       cwd=directory)
 
-    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "30", "-subj",
-        f"/CN=quadnav-{ca_name}", "-keyout", f"{ca_name}.key", "-out", f"{ca_name}.pem",
-        "-addext", "basicConstraints=critical,CA:TRUE",
-        "-addext", "keyUsage=critical,keyCertSign,cRLSign")
-    for name in names:
-        (directory / f"{name}.ext").write_text(
-            f"subjectAltName=DNS:localhost,DNS:{name},IP:127.0.0.1\n"
-            "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\n"
-            "extendedKeyUsage=serverAuth,clientAuth\n")
-        ssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={name}",
-            "-keyout", f"{name}.key", "-out", f"{name}.csr")
-        ssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca_name}.pem", "-CAkey",
-            f"{ca_name}.key", "-CAcreateserial", "-days", "30", "-out", f"{name}.pem",
-            "-extfile", f"{name}.ext")
+def make_secured(directory: Path, actors: int, namespace: str, *,
+                 hosts: tuple[str, ...] = ("localhost", "127.0.0.1"),
+                 extra: tuple[str, ...] = ("--in-place",)) -> Path:
+    """The script's output for `actors` actors in `directory` (by default with the configs
+    naming the files where they are, the learner's certificate valid for this machine).
+    Returns `directory`."""
+    done = run_secure("--actors", str(actors), "--out", str(directory), "--namespace",
+                      namespace, "--hosts", ",".join(hosts), *extra)
+    assert done.returncode == 0, f"deploy.secure failed:\n{done.stderr}"
     return directory
+
+
+def read_config(path: Path) -> dict:
+    """A JSON5 config the script wrote: `//` comment lines, then JSON."""
+    return json.loads(re.sub(r"(?m)^\s*//.*$", "", path.read_text()))
+
+
+def write_config(path: Path, config: dict) -> Path:
+    path.write_text(json.dumps(config, indent=2))
+    return path
+
+
+def passwords(secured: Path) -> dict[str, str]:
+    """user → password, from the learner's users.txt."""
+    lines = (secured / "learner" / "users.txt").read_text().splitlines()
+    return dict(line.split(":", 1) for line in lines if line)
