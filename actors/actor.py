@@ -12,6 +12,12 @@ learner), and Zenoh reconnects by itself.
 Ape-X ε_i), and, with `pace_actors`, waits before a step that would take the cluster past the
 weights' `env_steps_allowed`. A learner that says nothing new for `max_weights_lag_s` is not
 waited for: the actor flies on unpaced until the next weights arrive.
+
+The actor's rank (for ε_i) and the cluster's size (for pacing) come from the learner: every
+weights version lists the actors alive, and the actor's rank is its id's place among them.
+An actor needs no rank of its own, only an id unique in the cluster (`routes.new_actor_id`
+makes one). When the learner announces that the run is finished (`ns/finished`), the actor
+sends what it holds and returns.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import torch
 
 from common.config import TrainConfig
 from common.contracts import Closeable, Transport
+from common.metrics import Metric, counter, gauge
 from common.network import QNetwork, greedy_actions, load_named_arrays
 from common.protocol import routes, wire
 from common.runtime import RateLimitedLog
@@ -44,6 +51,12 @@ class ActorStats:
     env_steps: int = 0
     paused_s: float = 0.0
     """Seconds spent waiting for training to catch up (`pace_actors`)."""
+    rank: int = 0
+    cluster_size: int = 1
+    """This actor's rank among the actors the latest weights list (itself included), and
+    how many they are."""
+    finished: bool = False
+    """The learner announced the end of the run."""
 
 
 class Actor:
@@ -51,12 +64,11 @@ class Actor:
 
     def __init__(self, cfg: TrainConfig, transport: Transport, actor_id: int, *,
                  namespace: str = routes.DEFAULT_NAMESPACE, seed: int = 0,
-                 num_actors: int = 1, max_episodes: int | None = None) -> None:
+                 max_episodes: int | None = None) -> None:
         self.cfg, self.transport, self.id = cfg, transport, routes.check_actor_id(actor_id)
         self.max_episodes = max_episodes
         """Stop after this many flights (None: fly until stopped)."""
         self.ns = routes.check_namespace(namespace)
-        self.num_actors = num_actors
         self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps)
         self.model = QNetwork().eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
@@ -67,6 +79,7 @@ class Actor:
         self._learner_epsilon = cfg.eps_start  # the ε the running weights carry
         self._learner_steps = 0  # the learner's env steps at the running weights
         self._new_weights = threading.Event()
+        self._finished = threading.Event()
         self._standby = QNetwork().eval()
         self._load_lock = threading.Lock()
         self._model_lock = threading.Lock()
@@ -78,25 +91,28 @@ class Actor:
         self._episode = 0
         self._batch: list[tuple[np.ndarray, int, float, bool, bool]] = []
         self._first_frame: np.ndarray | None = None
-        self._started_at = time.monotonic()
+        self._started_at = self._heard_at = time.monotonic()
+        self.health_timeout = 60.0
+        """`health` fails after this many seconds without a weights message."""
 
     # --- life cycle ----------------------------------------------------------------------
 
     def start(self) -> None:
         self._handles += [
+            routes.FINISHED.subscribe(self.transport, self.ns, self._on_finished, self._reject),
             self.transport.subscribe(routes.WEIGHTS.key(self.ns), self._on_weights),
             routes.ALIVE_ACTOR.declare(self.transport, self.ns, self.id),
         ]
 
     def run(self, stop: threading.Event) -> None:
-        """Wait for weights, then fly until `stop` is set (or `max_episodes` flights); then
-        send what is pending."""
+        """Wait for weights, then fly until `stop` is set, the learner announces the end, or
+        `max_episodes` flights are flown; then send what is pending."""
         if not self.wait_for_weights(stop):
             return
         obs, _ = self.env.reset(seed=self._env_seed)
         self._begin_episode(obs)
         episode_return, steps = 0.0, 0
-        while not stop.is_set():
+        while not (stop.is_set() or self._finished.is_set()):
             if time.monotonic() - self._weights_at > self.cfg.max_weights_lag_s:
                 self._pull_weights(timeout=0.5)
                 self._weights_at = time.monotonic()  # try again after another period
@@ -117,12 +133,13 @@ class Actor:
                 self._begin_episode(obs)
                 episode_return, steps = 0.0, 0
         self._flush()
-        self.drain()
+        if not self._finished.is_set():  # a finished learner wants nothing more
+            self.drain()
 
     def wait_for_weights(self, stop: threading.Event) -> bool:
         """Pull the latest weights until some arrive (True) or `stop` is set (False)."""
         next_note = time.monotonic() + 5.0
-        while not stop.is_set():
+        while not (stop.is_set() or self._finished.is_set()):
             if self.stats.weights_version < 0:
                 self._pull_weights(timeout=1.0)
             if self.stats.weights_version >= 0:
@@ -142,6 +159,35 @@ class Actor:
         if self.stats.transitions_sent:
             self.transport.query(routes.WEIGHTS_LATEST.key(self.ns), timeout=timeout)
 
+    def metrics(self) -> list[Metric]:
+        """`--metrics-port`'s figures (`common.metrics`)."""
+        s = self.stats
+        return [
+            counter("env_steps", "Env steps this actor took.", s.env_steps),
+            counter("flights", "Training flights this actor flew to the end.", s.episodes),
+            counter("transitions_sent", "Transitions this actor published.",
+                    s.transitions_sent),
+            counter("weights_rejected", "Malformed weights messages dropped.",
+                    s.weights_rejected),
+            counter("paused_seconds", "Seconds spent waiting for training (pacing).",
+                    s.paused_s),
+            gauge("weights_version", "The weights version this actor flies (-1: none).",
+                  s.weights_version),
+            gauge("weights_age_seconds", "Seconds since a weights message last arrived.",
+                  time.monotonic() - self._heard_at),
+            gauge("epsilon", "The exploration rate this actor flies with.", self.epsilon()),
+            gauge("actor_rank", "This actor's rank among the live actors.", s.rank),
+            gauge("cluster_size", "Live actors, as the learner last listed them.",
+                  s.cluster_size),
+        ]
+
+    def health(self) -> str | None:
+        """Unhealthy when no weights message arrived for `health_timeout` s."""
+        silent = time.monotonic() - self._heard_at
+        if silent > self.health_timeout:
+            return f"no weights from the learner for {silent:.0f} s"
+        return None
+
     def close(self) -> None:
         for h in reversed(self._handles):
             h.close()
@@ -152,18 +198,18 @@ class Actor:
 
     def epsilon(self) -> float:
         """The ε this actor flies with now (`common.schedule.actor_epsilon`)."""
-        return actor_epsilon(self._learner_epsilon, self.id, self.num_actors,
+        return actor_epsilon(self._learner_epsilon, self.stats.rank, self.stats.cluster_size,
                              self.cfg.per_actor_eps)
 
     def _pace(self, stop: threading.Event) -> bool:
         """Wait while one more step would take the cluster past the running weights'
         `env_steps_allowed`; False if `stop` was set meanwhile."""
-        if self.pacer.may_step(self.stats.env_steps, self.num_actors):
+        if self.pacer.may_step(self.stats.env_steps, self.stats.cluster_size):
             return True
         self._flush()  # the learner must see our steps to train on them
         self._new_weights.clear()
-        while not self.pacer.may_step(self.stats.env_steps, self.num_actors):
-            if stop.is_set():
+        while not self.pacer.may_step(self.stats.env_steps, self.stats.cluster_size):
+            if stop.is_set() or self._finished.is_set():
                 return False
             if time.monotonic() - self._weights_at > self.cfg.max_weights_lag_s:
                 log.warning("actor %d: no new weights for %.0f s; flying on unpaced", self.id,
@@ -193,7 +239,8 @@ class Actor:
             return
         frames, actions, rewards, terminated, truncated = zip(*self._batch, strict=True)
         batch = wire.TransitionBatch(
-            actor=self.id, seq=self._seq, episode=self._episode, first_frame=self._first_frame,
+            actor=self.id, weights_version=self.stats.weights_version, seq=self._seq,
+            episode=self._episode, first_frame=self._first_frame,
             frames=np.stack(frames), actions=np.array(actions, np.uint8),
             rewards=np.array(rewards, np.float32), terminated=np.array(terminated),
             truncated=np.array(truncated))
@@ -219,12 +266,20 @@ class Actor:
             steps_per_s=self.stats.env_steps / elapsed,
             weights_rejected=self.stats.weights_rejected))
 
-    # --- weights -------------------------------------------------------------------------
+    # --- weights and the end ---------------------------------------------------------------
 
     def _reject(self, rejected: routes.Rejected) -> None:
-        self.stats.weights_rejected += 1
-        self._log.warning("weights", "actor %d: rejected weights on %s (%d so far): %s",
-                          self.id, rejected.key, self.stats.weights_rejected, rejected.error)
+        if rejected.key != routes.FINISHED.key(self.ns):
+            self.stats.weights_rejected += 1
+        self._log.warning(rejected.key, "actor %d: rejected message on %s: %s", self.id,
+                          rejected.key, rejected.error)
+
+    def _on_finished(self, msg: wire.RunFinished) -> None:
+        if not self._finished.is_set():
+            log.info("actor %d: the learner finished the run (%d flights); stopping", self.id,
+                     msg.flights)
+        self.stats.finished = True
+        self._finished.set()
 
     def _swap_in(self, weights: wire.Weights) -> None:
         """Transport thread: load checked weights into the standby network and swap it in.
@@ -239,6 +294,7 @@ class Actor:
         except wire.WireError as e:
             self._reject(routes.Rejected(routes.WEIGHTS.key(self.ns), e))
             return
+        self._heard_at = time.monotonic()
         with self._load_lock:  # a push and a pull may arrive together
             # Newer means a higher version, or fewer env steps: a learner started afresh
             # (not resumed) numbers its versions from 1 again.
@@ -250,6 +306,7 @@ class Actor:
             with self._model_lock:
                 self.model, self._standby = self._standby, self.model
                 self.stats.weights_version = weights.version
+                self.stats.rank, self.stats.cluster_size = rank_of(self.id, weights.actors)
                 self._learner_steps = weights.env_steps
                 self._learner_epsilon = weights.epsilon
                 self.pacer.on_weights(weights.env_steps, weights.env_steps_allowed,
@@ -266,3 +323,10 @@ class Actor:
         payload = self.transport.query(key, timeout=timeout)
         if payload is not None:
             self._on_weights(key, payload)
+
+
+def rank_of(actor: int, alive: tuple[int, ...]) -> tuple[int, int]:
+    """`actor`'s rank among the `alive` ids with its own added, and how many they are."""
+    ids = sorted({*alive, actor})
+    return ids.index(actor), len(ids)
+

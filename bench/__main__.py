@@ -8,10 +8,12 @@ import sys
 
 from bench import (
     actor_bench,
+    checkpoint_bench,
     cluster_bench,
     env_bench,
     eval_bench,
     ingest_bench,
+    metrics_bench,
     policy_bench,
     soak,
     update_bench,
@@ -27,6 +29,8 @@ BENCHMARKS = {
     "learner_update": update_bench.run,
     "ingest": ingest_bench.run,
     "weights_latency": weights_bench.run,
+    "checkpoint": checkpoint_bench.run,
+    "metrics": metrics_bench.run,
     "evaluator_workers": eval_bench.run,
     "policy_latency": policy_bench.run,
     "cluster": cluster_bench.run,

@@ -77,8 +77,8 @@ def _soak(tmp: Path, duration: float, period: float):
     common = ["--preset", "smoke", "--config", str(config), "--namespace", ns]
     run_dir = tmp / "run"
     commands = {"learner": ["learner.main", "--run-dir", str(run_dir), "--listen", endpoint]}
-    commands.update({f"actor-{i}": ["actors.main", "--id", str(i), "--num-actors",
-                                    str(ACTORS), "--connect", endpoint]
+    commands.update({f"actor-{i}": ["actors.main", "--id", str(i), "--connect",
+                                    endpoint]
                      for i in range(ACTORS)})
     procs: dict[str, subprocess.Popen] = {}
     samples: dict[str, list[tuple[float, float]]] = {name: [] for name in commands}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import logging
 import signal
 import sys
@@ -22,6 +23,7 @@ from common.protocol import routes
 from common.runtime import reuse_large_buffers
 
 if TYPE_CHECKING:  # zenoh is imported only by the processes that open a session
+    from common.metrics import Observable
     from common.transport.zenoh_transport import ZenohTransport
 
 
@@ -46,6 +48,14 @@ def positive_int(text: str) -> int:
 def non_negative_int(text: str) -> int:
     """An argparse type: an int >= 0 (seeds, ids)."""
     return _checked(int(text), 0, None)
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a float > 0."""
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
 
 
 def probability(text: str) -> float:
@@ -87,6 +97,14 @@ def add_network_args(parser: argparse.ArgumentParser) -> None:
                         "--connect override its endpoints")
     parser.add_argument("--log-level", default="INFO",
                         choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    m = parser.add_argument_group("operations")
+    m.add_argument("--metrics-port", type=non_negative_int, default=None, metavar="PORT",
+                   help="serve Prometheus metrics on http://0.0.0.0:PORT/metrics and a health "
+                        "check on /health (default: off)")
+    m.add_argument("--health-timeout", type=positive_float, default=60.0, metavar="S",
+                   help="/health fails when the work has stalled this long: a learner that "
+                        "made no update while actors send, an actor that heard no weights "
+                        "(default: 60)")
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
@@ -97,22 +115,74 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         raise UserError(str(e)) from None
 
 
+def check_network_args(args: argparse.Namespace) -> None:
+    """`UserError` for a bad --namespace or a malformed --listen/--connect endpoint (before a
+    process does anything slow: `open_transport` checks them too)."""
+    from common.transport import check_endpoint
+
+    try:
+        routes.check_namespace(args.namespace)
+        for endpoint in (*args.listen, *args.connect):
+            check_endpoint(endpoint)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
 def open_transport(args: argparse.Namespace) -> ZenohTransport:
     """The process's Zenoh session from `--listen`, `--connect`, `--zenoh-config`; a bad
     setting or a port in use is a `UserError`."""
     from common.transport.zenoh_transport import ZenohTransport, make_zenoh_config
 
+    check_network_args(args)
     try:
-        routes.check_namespace(args.namespace)
         config = make_zenoh_config(listen=args.listen, connect=args.connect,
                                    config_file=args.zenoh_config)
     except ValueError as e:
         raise UserError(str(e)) from None
     try:
-        return ZenohTransport.open(config, stop=_stop_event)
+        transport = ZenohTransport.open(config, stop=_stop_event)
     except ConnectionError as e:  # e.g. the listen address is in use
         if _stop_event is not None and _stop_event.is_set():
             raise Stopped(str(e)) from None
+        raise UserError(str(e)) from None
+    if args.connect:
+        threading.Thread(target=_warn_while_unreachable, args=(transport, args.connect),
+                         name="unreachable", daemon=True).start()
+    return transport
+
+
+UNREACHABLE_WARNING_S = (5.0, 30.0)
+"""When to say that no `--connect` endpoint answers: after the first, then every second."""
+
+
+def _warn_while_unreachable(transport: ZenohTransport, endpoints: list[str]) -> None:
+    """While the session has no peer, warn (naming the endpoints) that none was reached; the
+    session keeps retrying them."""
+    first, period = UNREACHABLE_WARNING_S
+    wait = first
+    while not transport.closed_event.wait(wait):
+        wait = period
+        try:
+            if transport.links():
+                continue
+        except Exception:  # the session closed meanwhile
+            return
+        logging.getLogger("quadnav").warning(
+            "no Zenoh peer reached at %s yet (is the address right, is the learner up?); "
+            "still trying", ", ".join(endpoints))
+
+
+def serve_metrics(args: argparse.Namespace,
+                  role: Observable) -> contextlib.AbstractContextManager[object]:
+    """`--metrics-port`'s server for `role` (a context manager), or nothing without it; a
+    port in use is a `UserError`."""
+    if args.metrics_port is None:
+        return contextlib.nullcontext()
+    from common.metrics import MetricsServer
+
+    try:
+        return MetricsServer(role, args.metrics_port)
+    except ConnectionError as e:
         raise UserError(str(e)) from None
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import logging
@@ -12,24 +13,34 @@ import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 
 def atomic_write(path: str | Path, data: bytes | str, *, durable: bool = False) -> Path:
     """Write `data` to `path` so that a reader, or a process killed mid-write, never sees
-    half a file: a temporary file in the same directory, renamed over `path` (POSIX rename is
-    atomic). `durable` also fsyncs the file and the directory, so that the new file survives
-    a machine crash (checkpoints). The file is world-readable (0644), not mkstemp's 0600: an
-    evaluator may run as another user."""
+    half a file (`atomic_file`)."""
+    raw = data.encode() if isinstance(data, str) else data
+    with atomic_file(path, durable=durable) as f:
+        f.write(raw)
+    return Path(path)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | Path, *, durable: bool = False) -> Iterator[BinaryIO]:
+    """A file to write `path` through: a temporary file in the same directory, renamed over
+    `path` when the block ends without an error (POSIX rename is atomic), removed otherwise.
+    `durable` also fsyncs the file and the directory, so that the new file survives a machine
+    crash (checkpoints). The file is world-readable (0644), not mkstemp's 0600: an evaluator
+    may run as another user."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    raw = data.encode() if isinstance(data, str) else data
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o644)
         with os.fdopen(fd, "wb") as f:
-            f.write(raw)
+            yield f
             if durable:
                 f.flush()
                 os.fsync(f.fileno())
@@ -43,7 +54,6 @@ def atomic_write(path: str | Path, data: bytes | str, *, durable: bool = False) 
             os.fsync(dir_fd)  # the rename itself survives a crash
         finally:
             os.close(dir_fd)
-    return path
 
 
 class RateLimitedLog:
@@ -123,3 +133,39 @@ def stop_processes(procs: Iterable[subprocess.Popen], timeout: float = 30.0, *,
             proc.wait()
             killed.append(str(proc.args[0] if isinstance(proc.args, list) else proc.args))
     return killed
+
+
+class DirectoryInUse(Exception):
+    """Another live process holds the directory's lock (`lock_directory`)."""
+
+    def __init__(self, directory: Path, holder: str) -> None:
+        super().__init__(f"{directory} is in use by {holder}; stop it first, or choose another "
+                         "directory")
+        self.directory, self.holder = directory, holder
+
+
+class DirectoryLock:
+    """An exclusive `flock` on `DIR/.lock`, which holds the holder's description. The kernel
+    releases it when the process dies, however it dies (`kill -9` too): no stale lock."""
+
+    def __init__(self, directory: str | Path, owner: str) -> None:
+        import fcntl
+
+        self.path = Path(directory) / ".lock"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise DirectoryInUse(Path(directory), holder) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{owner} (pid {os.getpid()} on {socket.gethostname()})\n".encode(), 0)
+        self._fd: int | None = fd
+
+    def close(self) -> None:
+        """Release the lock (the file stays: unlinking it would race a new holder)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None

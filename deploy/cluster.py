@@ -3,9 +3,10 @@
 Starts the learner, N actors and a following evaluator as separate OS processes. They talk
 over embedded Zenoh on loopback: the learner listens on a free 127.0.0.1 port, the others
 connect to it (peer mode, no broker to install). Shows progress (flights trained, env steps/s,
-latest collision rate); when the preset's flights are done, waits for the evaluation of the
-final checkpoint, stops everything and prints the evaluation table. Ctrl-C stops every
-process cleanly (the learner writes its checkpoint) and prints what was evaluated so far.
+latest collision rate). When the preset's flights are done the learner announces the end: the
+actors stop, the evaluator evaluates the final checkpoint and stops, and `up` prints the
+evaluation table. Ctrl-C stops every process cleanly (the learner writes its checkpoint) and
+prints what was evaluated so far.
 """
 
 from __future__ import annotations
@@ -60,9 +61,8 @@ class Cluster:
         self._spawn("learner", "learner.main", "--run-dir", str(self.run_dir),
                     "--listen", endpoint, "--seed", str(self.seed), *common)
         for i in range(self.actors):
-            self._spawn(f"actor-{i}", "actors.main", "--id", str(i), "--num-actors",
-                        str(self.actors), "--seed", str(self.seed), "--connect", endpoint,
-                        *common)
+            self._spawn(f"actor-{i}", "actors.main", "--id", str(i), "--seed", str(self.seed),
+                        "--connect", endpoint, *common)
         self._spawn("evaluator", "evaluator.main", "--follow", "--run-dir", str(self.run_dir),
                     "--flights", str(self.eval_flights), "--workers", str(self.eval_workers),
                     "--no-progress", "--connect", endpoint, "--namespace", self.namespace)
@@ -156,21 +156,28 @@ def _watch_training(cluster: Cluster, flights: int) -> int:
 
 
 def _wait_final_evaluation(cluster: Cluster) -> int:
-    """Actors stop; the evaluator finishes the final checkpoint, then stops too."""
-    cluster.stop([n for n in cluster.procs if n.startswith("actor-")])
+    """The learner announced the end: the actors stop by themselves, the evaluator once it
+    has evaluated the final checkpoint. Each must end with exit code 0."""
     final = ckpt.list_checkpoints(cluster.run_dir)[-1]
-    # the final save may rewrite a milestone's file: wait for *its* weights version
+    # the final save may rewrite a milestone's file: check *its* weights version
     version = ckpt.load_checkpoint(final)["weights_version"]
     print(f"training done; evaluating the final checkpoint {final.name} ...")
     deadline = time.monotonic() + FINAL_EVAL_TIMEOUT_S
-    while not is_evaluated(cluster.eval_dir, final, weights_version=version):
-        if cluster.procs["evaluator"].poll() is not None:
-            print(f"the evaluator exited early; see {cluster.run_dir / 'logs'}/evaluator.log")
-            return 1
+    while any(p.poll() is None for p in cluster.procs.values()):
         if time.monotonic() > deadline:
-            print(f"the final evaluation took over {FINAL_EVAL_TIMEOUT_S:.0f} s; stopping")
+            running = [n for n, p in cluster.procs.items() if p.poll() is None]
+            print(f"{', '.join(running)} still running {FINAL_EVAL_TIMEOUT_S:.0f} s after the "
+                  "end of training; stopping")
             return 1
-        time.sleep(1.0)
+        time.sleep(0.5)
+    if (name := cluster.failed()) is not None:
+        print(f"{name} exited with {cluster.procs[name].returncode}; see "
+              f"{cluster.run_dir / 'logs' / name}.log")
+        return 1
+    if not is_evaluated(cluster.eval_dir, final, weights_version=version):
+        print(f"the evaluator ended without evaluating {final.name}; see "
+              f"{cluster.run_dir / 'logs'}/evaluator.log")
+        return 1
     return 0
 
 

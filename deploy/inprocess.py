@@ -42,11 +42,12 @@ def run_in_process(cfg: TrainConfig, run_dir: str | Path, *, actors: int = 2,
     """Train `cfg` with `actors` actors until its flights are done (or `timeout` s).
 
     `before_stop(learner, actors)` runs once training has ended, while the actors still fly
-    (a test waits there for them to take the newest weights)."""
+    (a test waits there for them to take the newest weights). A learner that trained its
+    flights announces the end and the actors stop by themselves, as in the service."""
     bus = InMemoryBus()
     learner = Learner(cfg, InMemoryTransport(bus), run_dir, namespace=namespace, seed=seed)
-    team = [Actor(cfg, InMemoryTransport(bus), i, namespace=namespace, seed=seed,
-                  num_actors=actors) for i in range(actors)]
+    team = [Actor(cfg, InMemoryTransport(bus), i, namespace=namespace, seed=seed)
+            for i in range(actors)]
     stop, learner_stop = threading.Event(), threading.Event()
 
     threads = [threading.Thread(target=run_role, args=(a, stop), name=f"actor-{a.id}",
@@ -62,8 +63,11 @@ def run_in_process(cfg: TrainConfig, run_dir: str | Path, *, actors: int = 2,
             before_stop(learner, team)
     finally:
         timer.cancel()
-        stop.set()
+        if learner.finished:  # it announces the end: the actors stop by themselves
+            learner.close()
+        stop.set()  # otherwise (timeout, error) they are stopped
         for thread in threads:
             thread.join(timeout=30)  # each actor closes itself
-        learner.close()
+        if not learner.finished:
+            learner.close()
     return InProcessRun(learner, team, learner.finished)

@@ -32,6 +32,7 @@ import torch
 
 from common import cli
 from common.contracts import Closeable, Transport, run_role
+from common.metrics import Metric, counter, gauge
 from common.network import export_onnx
 from common.protocol import routes, wire
 from common.protocol.checkpoint import CheckpointError, PolicyCheckpoint, load_policy
@@ -105,6 +106,21 @@ class PolicyServer:
             handle.close()
         self._handles.clear()
 
+    def metrics(self) -> list[Metric]:
+        """`--metrics-port`'s figures (`common.metrics`)."""
+        with self._lock:
+            answered, refused, streams = self.answered, dict(self.refused), len(self._streams)
+        return [counter("policy_requests_answered", "Requests answered with an action.",
+                        answered),
+                counter("policy_requests_refused", "Requests refused, by reason.",
+                        {(r,): n for r, n in sorted(refused.items())}, labels=("reason",)),
+                gauge("policy_streams", "Streams whose stacks the service keeps.", streams),
+                gauge("weights_version", "The weights version served.", self.version)]
+
+    def health(self) -> str | None:
+        """Healthy while it runs: it answers whatever comes."""
+        return None
+
     def answer(self, payload: bytes | None) -> bytes:
         """The encoded reply to one request, or the error saying why there is none."""
         try:
@@ -163,7 +179,8 @@ def main(args: argparse.Namespace) -> None:
             log.info("%s (%d training flights) with %s; endpoints %s", policy.path,
                      policy.flights_trained, "ONNX Runtime" if args.onnx else "PyTorch",
                      ", ".join(args.listen + args.connect) or args.zenoh_config)
-            run_role(server, stop)
+            with cli.serve_metrics(args, server):
+                run_role(server, stop)
         return 0
 
     cli.run_main("quadnav serve", body)

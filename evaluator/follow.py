@@ -13,6 +13,8 @@ The learner writes `RUN_DIR/checkpoints/flights-NNNNNN.pt` every 100 training fl
 - after each evaluation rewrites report.json/md and the figures, and publishes a
   `wire.EvalReport` on `ns/eval_reports`;
 - holds the liveliness token `ns/alive/evaluator` while it runs;
+- when the learner announces the end of the run (`ns/finished`), evaluates what it has not
+  yet (the last checkpoint included) and returns;
 - stops as soon as `stop` is set (SIGINT/SIGTERM), abandoning a half-done evaluation.
 
 An announcement's path is the learner's; when that path does not exist here (another machine,
@@ -29,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.contracts import Closeable, Transport
+from common.metrics import Metric, counter, gauge
 from common.protocol import routes, wire
 from common.protocol.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
 from common.runtime import RateLimitedLog
@@ -54,6 +57,8 @@ class FollowStats:
     announcements: int = 0
     announcements_rejected: int = 0
     checkpoints_rejected: int = 0
+    finished: bool = False
+    """The learner announced the end of the run, and everything it wrote was evaluated."""
 
 
 class Follower:
@@ -70,6 +75,8 @@ class Follower:
         self._lock = threading.Lock()
         self._announced: set[Path] = set()
         self._wake = threading.Event()
+        self._run_over: wire.RunFinished | None = None
+        self._last: Evaluation | None = None
         self._seen: dict[Path, tuple[int, int, int]] = {}  # file signature when last looked at
         self._retry_soon = False
         self._log = RateLimitedLog(log)
@@ -79,17 +86,48 @@ class Follower:
         t, ns = self.transport, self.ns
         self._handles += [
             routes.CHECKPOINTS.subscribe(t, ns, self._on_announcement, self._on_rejected),
+            routes.FINISHED.subscribe(t, ns, self._on_finished, self._on_rejected),
             routes.ALIVE_EVALUATOR.declare(t, ns),
         ]
         log.info("following %s (announcements on %s, polling every %g s)", self.run_dir,
                  routes.CHECKPOINTS.key(ns), self.poll_interval)
 
     def run(self, stop: threading.Event) -> None:
-        """Evaluate checkpoints until `stop` is set."""
+        """Evaluate checkpoints until `stop` is set, or until the run is over and each of its
+        checkpoints is evaluated."""
         while not stop.is_set():
+            over = self._run_over  # read before catching up: what it announced is on disk
             self._catch_up(stop)
+            if over is not None and not stop.is_set():
+                self.stats.finished = True
+                log.info("the learner finished the run (%d flights) and every checkpoint is "
+                         "evaluated: done", over.flights)
+                return
             self._wait(stop)
         log.info("stopped: %s", self.stats)
+
+    def metrics(self) -> list[Metric]:
+        """`--metrics-port`'s figures (`common.metrics`)."""
+        s, last = self.stats, self._last
+        out = [counter("checkpoints_evaluated", "Checkpoints evaluated.", s.evaluated),
+               counter("checkpoints_rejected", "Checkpoint files that could not be used.",
+                       s.checkpoints_rejected),
+               counter("announcements", "Checkpoint announcements received.",
+                       s.announcements),
+               counter("announcements_rejected", "Malformed announcements dropped.",
+                       s.announcements_rejected)]
+        if last is not None:
+            out += [gauge("eval_flights_trained", "Training flights of the checkpoint last "
+                          "evaluated.", last.flights_trained),
+                    gauge("eval_collision_rate", "Its collision rate on the test flights.",
+                          last.collision_rate),
+                    gauge("eval_success_rate", "Its success rate on the test flights.",
+                          last.success_rate)]
+        return out
+
+    def health(self) -> str | None:
+        """Always healthy while it runs (an evaluation can take long)."""
+        return None
 
     def close(self) -> None:
         for handle in reversed(self._handles):
@@ -106,12 +144,23 @@ class Follower:
                           "far): %s", n, rejected.error)
 
     def _on_announcement(self, msg: wire.CheckpointAnnouncement) -> None:
-        path = Path(msg.path)
+        with self._lock:
+            self.stats.announcements += 1
+        self._take(msg.path)
+
+    def _take(self, announced: str) -> None:
+        """Evaluate the checkpoint at the learner's path `announced` next (or this run
+        directory's file of that name)."""
+        path = Path(announced)
         if not path.is_file():
             path = checkpoint_dir(self.run_dir) / path.name
         with self._lock:
-            self.stats.announcements += 1
             self._announced.add(path.resolve())
+        self._wake.set()
+
+    def _on_finished(self, msg: wire.RunFinished) -> None:
+        self._take(msg.checkpoint)  # the last checkpoint, should its announcement be lost
+        self._run_over = msg
         self._wake.set()
 
     def _candidates(self) -> list[Path]:
@@ -173,6 +222,7 @@ class Follower:
                 del self._seen[path]
                 return
             self.stats.evaluated += 1
+            self._last = evaluation
             self._publish(evaluation)
 
     def _publish(self, evaluation: Evaluation) -> None:

@@ -168,7 +168,8 @@ def _follow(args: argparse.Namespace, options: EvalOptions, out: Path,
     with cli.open_transport(args) as transport:
         follower = Follower(args.run_dir, out, options, transport, namespace=args.namespace,
                             poll_interval=args.poll_interval)
-        run_role(follower, stop)
+        with cli.serve_metrics(args, follower):
+            run_role(follower, stop)
     evaluations = report.load_evaluations(out)
     if evaluations:
         _print_table(evaluations, out)

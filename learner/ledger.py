@@ -58,6 +58,8 @@ class ActorTrack:
     epsilon: float = 0.0
     weights_rejected: int = 0
     """Malformed weights messages the actor reports having dropped."""
+    flying_version: int = -1
+    """The weights version its newest batch was flown with (its policy lag's measure)."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,7 @@ class Ledger:
                 track.gaps += 1
                 track.chain_open = False
             track.next_seq = batch.seq + n
+            track.flying_version = batch.weights_version
             track.received += n
             c.transitions_received += n
             c.env_steps += n
@@ -156,6 +159,11 @@ class Ledger:
         with self._lock:
             self.alive.discard(actor)
             return len(self.alive)
+
+    def alive_ids(self) -> tuple[int, ...]:
+        """The ids of the actors alive, increasing: their order gives each its rank."""
+        with self._lock:
+            return tuple(sorted(self.alive))
 
     def snapshot(self) -> dict[str, Any]:
         """The counters and the per-actor details, consistent with each other (for stats)."""

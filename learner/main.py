@@ -16,6 +16,7 @@ import torch
 from common import cli
 from common.contracts import run_role
 from common.protocol.checkpoint import CheckpointError
+from common.runtime import DirectoryInUse
 from learner.service import Learner
 
 
@@ -27,6 +28,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--resume", action="store_true",
                         help="continue from the run directory's latest checkpoint")
     parser.add_argument("--seed", type=int, default=0, help="network initialisation seed")
+    parser.add_argument("--keep-replay", action=argparse.BooleanOptionalAction, default=True,
+                        help="save the replay buffer with every checkpoint (about 8 KB per "
+                             "transition, the newest only) and restore it on --resume "
+                             "(default: on)")
     parser.add_argument("--torch-threads", type=cli.positive_int, default=1,
                         help="intra-op threads for training (default 1: actors need the rest)")
     cli.add_common_args(parser)
@@ -44,10 +49,13 @@ def main(argv: list[str] | None = None) -> None:
         with cli.open_transport(args) as transport:
             try:
                 learner = Learner(cfg, transport, args.run_dir, namespace=args.namespace,
-                                  resume=args.resume, seed=args.seed)
-            except CheckpointError as e:
+                                  resume=args.resume, seed=args.seed,
+                                  keep_replay=args.keep_replay)
+            except (CheckpointError, DirectoryInUse) as e:
                 raise cli.UserError(str(e)) from None
-            run_role(learner, stop)
+            learner.health_timeout = args.health_timeout
+            with cli.serve_metrics(args, learner):
+                run_role(learner, stop)
             stats = learner.stats()
         logging.getLogger("quadnav").info("learner done: %s", json.dumps(
             {k: stats[k] for k in ("flights", "env_steps", "updates", "weights_version",

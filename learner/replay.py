@@ -258,14 +258,18 @@ class ReplayBuffer:
 
     # --- snapshot (a checkpoint's replay, for a --resume that loses nothing)
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self, *, copy: bool = True) -> dict[str, Any]:
         """A snapshot of tensors, ints, floats, lists and dicts: `torch.load(weights_only=True)`
-        can read it. Copies the arrays (consistent while ingest goes on). Open episodes are not
-        saved: after a restart the actors' episodes are unknown, so every stream starts over.
+        can read it. Copies the arrays (consistent while ingest goes on); `copy=False` shares
+        them instead, for the one thread that writes the buffer (the learner's ingest thread,
+        which saves checkpoints: nothing changes them while it writes the file, and sampling
+        only reads). Open episodes are not saved: after a restart the actors' episodes are
+        unknown, so every stream starts over.
         """
         with self._lock:
             state: dict[str, Any] = {
-                name: torch.from_numpy(getattr(self, f"_{name}").copy()) for name in _ARRAYS
+                name: torch.from_numpy(getattr(self, f"_{name}").copy() if copy
+                                       else getattr(self, f"_{name}")) for name in _ARRAYS
             }
             state.update({name: getattr(self, name) for name in _LAYOUT})
             state["frame_shape"] = list(self.frame_shape)

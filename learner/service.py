@@ -10,6 +10,13 @@ target network (`learner.trainer`) and publishes weights (`learner.publisher`).
 Checkpoints (`learner.state`) are written every `checkpoint_every` training flights by the
 ingest thread, at the flight that completes them (so none is skipped however fast flights
 end), and once more by `close`. Stats and curves are `learner.stats`.
+
+The learner tracks which actors are alive (their liveliness tokens): every weights version
+carries their ids, which give each actor its rank and the cluster's size, and a join or a
+leave makes a new version. When the preset's flights are trained, `close` writes the last
+checkpoint and announces `ns/finished`; it then waits (up to `FINISH_GRACE_S`) for the actors
+to leave, so the announcement reaches them before the session closes. One learner per run
+directory: a second one is refused (`common.runtime.DirectoryLock`).
 """
 
 from __future__ import annotations
@@ -18,16 +25,19 @@ import logging
 import queue
 import threading
 import time
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
 from common.config import TrainConfig
 from common.contracts import Closeable, Transport
+from common.protocol import checkpoint as ckpt
 from common.protocol import routes, wire
-from common.runtime import RateLimitedLog
+from common.runtime import DirectoryLock, RateLimitedLog
 from common.schedule import ReplayRatio, cluster_epsilon
 from learner import state
 from learner.ledger import Ledger
+from learner.metrics import Metric, learner_metrics
 from learner.publisher import WeightsPublisher
 from learner.replay import ReplayBuffer, StaleEpisodeError
 from learner.stats import STATS_PERIOD_S, LearnerStats
@@ -39,6 +49,10 @@ INBOX_SIZE = 512
 """Messages waiting for the ingest thread (~100 KB each) before transport threads block."""
 BEHIND_WARNING = 20
 """Updates the training thread may lag behind the replay ratio before it says so."""
+FINISH_GRACE_S = 10.0
+"""After announcing the end, how long the learner waits for its actors to leave."""
+FINISH_MIN_S = 0.5
+"""... and at least this long, so the announcement leaves before the session closes."""
 
 
 class Learner:
@@ -46,27 +60,39 @@ class Learner:
 
     def __init__(self, cfg: TrainConfig, transport: Transport, run_dir: str | Path, *,
                  namespace: str = routes.DEFAULT_NAMESPACE, resume: bool = False,
-                 seed: int = 0) -> None:
+                 seed: int = 0, keep_replay: bool = True) -> None:
         self.cfg, self.transport = cfg, transport
+        self.keep_replay = keep_replay
+        """Save the replay with every checkpoint, and restore it on `resume`."""
         self.ns = routes.check_namespace(namespace)
         self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._dir_lock = DirectoryLock(self.run_dir, "a learner")  # DirectoryInUse if held
         self.ratio = ReplayRatio.of(cfg)
         self.trainer = Trainer(cfg, seed)
         self.replay = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma,
                                    seed=seed)
         self.ledger = Ledger(cfg.checkpoint_every)
         self.stats_out = LearnerStats(self.run_dir)
-        version = self._restore() if resume else 0
+        try:
+            version = self._restore() if resume else 0
+        except BaseException:
+            self._dir_lock.close()
+            raise
         self.weights = WeightsPublisher(transport, self.ns, version)
-        self.finished = False
+        self.finished = self.finished_before = self.ledger.counters.flights >= cfg.flights
+        """`finished_before`: resumed on a run that had trained all its flights already."""
+        self._roster_changed = threading.Event()
+        self.health_timeout = 60.0
+        """`health` fails after this many seconds without an update that was due."""
+        self._updated_at = self._received_at = time.monotonic()
         self._log = RateLimitedLog(log)
-        self._inbox: queue.Queue[wire.TransitionBatch | wire.EpisodeSummary | None] = (
-            queue.Queue(INBOX_SIZE))
+        self._inbox: queue.Queue[wire.TransitionBatch | wire.EpisodeSummary | Future[Path]
+                                 | None] = queue.Queue(INBOX_SIZE)
         self._work = threading.Event()  # set by ingest when there may be something to do
         self._ingest_thread = threading.Thread(target=self._ingest_loop, name="ingest",
                                                daemon=True)
         self._handles: list[Closeable] = []
+        self._presence: list[Closeable] = []
 
     # --- life cycle ----------------------------------------------------------------------
 
@@ -81,17 +107,24 @@ class Learner:
             routes.EPISODES.subscribe(t, ns, self._inbox.put, self._reject),
             routes.EVAL_REPORTS.subscribe(t, ns, self.stats_out.on_eval_report, self._reject),
             routes.WEIGHTS_LATEST.serve_latest(t, ns, self.weights),
-            routes.ALIVE_ACTOR.watch(t, ns, self._on_join, self._on_leave),
-            routes.ALIVE_LEARNER.declare(t, ns),
         ]
+        self._presence += [routes.ALIVE_ACTOR.watch(t, ns, self._on_join, self._on_leave),
+                           routes.ALIVE_LEARNER.declare(t, ns)]
         c = self.ledger.counters
+        if self.finished_before:
+            log.info("the run in %s is finished already (%d of %d flights trained); nothing "
+                     "to do", self.run_dir, c.flights, self.cfg.flights)
+            return
         log.info("learner up: namespace %r, run dir %s, %d env steps, %d flights so far",
                  ns, self.run_dir, c.env_steps, c.flights)
 
     def run(self, stop: threading.Event) -> None:
         """Train until `stop` is set or the preset's flights are done."""
         next_stats = 0.0
-        while not stop.is_set():
+        while not stop.is_set() and not self.finished_before:
+            if self._roster_changed.is_set():  # new ranks for everyone
+                self._roster_changed.clear()
+                self._publish_weights()
             trained = self._maybe_train()
             self.trainer.sync_target(self.ledger.counters.env_steps)
             if time.monotonic() >= next_stats:
@@ -107,7 +140,14 @@ class Learner:
                 self._work.clear()
 
     def close(self) -> None:
-        """Final checkpoint (SIGINT/SIGTERM or done), stats, and release the transport."""
+        """Final checkpoint (SIGINT/SIGTERM or done), stats, and release the transport.
+
+        Done, the learner writes its last checkpoint first, then announces the end naming it,
+        and goes on receiving (and counting) what the actors send until they have left."""
+        last = None
+        if self.finished:
+            last = self._last_checkpoint()
+            self._announce_finished(last)
         for h in reversed(self._handles):
             h.close()
         self._handles.clear()
@@ -115,9 +155,43 @@ class Learner:
         if self._ingest_thread.is_alive():
             self._inbox.put(None)
             self._ingest_thread.join(timeout=10)
-        self.save_checkpoint(self.ledger.counters.flights)
+        if last is None:
+            self.save_checkpoint(self.ledger.counters.flights)
         self.write_stats()
         self.stats_out.close()
+        for h in reversed(self._presence):
+            h.close()
+        self._presence.clear()
+        self._dir_lock.close()
+
+    def _last_checkpoint(self) -> Path:
+        """The run's last checkpoint: written now, by the ingest thread (which owns the
+        replay and the ledger) while it runs; a finished run's, when resumed."""
+        if self.finished_before:
+            return ckpt.list_checkpoints(self.run_dir)[-1]
+        if not self._ingest_thread.is_alive():
+            return self.save_checkpoint(self.ledger.counters.flights)
+        saved: Future[Path] = Future()
+        self._inbox.put(saved)
+        return saved.result()
+
+    def _announce_finished(self, last: Path) -> None:
+        c = self.ledger.counters
+        flights = c.flights
+        try:
+            routes.FINISHED.publish(self.transport, self.ns, wire.RunFinished(
+                flights=flights, env_steps=c.env_steps, checkpoint=str(last.resolve())))
+        except Exception as e:  # the transport may be broken: the actors then time out
+            log.warning("could not announce the end of the run: %s", e)
+            return
+        began = time.monotonic()
+        while time.monotonic() - began < FINISH_MIN_S or (
+                self.ledger.alive_ids() and time.monotonic() - began < FINISH_GRACE_S):
+            time.sleep(0.05)
+        left = self.ledger.alive_ids()
+        log.info("run finished: %d flights trained, announced on %s%s", flights,
+                 routes.FINISHED.key(self.ns),
+                 f"; actors {list(left)} still alive" if left else "; every actor has left")
 
     # --- ingest (the ingest thread) ------------------------------------------------------
 
@@ -125,6 +199,11 @@ class Learner:
         while (msg := self._inbox.get()) is not None:
             if isinstance(msg, wire.TransitionBatch):
                 self._ingest_batch(msg)
+            elif isinstance(msg, Future):  # `_last_checkpoint`
+                try:
+                    msg.set_result(self.save_checkpoint(self.ledger.counters.flights))
+                except BaseException as e:
+                    msg.set_exception(e)
             else:
                 self.ledger.report(msg)
                 self.stats_out.on_episode(msg, self.ledger.counters.env_steps)
@@ -132,14 +211,15 @@ class Learner:
 
     def _ingest_batch(self, batch: wire.TransitionBatch) -> None:
         actor, n = batch.actor, len(batch)
+        self._received_at = time.monotonic()
         verdict = self.ledger.accept(batch)
         if verdict.restarted:
             log.info("actor %d restarted its sequence at %d", actor, batch.seq)
         if verdict.lost:
             self._log.warning(f"gap {actor}", "actor %d: %d transitions lost (got seq %d)",
                               actor, verdict.lost, batch.seq)
-        if verdict.milestone is not None:  # exactly every checkpoint_every flights
-            self.save_checkpoint(verdict.milestone)
+        if verdict.milestone is not None and not self.finished:  # every checkpoint_every
+            self.save_checkpoint(verdict.milestone)  # flights, none after the last one
         if not verdict.usable:
             self.replay.discard_episode(actor)
             self.ledger.drop(actor, n)
@@ -165,9 +245,13 @@ class Learner:
 
     def _on_join(self, actor: int) -> None:
         log.info("actor %d joined (%d alive)", actor, self.ledger.join(actor))
+        self._roster_changed.set()
+        self._work.set()
 
     def _on_leave(self, actor: int) -> None:
         log.info("actor %d left (%d alive)", actor, self.ledger.leave(actor))
+        self._roster_changed.set()
+        self._work.set()
 
     # --- training (the training thread) --------------------------------------------------
 
@@ -184,6 +268,7 @@ class Learner:
             self._log.warning("behind", "training is %d updates behind the replay ratio "
                               "(1 per %d env steps)", due, self.cfg.update_every)
         out = self.trainer.update(self.replay.sample(self.cfg.batch_size))
+        self._updated_at = time.monotonic()
         self.stats_out.on_update(out, self.epsilon(), self.ledger.counters.env_steps)
         if self.trainer.updates % self.cfg.publish_every == 0:
             self._publish_weights()
@@ -205,16 +290,20 @@ class Learner:
 
     def _publish_weights(self) -> None:
         self.weights.publish(self.trainer.weights(), env_steps=self.ledger.counters.env_steps,
-                             epsilon=self.epsilon(), env_steps_allowed=self.env_steps_allowed())
+                             epsilon=self.epsilon(), env_steps_allowed=self.env_steps_allowed(),
+                             actors=self.ledger.alive_ids())
 
     # --- checkpoints and stats -----------------------------------------------------------
 
     def save_checkpoint(self, flights: int) -> Path:
         """Write `flights-NNNNNN.pt` and announce it on `ns/checkpoints`."""
         saved = state.save(self.run_dir, flights, self.trainer, self.ledger,
-                           self.weights.version, self.cfg)
-        log.info("checkpoint %s (%d env steps, weights v%d)", saved.path, saved.env_steps,
-                 saved.weights_version)
+                           self.weights.version, self.cfg,
+                           self.replay if self.keep_replay else None)
+        with_replay = "" if saved.replay_size is None else (
+            f", replay of {saved.replay_size} transitions")
+        log.info("checkpoint %s (%d env steps, weights v%d%s; %.2f s)", saved.path,
+                 saved.env_steps, saved.weights_version, with_replay, saved.seconds)
         try:
             routes.CHECKPOINTS.publish(self.transport, self.ns, wire.CheckpointAnnouncement(
                 path=str(saved.path.resolve()), flights=flights, env_steps=saved.env_steps,
@@ -224,7 +313,8 @@ class Learner:
         return saved.path
 
     def _restore(self) -> int:
-        restored = state.restore(self.run_dir, self.trainer, self.ledger)
+        restored = state.restore(self.run_dir, self.trainer, self.ledger,
+                                 self.replay if self.keep_replay else None)
         if restored is None:
             log.warning("--resume: no checkpoint in %s, starting a new run", self.run_dir)
             return 0
@@ -234,15 +324,34 @@ class Learner:
                  c.flights, c.env_steps, self.trainer.updates, version)
         return version
 
+    def figures(self) -> dict[str, Any]:
+        """The counts and figures of now: the ledger's, the trainer's and the learner's own
+        (what the stats and the metrics are made of)."""
+        books, updates = self.ledger.snapshot(), self.trainer.updates
+        return {**books, "updates": updates, "weights_version": self.weights.version,
+                "target_syncs": self.trainer.target_syncs, "replay_size": len(self.replay),
+                "updates_behind": max(0, self.ratio.updates_due(books["trainable_steps"],
+                                                                updates)),
+                "epsilon": self.epsilon(), "loss": self.trainer.loss,
+                "q_mean": self.trainer.q_mean, "finished": self.finished}
+
     def stats(self) -> dict[str, Any]:
         """What `learner_stats.json` holds (docs/design.md §3.5)."""
-        books, updates = self.ledger.snapshot(), self.trainer.updates
-        return self.stats_out.compose(
-            books, updates=updates, weights_version=self.weights.version,
-            target_syncs=self.trainer.target_syncs, replay_size=len(self.replay),
-            updates_behind=max(0, self.ratio.updates_due(books["trainable_steps"], updates)),
-            epsilon=self.epsilon(), loss=self.trainer.loss, q_mean=self.trainer.q_mean,
-            finished=self.finished)
+        return self.stats_out.compose(self.figures())
+
+    def metrics(self) -> list[Metric]:
+        """`--metrics-port`'s figures (`common.metrics`), from the same counts as the stats."""
+        return learner_metrics(self.figures(), self.weights.lag, self.cfg.update_every)
+
+    def health(self) -> str | None:
+        """Unhealthy when actors have sent in the last `health_timeout` s, updates are due,
+        and none was made for that long."""
+        now, limit = time.monotonic(), self.health_timeout
+        if (now - self._received_at < limit and now - self._updated_at > limit
+                and self.updates_due() > 0 and len(self.replay) >= self.cfg.learning_starts):
+            return (f"no update for {now - self._updated_at:.0f} s while actors send "
+                    f"({self.updates_due()} due)")
+        return None
 
     def write_stats(self) -> None:
         self.stats_out.write(self.stats())

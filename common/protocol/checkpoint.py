@@ -11,7 +11,12 @@ pickle of arbitrary objects ever runs.
 - `counters`: the learner's counters (env_steps, flights, updates, weights_version,
   transitions_received, _lost, _dropped, messages_rejected, trainable_steps, target_syncs);
   `actor_seq`: the next transition number expected from each actor (str id -> int);
-- `config`: the `TrainConfig` as a dict.
+- `config`: the `TrainConfig` as a dict;
+- `replay` (optional): ``{"file": "replay/flights-NNNNNN.pt", "id": str}``, the replay buffer
+  saved with this checkpoint, relative to the run directory. That file (`save_replay`) holds
+  the buffer's `state_dict` and the same `id`: a replay whose id differs belongs to another
+  save and is not used. Frames are stored once, so it takes about 8 KB per transition; only
+  the newest checkpoint's replay is kept.
 
 A *policy* file (`export_policy`; `python -m learner.checkpoint export SRC DST`) keeps only
 what the evaluator needs -- `online`, `config` and the counts, about 3.6 MB instead of ~11 --
@@ -33,7 +38,7 @@ import numpy as np
 import torch
 
 from common.network import QNetwork, load_named_arrays, named_arrays
-from common.runtime import atomic_write
+from common.runtime import atomic_file, atomic_write
 from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera, policy_card
 
 FORMAT = 1
@@ -61,6 +66,33 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     found = [(int(m.group(1)), p) for p in checkpoint_dir(run_dir).glob("flights-*.pt")
              if (m := _NAME.match(p.name))]
     return [p for _, p in sorted(found)]
+
+
+def replay_path(run_dir: str | Path, flights: int) -> Path:
+    """Where the replay saved with `checkpoint_path(run_dir, flights)` goes."""
+    return Path(run_dir) / "replay" / f"flights-{flights:06d}.pt"
+
+
+def save_replay(path: str | Path, state: dict[str, Any], replay_id: str) -> Path:
+    """Atomically and durably write a replay buffer's `state` under `replay_id`, streamed to
+    the file (it can be gigabytes: no copy in memory)."""
+    with atomic_file(path, durable=True) as f:
+        torch.save({"format": FORMAT, "id": replay_id, **state}, f)
+    return Path(path)
+
+
+def load_replay(path: str | Path, replay_id: str) -> dict[str, Any]:
+    """A replay saved by `save_replay` under `replay_id`; `CheckpointError` naming the file
+    when it is missing, unreadable, or another save's."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:
+        raise CheckpointError(f"{path}: unreadable replay ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0][:120] if str(e) else ''})") from None
+    if not isinstance(state, dict) or state.get("id") != replay_id:
+        raise CheckpointError(f"{path}: the replay of another save")
+    return state
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:

@@ -98,11 +98,14 @@ class TransitionBatch:
     rewards: np.ndarray
     terminated: np.ndarray
     truncated: np.ndarray
+    weights_version: int = -1
+    """The weights the actor flew the batch's last step with (-1: none yet)."""
 
     def __post_init__(self) -> None:
         put = object.__setattr__
         for name in ("actor", "seq", "episode"):
             put(self, name, check_int(name, getattr(self, name)))
+        put(self, "weights_version", check_int("weights_version", self.weights_version, lo=-1))
         frames = np.asarray(self.frames)
         if frames.dtype != np.uint8:
             raise WireError("schema", f"frames have dtype {frames.dtype}, want uint8")
@@ -183,10 +186,18 @@ class Weights:
     env_steps: int
     epsilon: float
     env_steps_allowed: int = MAX_INT
+    actors: tuple[int, ...] = ()
+    """The ids of the actors alive at the learner, increasing (their ranks)."""
 
     def __post_init__(self) -> None:
         put = object.__setattr__
         put(self, "version", check_int("version", self.version))
+        if not isinstance(self.actors, (tuple, list)) or len(self.actors) > MAX_TENSORS:
+            raise WireError("schema", f"actors must be an array of at most {MAX_TENSORS}")
+        actors = tuple(check_int("actor id", a) for a in self.actors)
+        if any(a >= b for a, b in zip(actors, actors[1:], strict=False)):
+            raise WireError("value", f"actors must be strictly increasing: {list(actors)}")
+        put(self, "actors", actors)
         put(self, "env_steps", check_int("env_steps", self.env_steps))
         put(self, "env_steps_allowed", check_int("env_steps_allowed", self.env_steps_allowed))
         put(self, "epsilon", check_float("epsilon", self.epsilon, 0.0, 1.0))
@@ -234,6 +245,21 @@ class CheckpointAnnouncement:
     def __post_init__(self) -> None:
         object.__setattr__(self, "path", check_str("path", self.path, MAX_PATH))
         for name in ("flights", "env_steps", "weights_version"):
+            object.__setattr__(self, name, check_int(name, getattr(self, name)))
+
+
+@dataclass(frozen=True)
+class RunFinished:
+    """The learner trained all its flights; `checkpoint` is its last (everyone may stop)."""
+
+    flights: int
+    env_steps: int
+    checkpoint: str
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "checkpoint", check_str("checkpoint", self.checkpoint,
+                                                         MAX_PATH))
+        for name in ("flights", "env_steps"):
             object.__setattr__(self, name, check_int(name, getattr(self, name)))
 
 
@@ -339,5 +365,5 @@ class PolicyInfo:
         object.__setattr__(self, "card", check_str("card", self.card, MAX_CARD))
 
 
-Message = (TransitionBatch | EpisodeSummary | Weights | CheckpointAnnouncement | EvalReport
-           | PolicyRequest | PolicyReply | PolicyError | PolicyInfo)
+Message = (TransitionBatch | EpisodeSummary | Weights | CheckpointAnnouncement | RunFinished
+           | EvalReport | PolicyRequest | PolicyReply | PolicyError | PolicyInfo)

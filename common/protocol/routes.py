@@ -11,6 +11,7 @@ key                                 carries                 published by        
 ``ns/weights``                      `wire.Weights`          the learner           BLOCK
 ``ns/weights/latest`` (queryable)   `wire.Weights`          the learner           (reply)
 ``ns/checkpoints``                  `wire.CheckpointAnn..`  the learner           BLOCK
+``ns/finished``                     `wire.RunFinished`      the learner           BLOCK
 ``ns/eval_reports``                 `wire.EvalReport`       the evaluator         BLOCK
 ``ns/policy`` (queryable)           `wire.PolicyRequest`    the policy service    (reply)
 ``ns/policy/info`` (queryable)      `wire.PolicyInfo`       the policy service    (reply)
@@ -34,6 +35,7 @@ counts) to a second callback; on a per-actor topic a message must name the actor
 from __future__ import annotations
 
 import re
+import secrets
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
@@ -70,6 +72,12 @@ def check_actor_id(actor_id: int) -> int:
     if isinstance(actor_id, bool) or not isinstance(actor_id, int) or actor_id < 0:
         raise ValueError(f"actor id must be an int >= 0, got {actor_id!r}")
     return actor_id
+
+
+def new_actor_id() -> int:
+    """A random id for an actor given none: unique with high probability (2**31 ids: 32
+    actors share one in about 4 million clusters)."""
+    return secrets.randbelow(2**31)
 
 
 def everything(ns: str) -> str:
@@ -191,6 +199,8 @@ WEIGHTS_LATEST: Route[wire.Weights] = Route("weights/latest", decode=wire.decode
 """The learner's queryable: it answers with the newest weights (the `WEIGHTS` message)."""
 CHECKPOINTS: Route[wire.CheckpointAnnouncement] = Route(
     "checkpoints", decode=wire.decode_checkpoint)
+FINISHED: Route[wire.RunFinished] = Route("finished", decode=wire.decode_finished)
+"""The learner's word that the run is over: actors and a following evaluator end."""
 EVAL_REPORTS: Route[wire.EvalReport] = Route("eval_reports", decode=wire.decode_eval_report)
 POLICY: Route[wire.PolicyRequest] = Route("policy", decode=wire.decode_policy_request)
 """The policy service's queryable: a request in, a `PolicyReply` or `PolicyError` out."""

@@ -1,4 +1,4 @@
-"""The quadnav wire format, schema version 3: every byte that crosses the network.
+"""The quadnav wire format, schema version 4: every byte that crosses the network.
 
 This docstring is the format's definition: a peer in any language can be written from it
 (`docs/design.md` §3 says why it is shaped so). The key each kind travels on is in
@@ -17,7 +17,7 @@ types. Field types below:
 - ``bin(N)``: msgpack bin of exactly N bytes. Arrays travel as raw bytes in C (row-major) order;
   multi-byte numbers are little-endian (IEEE 754 binary32 for float32).
 
-Every message has ``"v"`` (int, = 3) and ``"kind"`` (str, one of the kinds below). The other
+Every message has ``"v"`` (int, = 4) and ``"kind"`` (str, one of the kinds below). The other
 fields, per kind (`MAX_BYTES` is the largest message of each kind a receiver accepts):
 
 ``"transitions"`` (key ``ns/transitions/<actor>``, <= 1 MiB): n = 1..64 consecutive env steps of
@@ -25,6 +25,8 @@ ONE episode of one actor. Let F = 80*80 = 6400 bytes: one depth frame, 80 rows o
 pixels, row-major, top row first; pixel p is a depth of p * 20 / 255 m along the camera axis
 (0 = nearest, 255 = 20 m or farther).
   - ``actor`` int: the actor id (the key's id). ``episode`` int: the actor's episode counter.
+  - ``weights_version`` int >= -1: the weights version the actor flew this batch's last step
+    with (-1: none yet); the learner's policy-lag metrics come from it.
   - ``seq`` int: the actor's number of the first transition of this batch. An actor process
     numbers its transitions 0, 1, 2, ... from its start; the next batch has seq + n. A receiver
     that sees a seq above the one it expects has lost transitions; one below: the actor restarted.
@@ -63,6 +65,10 @@ The header's fields:
   - ``epsilon`` float in [0, 1]: the ε of the learner's schedule now. An actor flies with it or,
     when its preset sets ``per_actor_eps``, with epsilon ** (1 + 7 i / (N - 1)) for its rank i
     of N actors (Ape-X; rank 0 explores most).
+  - ``actors`` array (at most 1024) of ints, strictly increasing: the ids of the actors whose
+    liveliness tokens the learner sees. They give each actor its rank and the cluster size:
+    an actor takes this list with its own id added (if missing), N = its length, i = its own
+    id's position. Actors joining and leaving change the ranks from the next version on.
   - ``env_steps_allowed`` int: the env-step count of all actors together beyond which training
     would fall behind the replay ratio; 2**63 - 1 when the learner does not ask for pacing. An
     actor that paces itself takes a step only while env_steps + N * s < env_steps_allowed, s
@@ -92,6 +98,12 @@ The header's fields:
 ``"checkpoint"`` (key ``ns/checkpoints``, <= 64 KiB): ``path`` str (1..4096 chars, where the
 learner wrote it), ``flights`` int (training flights so far), ``env_steps`` int,
 ``weights_version`` int.
+
+``"finished"`` (key ``ns/finished``, <= 64 KiB): the learner has trained all its flights and
+wrote its last checkpoint: ``flights`` int, ``env_steps`` int, ``checkpoint`` str (1..4096
+chars, the last checkpoint's path). Actors stop flying, send what they hold and exit; a
+following evaluator evaluates the checkpoints it has, writes its report and exits. A learner
+resumed on a finished run sends it again.
 
 ``"eval_report"`` (key ``ns/eval_reports``, <= 256 KiB): ``checkpoint`` str (1..4096 chars),
 ``flights_trained`` int, ``metrics`` map (at most 256) of str (1..128 chars) to float.
@@ -128,7 +140,7 @@ map (for weights: the header), version, kind, field set, then each field; the fi
 raises `WireError` with one of these reasons, which receivers count (`REASONS`):
   - ``oversized``: more bytes than `MAX_BYTES` allows the kind, or a msgpack item over a limit;
   - ``garbage``: not msgpack, truncated, or non-zero weights padding;
-  - ``version``: ``"v"`` is not 3;
+  - ``version``: ``"v"`` is not 4;
   - ``kind``: ``"kind"`` is not the kind expected on the key;
   - ``schema``: missing or extra fields, or a field of the wrong type;
   - ``shape``: bytes or dims that do not fit (frames, rewards, tensor data, the network);
@@ -165,6 +177,7 @@ from common.protocol.messages import (
     PolicyInfo,
     PolicyReply,
     PolicyRequest,
+    RunFinished,
     TransitionBatch,
     Weights,
     WireError,
@@ -175,25 +188,28 @@ from common.spec import FRAME_BYTES, FRAME_SHAPE, NUM_ACTIONS
 
 __all__ = ["SCHEMA_VERSION", "MAX_BYTES", "MAX_BATCH", "MAX_INT", "REASONS", "WireError",
            "Message", "TransitionBatch", "EpisodeSummary", "Weights", "CheckpointAnnouncement",
-           "EvalReport", "PolicyRequest", "PolicyReply", "PolicyError", "PolicyInfo", "encode",
-           "frame_weights", "decode_transitions", "decode_episode", "decode_weights",
-           "decode_checkpoint", "decode_eval_report", "decode_policy_request",
-           "decode_policy_answer", "decode_policy_info"]
+           "RunFinished", "EvalReport", "PolicyRequest", "PolicyReply", "PolicyError",
+           "PolicyInfo", "encode", "frame_weights", "decode_transitions", "decode_episode",
+           "decode_weights", "decode_checkpoint", "decode_finished", "decode_eval_report",
+           "decode_policy_request", "decode_policy_answer", "decode_policy_info"]
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 MAX_BYTES = {"transitions": 1 << 20, "episode": 64 << 10, "weights": 16 << 20,
-             "checkpoint": 64 << 10, "eval_report": 256 << 10, "policy_request": 64 << 10,
-             "policy_reply": 4 << 10, "policy_error": 4 << 10, "policy_info": 64 << 10}
+             "checkpoint": 64 << 10, "finished": 64 << 10, "eval_report": 256 << 10,
+             "policy_request": 64 << 10, "policy_reply": 4 << 10, "policy_error": 4 << 10,
+             "policy_info": 64 << 10}
 """The largest message of each kind a receiver accepts, in bytes."""
 _WEIGHTS_HEADER_MAX, _ALIGN = 2 << 20, 16
 _FIELDS = {
-    "transitions": ("actor", "seq", "episode", "first_frame", "frames", "actions", "rewards",
-                    "terminated", "truncated"),
+    "transitions": ("actor", "weights_version", "seq", "episode", "first_frame", "frames",
+                    "actions", "rewards", "terminated", "truncated"),
     "episode": ("actor", "episode", "steps", "episode_return", "collided", "reached_goal",
                 "truncated", "transitions_sent", "weights_version", "epsilon", "steps_per_s",
                 "weights_rejected"),
-    "weights": ("version", "env_steps", "epsilon", "env_steps_allowed", "tensors", "checksum"),
+    "weights": ("version", "env_steps", "epsilon", "env_steps_allowed", "actors", "tensors",
+                "checksum"),
     "checkpoint": ("path", "flights", "env_steps", "weights_version"),
+    "finished": ("flights", "env_steps", "checkpoint"),
     "eval_report": ("checkpoint", "flights_trained", "metrics"),
     "policy_request": ("frames", "navigator_turn_deg", "stream", "reset"),
     "policy_reply": ("action", "q_values", "turn_deg", "yaw_rate_deg_s", "climb_m_s",
@@ -201,7 +217,7 @@ _FIELDS = {
     "policy_error": ("reason", "detail"),
     "policy_info": ("card",),
 }
-_KINDS = {EpisodeSummary: "episode", CheckpointAnnouncement: "checkpoint",
+_KINDS = {EpisodeSummary: "episode", CheckpointAnnouncement: "checkpoint", RunFinished: "finished",
           EvalReport: "eval_report", PolicyError: "policy_error", PolicyInfo: "policy_info"}
 """The kinds whose fields are plain msgpack values, as they are."""
 
@@ -229,7 +245,8 @@ def encode(msg: Message) -> bytes:
     if isinstance(msg, TransitionBatch):
         first = None if msg.first_frame is None else msg.first_frame.tobytes()
         rewards = msg.rewards.astype("<f4", copy=False).tobytes()
-        body = {"kind": "transitions", "actor": msg.actor, "seq": msg.seq,
+        body = {"kind": "transitions", "actor": msg.actor,
+                "weights_version": msg.weights_version, "seq": msg.seq,
                 "episode": msg.episode, "first_frame": first, "frames": msg.frames.tobytes(),
                 "actions": msg.actions.tobytes(), "rewards": rewards,
                 "terminated": msg.terminated.view(np.uint8).tobytes(),
@@ -241,7 +258,7 @@ def encode(msg: Message) -> bytes:
         return frame_weights({
             **head, "kind": "weights", "version": msg.version, "env_steps": msg.env_steps,
             "epsilon": msg.epsilon, "env_steps_allowed": msg.env_steps_allowed,
-            "checksum": _checksum(raw),
+            "actors": list(msg.actors), "checksum": _checksum(raw),
             "tensors": [{"name": n, "shape": list(s)} for n, s, _ in raw]}, [d for *_, d in raw])
     elif isinstance(msg, PolicyRequest):
         body = {"kind": "policy_request", "frames": msg.frames.tobytes(),
@@ -339,7 +356,8 @@ def decode_transitions(data: bytes) -> TransitionBatch:
         first = np.frombuffer(_bin(m, "first_frame", FRAME_BYTES), np.uint8).reshape(FRAME_SHAPE)
     frames = np.frombuffer(_bin(m, "frames", n * FRAME_BYTES), np.uint8)
     return TransitionBatch(
-        actor=m["actor"], seq=m["seq"], episode=m["episode"], first_frame=first,
+        actor=m["actor"], weights_version=m["weights_version"], seq=m["seq"],
+        episode=m["episode"], first_frame=first,
         frames=frames.reshape(n, *FRAME_SHAPE), actions=np.frombuffer(m["actions"], np.uint8),
         rewards=np.frombuffer(_bin(m, "rewards", 4 * n), "<f4"),
         terminated=np.frombuffer(_bin(m, "terminated", n), np.uint8),
@@ -381,15 +399,24 @@ def decode_weights(data: bytes) -> Weights:
         raise WireError("schema", "duplicate tensor names")
     if _bin(m, "checksum", 8) != _checksum(raw):
         raise WireError("checksum", "tensor data does not match the checksum")
+    if not isinstance(m["actors"], list):
+        raise WireError("schema", "actors must be an array")
     tensors = {n: np.frombuffer(d, "<f4").reshape(s) for n, s, d in raw}
     return Weights(version=m["version"], tensors=tensors, env_steps=m["env_steps"],
-                   epsilon=m["epsilon"], env_steps_allowed=m["env_steps_allowed"])
+                   epsilon=m["epsilon"], env_steps_allowed=m["env_steps_allowed"],
+                   actors=tuple(m["actors"]))
 
 
 def decode_checkpoint(data: bytes) -> CheckpointAnnouncement:
     """A checked `CheckpointAnnouncement`, or `WireError`."""
     m = _unpack(data, "checkpoint")
     return CheckpointAnnouncement(**{f: m[f] for f in _FIELDS["checkpoint"]})
+
+
+def decode_finished(data: bytes) -> RunFinished:
+    """A checked `RunFinished`, or `WireError`."""
+    m = _unpack(data, "finished")
+    return RunFinished(**{f: m[f] for f in _FIELDS["finished"]})
 
 
 def decode_eval_report(data: bytes) -> EvalReport:

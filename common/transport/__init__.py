@@ -7,6 +7,8 @@
 
 from __future__ import annotations
 
+import re
+
 import zenoh
 
 
@@ -29,3 +31,27 @@ def check_payload(payload: object, *, optional: bool = False) -> None:
     and a memoryview there is an error deep inside it."""
     if not (isinstance(payload, bytes) or (optional and payload is None)):
         raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+
+
+_ENDPOINT = re.compile(r"(?P<proto>[a-z][a-z0-9-]*)/(?P<address>[^#]+)(#.*)?")
+_HOST_PORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.]+\]|[^:\[\]/]+):(?P<port>[^:]*)")
+_INET = ("tcp", "udp", "tls", "quic", "ws")
+"""Protocols whose address is host:port (the others, e.g. unixsock-stream, take a path)."""
+
+
+def check_endpoint(endpoint: object) -> str:
+    """`endpoint` if it is a well-formed Zenoh endpoint, e.g. ``tcp/10.0.0.1:7447`` or
+    ``tls/learner:7447``, else `ValueError` saying what is wrong. Zenoh itself takes a
+    malformed one silently and retries it forever; whether the address answers is another
+    matter (a warning, not an error: the learner may start later)."""
+    m = _ENDPOINT.fullmatch(endpoint) if isinstance(endpoint, str) else None
+    if m is None:
+        raise ValueError(f"bad Zenoh endpoint {endpoint!r}: want PROTOCOL/ADDRESS, "
+                         "e.g. tcp/10.0.0.1:7447")
+    if m["proto"] in _INET:
+        hp = _HOST_PORT.fullmatch(m["address"])
+        port = hp["port"] if hp else ""
+        if hp is None or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"bad Zenoh endpoint {endpoint!r}: {m['proto']} wants HOST:PORT "
+                             "with a port number 0..65535, e.g. tcp/10.0.0.1:7447")
+    return endpoint

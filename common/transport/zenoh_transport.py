@@ -39,7 +39,7 @@ import zenoh.shm
 
 from common.contracts import Closeable, MessageHandler, QueryHandler, TokenHandler
 from common.runtime import RateLimitedLog
-from common.transport import check_payload, parse_key_expr
+from common.transport import check_endpoint, check_payload, parse_key_expr
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +94,8 @@ def make_zenoh_config(
         mode = json.loads(config.get_json("mode")) or "peer"
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"Zenoh mode must be peer, client or router, not {mode!r}")
+    for endpoint in (*listen, *connect):
+        check_endpoint(endpoint)
     settings: dict[str, Any] = {"mode": mode}
     if listen or config_file is None:
         settings["listen/endpoints"] = list(listen)
@@ -157,6 +159,8 @@ class ZenohTransport:
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._handles: dict[int, _Handle] = {}
         self._closed = False
+        self.closed_event = threading.Event()
+        """Set once `close` has begun."""
         self._errors = RateLimitedLog(log)
         self._shm: zenoh.shm.ShmProvider | None = None
         self._shm_failed = not shared_memory
@@ -197,6 +201,11 @@ class ZenohTransport:
     def session(self) -> zenoh.Session:
         """The underlying session (for diagnostics, e.g. `session.info.peers_zid()`)."""
         return self._session
+
+    def links(self) -> int:
+        """How many Zenoh peers and routers this session is connected to now."""
+        info = self._session.info
+        return len(list(info.peers_zid())) + len(list(info.routers_zid()))
 
     def _check_open(self) -> None:
         if self._closed:
@@ -327,6 +336,7 @@ class ZenohTransport:
             if self._closed:
                 return
             self._closed = True
+            self.closed_event.set()
             handles = list(self._handles.values())
             publishers = list(self._publishers.values())
             self._publishers.clear()

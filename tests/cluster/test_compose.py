@@ -1,18 +1,23 @@
 """The deployment files run as written: the compose file validates and its services run natively;
-a router in the middle; two clusters on one Zenoh network stay apart."""
+a router in the middle; two clusters on one Zenoh network stay apart; and the compose cluster
+runs in Docker, from an image deploy/build-image.sh builds without a registry."""
 
 from __future__ import annotations
 
-import importlib.util
-import json
-import os
+import re
 import shutil
 import subprocess
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support.procs import BIN, last_json_line, start_command
-from support.waits import long_run_config, stats_of, unique_namespace, wait_for
+from support.docker import Compose, Engine, compose_config, docker_engine, unavailable
+from support.evaluations import REPORT_KEYS
+from support.procs import last_json_line, start_command
+from support.waits import long_run_config, read_json, stats_of, unique_namespace, wait_for
 
 from common.protocol import checkpoint as ckpt
 from common.runtime import free_port
@@ -27,42 +32,41 @@ ZENOH = ROOT / "deploy" / "zenoh"
 
 
 ZENOH_PORT = 7447  # the compose file's Zenoh port, and the learner's in its own namespace
+METRICS_PORT = 9100  # the compose file's --metrics-port, which its healthchecks ask
 
 
-def compose_config(env: dict[str, str]) -> dict:
-    """`docker-compose config` of the file (it validates it), parsed.
-
-    The YAML is read by the system Python's PyYAML, which the Debian docker-compose package
-    depends on (so the test needs nothing more than docker-compose itself).
-    """
-    if not shutil.which("docker-compose"):
-        pytest.skip("docker-compose is not installed (Debian: apt-get install docker-compose)")
-    done = subprocess.run(["docker-compose", "-f", str(COMPOSE), "config"], capture_output=True,
-                          text=True, timeout=60, env={**os.environ, **env})
-    assert done.returncode == 0, f"docker-compose config rejects the file:\n{done.stderr}"
-    interpreter = Path(os.path.realpath(shutil.which("docker-compose"))).read_text().split()[0]
-    to_json = "import json, sys, yaml; print(json.dumps(yaml.safe_load(sys.stdin)))"
-    parsed = subprocess.run([interpreter.removeprefix("#!"), "-c", to_json], input=done.stdout,
-                            capture_output=True, text=True, timeout=60, check=True)
-    return json.loads(parsed.stdout)
-
-
-def native_argv(command: list[str], port: int, runs: Path) -> list[str]:
+def native_argv(command: list[str], port: int, runs: Path,
+                metrics_port: int | None = None) -> list[str]:
     """A service's command as this machine runs it: service names are 127.0.0.1, the Zenoh
-    port a free one, the runs volume a temporary directory; `$$` is compose's escaped `$`."""
-    out = []
+    port a free one, the metrics port `metrics_port` (default a free one), the runs volume a
+    temporary directory; `$$` is compose's escaped `$`."""
+    out: list[str] = []
     for arg in command:
         arg = arg.replace("$$", "$").replace("/runs/", f"{runs}/")
         for host in ("learner", "0.0.0.0"):
             arg = arg.replace(f"tcp/{host}:{ZENOH_PORT}", f"tcp/127.0.0.1:{port}")
+        if out and out[-1] == "--metrics-port":
+            assert arg == str(METRICS_PORT), "every service serves its metrics on one port"
+            arg = str(metrics_port or free_port())
         out.append(arg)
     return out
+
+
+def health(port: int) -> int:
+    """The HTTP status of a native service's `/health` (0: not answering)."""
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=5) as reply:
+            return reply.status
+    except urllib.error.HTTPError as e:
+        return e.code
+    except urllib.error.URLError:
+        return 0
 
 
 @pytest.fixture
 def compose(tmp_path):
     ns = unique_namespace("compose")
-    config = compose_config({"QUADNAV_PRESET": "smoke", "QUADNAV_NAMESPACE": ns,
+    config = compose_config(COMPOSE, env={"QUADNAV_PRESET": "smoke", "QUADNAV_NAMESPACE": ns,
                              "QUADNAV_RUN": "smoke", "QUADNAV_ACTORS": "2",
                              "QUADNAV_EVAL_FLIGHTS": "4"})
     return config, ns, tmp_path / "runs"
@@ -77,6 +81,10 @@ def test_compose_file_is_valid_and_complete(compose):
     for name in ("learner", "actor", "evaluator"):
         assert any(v.startswith("runs:/runs") for v in services[name]["volumes"]), name
         assert services[name]["build"]["dockerfile"] == "deploy/Dockerfile"
+        command = services[name]["command"]
+        assert command[command.index("--metrics-port") + 1] == str(METRICS_PORT), name
+        assert f"127.0.0.1:{METRICS_PORT}/health" in " ".join(
+            services[name]["healthcheck"]["test"]), name
     assert (ROOT / "deploy" / "Dockerfile").read_text().startswith("#")
 
 
@@ -84,40 +92,40 @@ def test_compose_file_is_valid_and_complete(compose):
 def test_compose_learner_and_actor_services_run_natively(compose, processes, tmp_path):
     config, ns, runs = compose
     services, port = config["services"], free_port()
-    learner = start_command(processes, "learner",
-                            native_argv(services["learner"]["command"], port, runs))
-    actor_argv = native_argv(services["actor"]["command"], port, runs)
-    assert actor_argv[:2] == ["sh", "-c"], "the actor service derives its id in a shell"
-    # Replica 0 is given its id; replica 1 derives it from its address, as in a container
-    # (a stand-in `hostname -i` answers with a compose-network address: 3 * 256 + 7 = 775).
-    fake_bin = tmp_path / "fake-bin"
-    fake_bin.mkdir()
-    (fake_bin / "hostname").write_text("#!/bin/sh\necho 172.18.3.7\n")
-    (fake_bin / "hostname").chmod(0o755)
-    team = [
-        start_command(processes, "actor-0", actor_argv, env={"ACTOR_ID": "0"}),
-        start_command(processes, "actor-775", actor_argv,
-                      env={"PATH": f"{fake_bin}{os.pathsep}{BIN}{os.pathsep}"
-                                   f"{os.environ['PATH']}"}),
-    ]
+    metrics, long_run = free_port(), str(long_run_config(tmp_path))
+
+    def argv(service: str, metrics_port: int | None = None) -> list[str]:
+        """The service's command, training until the test stops it (QUADNAV_CONFIG)."""
+        out = native_argv(services[service]["command"], port, runs, metrics_port)
+        out[out.index("--config") + 1] = long_run
+        return out
+
+    actor_argv = argv("actor")
+    assert actor_argv[0] == "actor" and "--id" not in actor_argv, \
+        "replicas of one service are identical: each actor makes its own id"
+    team = [start_command(processes, f"actor-{i}", argv("actor")) for i in range(2)]
+    learner = start_command(processes, "learner", argv("learner", metrics))
     run_dir = runs / "smoke"
-    # The smoke preset trains 6 flights, then the learner stops by itself.
-    done = wait_for(lambda: (s := stats_of(run_dir)) and set(s["actors"]) == {"0", "775"}
+    done = wait_for(lambda: (s := stats_of(run_dir)) and len(s["actors"]) == 2
                     and s["weights_version"] > 1 and ckpt.list_checkpoints(run_dir) and s,
                     120, "both actors' transitions, new weights and a checkpoint")
     assert done["messages_rejected"] == 0
+    assert health(metrics) == 200  # what the compose healthcheck asks
     assert ckpt.load_checkpoint(ckpt.list_checkpoints(run_dir)[-1])["flights"] >= 1
+    ids = set()
     for actor in team:
         assert processes.stop(actor) == 0
-        assert last_json_line(processes.output(actor))["transitions_sent"] > 0
+        summary = last_json_line(processes.output(actor))
+        assert summary["transitions_sent"] > 0
+        ids.add(str(summary["actor"]))
+    assert len(ids) == 2 and ids <= set(stats_of(run_dir)["actors"])
     assert processes.stop(learner) == 0
 
 
 @pytest.mark.slow
 def test_compose_evaluator_service_runs_natively(compose, processes):
-    if importlib.util.find_spec("evaluator.main") is None or not (BIN / "evaluator").exists():
-        pytest.skip("the evaluator (evaluator/main.py and its console script) is not "
-                    "written yet; its compose service cannot be run")
+    """The three services' commands end by themselves when the run is trained, the
+    evaluator's report written."""
     config, ns, runs = compose
     services, port = config["services"], free_port()
     learner = start_command(processes, "learner",
@@ -125,14 +133,15 @@ def test_compose_evaluator_service_runs_natively(compose, processes):
     evaluator = start_command(processes, "evaluator",
                               native_argv(services["evaluator"]["command"], port, runs))
     actor = start_command(processes, "actor", native_argv(services["actor"]["command"], port,
-                                                          runs), env={"ACTOR_ID": "0"})
+                                                          runs))
     run_dir = runs / "smoke"
-    wait_for(lambda: ckpt.list_checkpoints(run_dir), 120, "a checkpoint")
-    wait_for(lambda: evaluator.poll() is not None or list(run_dir.rglob("report.json")), 180,
-             "the evaluator's first report")
-    assert evaluator.poll() is None, processes.output(evaluator, "err")[-2000:]
-    for proc in (actor, evaluator, learner):
-        assert processes.stop(proc) == 0
+    for proc in (actor, learner, evaluator):
+        wait_for(lambda proc=proc: proc.poll() is not None, 240,
+                 f"the {proc.name} to end by itself")
+        assert proc.returncode == 0, processes.output(proc, "err")[-2000:]
+    report = read_json(run_dir / "eval" / "report.json")
+    assert report and [Path(e["checkpoint"]).name for e in report["evaluations"]] == [
+        p.name for p in ckpt.list_checkpoints(run_dir)]
 
 
 @pytest.mark.slow
@@ -209,3 +218,190 @@ def test_two_namespaces_on_one_zenoh_network_stay_apart(processes, tmp_path):
         assert final["actors"]["0"]["received"] == sent[c]
     for c in ("a", "b"):
         assert processes.stop(learners[c]) == 0
+
+
+# --- the cluster in Docker -----------------------------------------------------------------
+# The image is built with deploy/build-image.sh (a debootstrap base where no registry can be
+# reached, the local CPU-only torch wheel), once per session's engine; each test then runs the
+# compose file as shipped in a project of its own, and removes it with `down -v`.
+
+BUILD_IMAGE = ROOT / "deploy" / "build-image.sh"
+
+BUILD_TIMEOUT_S = 1800
+"""A first build: debootstrap (~1 min) and the dependencies' wheels (~3 min on 2 cores)."""
+
+RUN = "smoke"  # QUADNAV_RUN: the run directory in the volume
+RUN_DIR = f"/runs/{RUN}"
+
+CHECKPOINT_LOGGED = re.compile(r"checkpoint \S*/flights-(\d+)\.pt")
+RESUMED_LOGGED = re.compile(r"resumed from \S+: (\d+) flights")
+
+
+@pytest.fixture(scope="module")
+def engine() -> Iterator[Engine]:
+    """The Docker engine of this module's cluster tests (started here if none runs)."""
+    with docker_engine() as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def image(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> str:
+    """quadnav:latest, built by deploy/build-image.sh (what the compose file runs)."""
+    if not shutil.which("docker-compose"):
+        unavailable("docker-compose is not installed (Debian: apt-get install docker-compose)")
+    log = tmp_path_factory.mktemp("image") / "build.log"
+    started = time.monotonic()
+    with open(log, "w") as out:
+        try:
+            done = subprocess.run(["bash", str(BUILD_IMAGE)], stdout=out,
+                                  stderr=subprocess.STDOUT, env=engine.env,
+                                  timeout=BUILD_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"deploy/build-image.sh took over {BUILD_TIMEOUT_S} s:\n"
+                        f"{log.read_text()[-3000:]}")
+    assert done.returncode == 0, f"deploy/build-image.sh failed:\n{log.read_text()[-3000:]}"
+    print(f"image built in {time.monotonic() - started:.0f} s:\n"
+          + "\n".join(line for line in log.read_text().splitlines()
+                      if line.startswith("build-image:")))
+    return "quadnav:latest"
+
+
+@pytest.fixture
+def cluster(engine: Engine, image: str, tmp_path: Path) -> Iterator[Compose]:
+    """A compose project of deploy/docker-compose.yml: smoke preset, 2 actors, 2 test flights
+    per checkpoint, its own namespace and a free host port; `down -v` at the end."""
+    project = unique_namespace("qn")
+    env = {"QUADNAV_PRESET": "smoke", "QUADNAV_ACTORS": "2", "QUADNAV_RUN": RUN,
+           "QUADNAV_NAMESPACE": project, "QUADNAV_EVAL_FLIGHTS": "2",
+           "QUADNAV_PORT": str(free_port())}
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    project_compose = Compose(engine, COMPOSE, project, env, logs)
+    try:
+        yield project_compose
+    finally:
+        project_compose.down()
+        for log in sorted(logs.iterdir()):  # shown when the test failed
+            print(f"----- {log.name} (tail) -----\n{log.read_text()[-3000:]}")
+
+
+def logged_checkpoints(text: str) -> list[str]:
+    """The checkpoints a learner's log says it wrote, in order (the final one may rewrite the
+    last one's file)."""
+    return list(dict.fromkeys(f"flights-{m.group(1)}.pt" for m in CHECKPOINT_LOGGED.finditer(text)))
+
+
+def assert_removed(cluster: Compose) -> None:
+    """After `down -v`: none of the project's containers, networks or volumes is left."""
+    assert cluster.containers() == []
+    assert cluster.volumes() == []
+    assert cluster.networks() == []
+
+
+@pytest.mark.slow
+@pytest.mark.docker
+def test_compose_cluster_in_docker_runs_to_its_end(cluster: Compose) -> None:
+    """`docker-compose up` returns by itself: the learner trains the smoke preset's flights,
+    the actors leave, the evaluator evaluates every checkpoint and writes its report into the
+    volume, and every container exits 0. The learner started again on the finished run says
+    so and exits 0; `down -v` leaves nothing."""
+    up = cluster.run("up", "--no-build", "--no-color", timeout=600)
+    assert up.returncode == 0
+    services = {s: cluster.containers(s) for s in ("learner", "actor", "evaluator")}
+    assert [len(services[s]) for s in services] == [1, 2, 1], services
+    for service, ids in services.items():
+        for cid in ids:
+            state = cluster.state(cid)
+            assert (state["Running"], state["ExitCode"], state["RestartCount"]) == (
+                False, 0, 0), f"{service} {cid}: {state}"
+    learner, evaluator = services["learner"][0], services["evaluator"][0]
+    learner_log = cluster.logs(learner)
+    written = logged_checkpoints(learner_log)
+    assert written, learner_log[-2000:]
+    assert "run finished" in learner_log
+    report = cluster.read_json(evaluator, f"{RUN_DIR}/eval/report.json")
+    assert report is not None, "no report.json in the volume"
+    assert REPORT_KEYS <= set(report)
+    assert [Path(e["checkpoint"]).name for e in report["evaluations"]] == written, \
+        cluster.logs(evaluator)[-3000:]
+    assert {e["flights"] for e in report["evaluations"]} == {2}
+    assert cluster.engine.read_file(evaluator, f"{RUN_DIR}/eval/report.md")
+    stats = cluster.read_json(learner, f"{RUN_DIR}/learner_stats.json")
+    assert stats and len(stats["actors"]) == 2 and stats["transitions_lost"] == 0
+
+    again = cluster.run("up", "--no-build", "--no-color", "learner", timeout=180)
+    assert again.returncode == 0
+    assert cluster.state(learner)["ExitCode"] == 0
+    assert "finished already" in cluster.logs(learner)
+
+    cluster.down()
+    assert_removed(cluster)
+
+
+@pytest.mark.slow
+@pytest.mark.docker
+def test_compose_cluster_in_docker_survives_killed_actor_and_learner(
+        cluster: Compose, tmp_path: Path) -> None:
+    """A run longer than the test (QUADNAV_CONFIG in the volume): `docker kill` on an actor
+    leaves the learner training on the other one; `docker kill` on the learner and
+    `docker-compose up -d learner` resume it from its last checkpoint, and the actor left
+    carries on with it; `stop` ends both with exit 0; `down -v` leaves nothing. (The evaluator
+    is the first test's: here it would only compete for the cores.)"""
+    engine = cluster.engine
+    config = long_run_config(tmp_path).read_text()
+    cluster.env["QUADNAV_CONFIG"] = "/runs/long.toml"
+    cluster.run("run", "--rm", "--no-deps", "-T", "learner", "sh", "-c",
+                'printf "%s" "$0" > /runs/long.toml', config)
+    cluster.run("up", "-d", "--no-build", "learner", "actor")
+    learner, actors = cluster.container("learner"), cluster.containers("actor")
+    assert len(actors) == 2
+
+    def stats(since: float = 0.0) -> dict | None:
+        """The learner's stats, once written after `since` (time.time())."""
+        s = cluster.read_json(learner, f"{RUN_DIR}/learner_stats.json")
+        return s if s and s["time"] > since else None
+
+    wait_for(lambda: (s := stats()) and s["actors_alive"] == 2 and s["flights"] >= 3
+             and logged_checkpoints(cluster.logs(learner)), 240,
+             "both actors training and a first checkpoint", period=1)
+    for cid in (learner, *actors):  # the healthchecks ask /health
+        wait_for(lambda cid=cid: cluster.state(cid).get("Health", {}).get("Status")
+                 == "healthy", 120, f"{cid} to be healthy", period=1)
+
+    # An actor killed: the learner trains on with the other.
+    killed_at = time.time()
+    engine.docker("kill", actors[0])
+    assert cluster.wait_exited(actors[0], 30)["ExitCode"] == 137
+    base = wait_for(lambda: stats(killed_at), 30, "stats after the kill", period=0.5)
+    trained_on = wait_for(
+        lambda: (s := stats()) and s["actors_alive"] == 1
+        and s["transitions_received"] >= base["transitions_received"] + 64
+        and s["flights"] >= base["flights"] + 2 and s, 180,
+        "the learner to train on with one actor", period=1)
+    assert trained_on["transitions_lost"] == 0
+    state = cluster.state(learner)
+    assert state["Running"] and state["RestartCount"] == 0
+
+    # The learner killed, then started again: it resumes from its last checkpoint.
+    engine.docker("kill", learner)
+    assert cluster.wait_exited(learner, 30)["ExitCode"] == 137
+    last = logged_checkpoints(cluster.logs(learner))[-1]
+    restarted_at = time.time()
+    cluster.run("up", "-d", "--no-build", "learner")
+    learner = cluster.container("learner")
+    resumed = wait_for(lambda: RESUMED_LOGGED.search(cluster.logs(learner)), 120,
+                       "the learner to say it resumed", period=1)
+    resumed_flights = int(resumed.group(1))
+    assert resumed_flights >= int(last.removeprefix("flights-").removesuffix(".pt")) >= 3
+    first = wait_for(lambda: stats(restarted_at), 60, "the resumed learner's stats", period=1)
+    assert first["flights"] >= resumed_flights
+    wait_for(lambda: (s := stats(restarted_at)) and s["actors_alive"] == 1
+             and s["flights"] >= resumed_flights + 2, 180,
+             "the resumed learner to train with the actor left", period=1)
+    assert cluster.state(actors[1])["Running"] and cluster.state(actors[1])["RestartCount"] == 0
+
+    cluster.run("stop", "-t", "60", timeout=180)
+    for cid in (learner, actors[1]):
+        assert cluster.state(cid)["ExitCode"] == 0, cluster.logs(cid)[-2000:]
+    cluster.down()
+    assert_removed(cluster)

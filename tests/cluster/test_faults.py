@@ -48,7 +48,7 @@ class Cluster:
 
     def start_actor(self, i, name=None, extra=()):
         return self.processes.start(name or f"actor-{i}", "actor", "--id", str(i),
-                                    "--num-actors", "2", "--connect", self.endpoint,
+                                    "--connect", self.endpoint,
                                     *extra, *self.common)
 
     def stats(self):

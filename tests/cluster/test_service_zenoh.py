@@ -21,7 +21,7 @@ def start_cluster(processes, tmp_path, namespace, port):
     endpoint = f"tcp/127.0.0.1:{port}"
     learner = processes.start("learner", "learner", "--run-dir", str(tmp_path / "run"),
                               "--listen", endpoint, *common)
-    team = [processes.start(f"actor-{i}", "actor", "--id", str(i), "--num-actors", "2",
+    team = [processes.start(f"actor-{i}", "actor", "--id", str(i),
                             "--connect", endpoint, *common) for i in range(2)]
     return learner, team
 

@@ -300,3 +300,39 @@ def test_paced_cluster_holds_the_replay_ratio(tmp_path):
     assert due - slack <= stats["updates"] <= due
     assert stats["transitions_received"] == sum(a.stats.transitions_sent for a in team)
     assert any(a.stats.paused_s > 0 for a in team)
+
+
+def test_ranks_follow_actors_joining_and_leaving(tmp_path):
+    """The learner's weights list the live actors; each actor's rank and cluster size follow
+    as actors come and go (no actor is told the cluster's size)."""
+    cfg = dataclasses.replace(load_config("smoke"), per_actor_eps=True)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="r")
+    team = {i: Actor(cfg, InMemoryTransport(bus), i, namespace="r") for i in (20, 7, 12)}
+    stop = threading.Event()
+    training = threading.Thread(target=learner.run, args=(stop,), daemon=True)
+    try:
+        for actor in team.values():
+            actor.start()
+        learner.start()
+        training.start()
+
+        def ranks(want: dict[int, tuple[int, int]]) -> bool:
+            return all((team[i].stats.rank, team[i].stats.cluster_size) == r
+                       for i, r in want.items())
+
+        wait_for(lambda: ranks({7: (0, 3), 12: (1, 3), 20: (2, 3)}), 30, "ranks of 3")
+        eps = team[7].epsilon()
+        assert team[20].epsilon() == pytest.approx(eps ** 8)
+        assert team[12].epsilon() == pytest.approx(eps ** 4.5)
+        team.pop(12).close()
+        wait_for(lambda: ranks({7: (0, 2), 20: (1, 2)}), 30, "ranks of 2 after a leave")
+        team[3] = Actor(cfg, InMemoryTransport(bus), 3, namespace="r")
+        team[3].start()
+        wait_for(lambda: ranks({3: (0, 3), 7: (1, 3), 20: (2, 3)}), 30, "ranks after a join")
+    finally:
+        stop.set()
+        training.join(timeout=30)
+        for actor in team.values():
+            actor.close()
+        learner.close()

@@ -24,7 +24,7 @@ def test_partition_between_actor_and_learner_heals_by_itself(hosts, processes, t
     for i in range(2):
         host_of[i] = hosts.add_host(f"actor{i}")
         team[i] = start_command(processes, f"actor-{i}", hosts.exec_argv(
-            host_of[i], str(BIN / "actor"), "--id", str(i), "--num-actors", "2",
+            host_of[i], str(BIN / "actor"), "--id", str(i),
             "--connect", f"tcp/{hosts.hub_address(host_of[i])}:{ZENOH_PORT}", *common))
     wait_for(lambda: (s := stats_of(run_dir)) and s["actors_alive"] == 2
              and all(s["actors"].get(str(i), {}).get("weights_version", -1) >= 1

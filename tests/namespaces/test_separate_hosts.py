@@ -28,7 +28,7 @@ def test_learner_and_actors_on_separate_hosts(hosts, processes, tmp_path):
     for i in range(2):
         host = hosts.add_host(f"actor{i}")
         team.append(start_command(processes, f"actor-{i}", hosts.exec_argv(
-            host, str(BIN / "actor"), "--id", str(i), "--num-actors", "2",
+            host, str(BIN / "actor"), "--id", str(i),
             "--connect", f"tcp/{hosts.hub_address(host)}:{ZENOH_PORT}", *common)))
     running = wait_for(lambda: (s := stats_of(run_dir)) and s["actors_alive"] == 2
                        and s["weights_version"] > 2 and ckpt.list_checkpoints(run_dir) and s,

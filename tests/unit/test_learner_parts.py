@@ -4,6 +4,7 @@ weights publisher and the stats (learner/trainer.py, state.py, publisher.py, sta
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from common.transport.memory import InMemoryBus, InMemoryTransport
 from learner import state
 from learner.ledger import Ledger
 from learner.publisher import WeightsPublisher
-from learner.replay import Batch
+from learner.replay import Batch, ReplayBuffer
 from learner.stats import LearnerStats
 from learner.trainer import Trainer
 
@@ -81,6 +82,44 @@ def test_a_checkpoint_restores_trainer_ledger_and_weights_version(cfg, tmp_path)
     assert state.restore(tmp_path / "empty", trainer2, ledger2) is None
 
 
+def filled_replay(cfg, n: int, seed: int = 0) -> ReplayBuffer:
+    replay = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma, seed=seed)
+    rng = np.random.default_rng(seed)
+    replay.start_episode(0, rng.integers(0, 256, (80, 80), dtype=np.uint8))
+    for i in range(n):
+        replay.add(0, i % 13, float(i), rng.integers(0, 256, (80, 80), dtype=np.uint8),
+                   terminated=False, truncated=i == n - 1)
+    return replay
+
+
+def test_a_checkpoint_with_its_replay_restores_the_replay(cfg, tmp_path):
+    trainer, ledger = Trainer(cfg, seed=0), Ledger(cfg.checkpoint_every)
+    replay = filled_replay(cfg, 300)
+    state.save(tmp_path, 3, trainer, ledger, 1, cfg, replay)
+    saved = state.save(tmp_path, 6, trainer, ledger, 2, cfg, replay)
+    assert saved.replay_size == 300
+    assert sorted(p.name for p in (tmp_path / "replay").iterdir()) == ["flights-000006.pt"]
+    again = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma, seed=0)
+    state.restore(tmp_path, Trainer(cfg), Ledger(cfg.checkpoint_every), again)
+    assert len(again) == 300
+    a, b = replay.sample(16), again.sample(16)  # the same rng state: the same batch
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_a_replay_that_does_not_belong_is_not_used(cfg, tmp_path, caplog):
+    trainer, ledger = Trainer(cfg, seed=0), Ledger(cfg.checkpoint_every)
+    state.save(tmp_path, 3, trainer, ledger, 1, cfg, filled_replay(cfg, 100))
+    state.save(tmp_path, 6, trainer, ledger, 2, cfg, filled_replay(cfg, 50, seed=1))
+    # A learner killed between the two files of a save: the replay is another save's.
+    ckpt.save_replay(ckpt.replay_path(tmp_path, 6), filled_replay(cfg, 70).state_dict(), "x")
+    again = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma)
+    state.restore(tmp_path, Trainer(cfg), Ledger(cfg.checkpoint_every), again)
+    assert len(again) == 0 and "another save" in caplog.text
+    state.save(tmp_path, 9, trainer, ledger, 3, cfg)  # without its replay
+    state.restore(tmp_path, Trainer(cfg), Ledger(cfg.checkpoint_every), again)
+    assert len(again) == 0 and "saved without its replay" in caplog.text
+
+
 def test_resuming_from_a_policy_file_is_refused(cfg, tmp_path, smoke_run_dir):
     policy = ckpt.export_policy(smoke_run_dir / "checkpoints" / "flights-000003.pt",
                                 ckpt.checkpoint_path(tmp_path, 3))
@@ -107,6 +146,25 @@ def test_the_publisher_numbers_versions_and_serves_the_newest(cfg):
             publisher.close()
 
 
+def test_the_publisher_tells_how_far_behind_a_version_is(cfg, monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr("learner.publisher.time.monotonic", lambda: clock[0])
+    with InMemoryTransport(InMemoryBus()) as transport:
+        publisher = WeightsPublisher(transport, "p")
+        try:
+            tensors = Trainer(cfg).weights()
+            for _ in range(3):  # versions 1, 2, 3 made at 100, 101, 102
+                publisher.publish(tensors, env_steps=0, epsilon=0.1,
+                                  env_steps_allowed=NO_LIMIT, actors=(3, 9))
+                clock[0] += 1.0
+            assert publisher.lag(3) == (0, 0.0)
+            assert publisher.lag(1) == (2, pytest.approx(2.0))  # v2 came 2 s ago
+            assert publisher.lag(-1) == (3, pytest.approx(3.0))  # none yet: since v1
+            assert wire.decode_weights(publisher.latest()).actors == (3, 9)
+        finally:
+            publisher.close()
+
+
 def test_stats_compose_the_parts_and_write_atomically(tmp_path):
     stats = LearnerStats(tmp_path)
     try:
@@ -119,3 +177,26 @@ def test_stats_compose_the_parts_and_write_atomically(tmp_path):
         assert json.loads((tmp_path / "learner_stats.json").read_text())["weights_version"] == 2
     finally:
         stats.close()
+
+
+def test_learner_health_fails_only_when_due_updates_stall_while_actors_send(cfg, tmp_path):
+    from learner.service import Learner
+
+    with InMemoryTransport(InMemoryBus()) as transport:
+        learner = Learner(cfg, transport, tmp_path)
+        try:
+            learner.health_timeout = 5.0
+            assert learner.health() is None  # nothing due
+            learner.replay = filled_replay(cfg, cfg.learning_starts + 10)
+            learner.ledger.counters.trainable_steps = 10 * cfg.update_every  # 10 updates due
+            now = time.monotonic()
+            learner._updated_at, learner._received_at = now - 60, now
+            assert "no update for 60 s while actors send (10 due)" in learner.health()
+            learner._received_at = now - 60  # the actors went quiet: not a stall
+            assert learner.health() is None
+            names = {m.name for m in learner.metrics()}
+            assert {"quadnav_env_steps", "quadnav_replay_ratio", "quadnav_messages_rejected",
+                    "quadnav_actor_policy_lag_seconds"} <= names
+        finally:
+            learner.weights.close()
+            learner._dir_lock.close()

@@ -32,7 +32,7 @@ def make_batch(n: int = 4, *, first: bool = True, done: str | None = None, seed:
     elif done == "truncated":
         truncated[-1] = True
     return wire.TransitionBatch(
-        actor=actor, seq=seq, episode=3,
+        actor=actor, seq=seq, episode=3, weights_version=5,
         first_frame=rng.integers(0, 256, (80, 80), dtype=np.uint8) if first else None,
         frames=rng.integers(0, 256, (n, 80, 80), dtype=np.uint8),
         actions=rng.integers(0, NUM_ACTIONS, n), rewards=rng.normal(size=n),
@@ -45,11 +45,12 @@ def make_weights(version: int = 7) -> wire.Weights:
                "conv1.bias": rng.normal(size=32).astype(np.float32),
                "scalar": np.float32(1.5)}
     return wire.Weights(version=version, env_steps=1234, epsilon=0.05, env_steps_allowed=1300,
-                        tensors=tensors)
+                        tensors=tensors, actors=(0, 7, 12))
 
 
 def assert_batches_equal(a: wire.TransitionBatch, b: wire.TransitionBatch) -> None:
-    assert (a.actor, a.seq, a.episode) == (b.actor, b.seq, b.episode)
+    assert (a.actor, a.seq, a.episode, a.weights_version) == (
+        b.actor, b.seq, b.episode, b.weights_version)
     assert (a.first_frame is None) == (b.first_frame is None)
     if a.first_frame is not None:
         np.testing.assert_array_equal(a.first_frame, b.first_frame)
@@ -112,8 +113,8 @@ def test_weights_round_trip():
     w = make_weights()
     back = wire.decode_weights(wire.encode(w))
     back.check_shapes(w.shapes())
-    assert (back.version, back.env_steps, back.epsilon, back.env_steps_allowed) == (
-        7, 1234, 0.05, 1300)
+    assert (back.version, back.env_steps, back.epsilon, back.env_steps_allowed,
+            back.actors) == (7, 1234, 0.05, 1300, (0, 7, 12))
     assert list(back.tensors) == list(w.tensors)  # order kept: it is the checksum's order
     for name, t in w.tensors.items():
         assert back.tensors[name].dtype == np.float32
@@ -149,24 +150,31 @@ def test_the_docstring_lists_the_networks_tensors_and_every_rejection_reason():
 def test_a_stranger_can_decode_from_the_docstring():
     """A message built by hand from the module docstring alone decodes (the format is the doc)."""
     frames = bytes(range(256)) * 50  # two frames of 6400 bytes
-    raw = {"v": 3, "kind": "transitions", "actor": 4, "seq": 0, "episode": 0,
+    raw = {"v": 4, "kind": "transitions", "actor": 4, "weights_version": 9, "seq": 0,
+           "episode": 0,
            "first_frame": b"\x07" * F, "frames": frames, "actions": bytes([12, 0]),
            "rewards": struct.pack("<2f", 0.5, -50.0), "terminated": b"\x00\x01",
            "truncated": b"\x00\x00"}
     b = wire.decode_transitions(msgpack.packb(raw, use_bin_type=True))
     assert b.actions.tolist() == [12, 0] and b.rewards.tolist() == [0.5, -50.0]
     assert b.terminated.tolist() == [False, True] and b.frames[1, 0, 0] == frames[F]
+    assert b.weights_version == 9
     # Weights, as documented: a msgpack header, zero bytes to a multiple of 16, the data; the
     # checksum XXH3-64 over per tensor u32 name length, name, u32 ndim, u64 dims, data.
     data = struct.pack("<6f", *range(6))
     digest = xxhash.xxh3_64_intdigest(struct.pack("<I", 1) + b"w" + struct.pack("<IQQ", 2, 2, 3)
                                       + data)
-    head = msgpack.packb({"v": 3, "kind": "weights", "version": 0, "env_steps": 0,
-                          "epsilon": 1, "env_steps_allowed": 5,
+    head = msgpack.packb({"v": 4, "kind": "weights", "version": 0, "env_steps": 0,
+                          "epsilon": 1, "env_steps_allowed": 5, "actors": [3, 8],
                           "tensors": [{"name": "w", "shape": [2, 3]}],
                           "checksum": struct.pack("<Q", digest)}, use_bin_type=True)
     w = wire.decode_weights(head + bytes(-len(head) % 16) + data)
     assert w.tensors["w"].tolist() == [[0, 1, 2], [3, 4, 5]] and w.env_steps_allowed == 5
+    assert w.actors == (3, 8)
+    done = msgpack.packb({"v": 4, "kind": "finished", "flights": 200, "env_steps": 9000,
+                          "checkpoint": "runs/a/checkpoints/flights-000200.pt"})
+    assert wire.decode_finished(done) == wire.RunFinished(200, 9000,
+                                                          "runs/a/checkpoints/flights-000200.pt")
 
 
 # --- rejections
@@ -200,6 +208,8 @@ GOOD_EP = wire.encode(wire.EpisodeSummary(1, 1, 1, 0.0, False, False, False, 1, 
     (repack(GOOD, actor=-1), "value"),
     (repack(GOOD, seq=2**64 - 1), "value"),
     (repack(GOOD, seq=1.0), "schema"),
+    (repack(GOOD, weights_version=-2), "value"),
+    (repack(GOOD, weights_version=DELETE), "schema"),
     (repack(GOOD, frames="pixels"), "schema"),
     (repack(GOOD, frames=[0] * 4), "schema"),
     (repack(GOOD, frames=b"\x00" * (4 * F - 1)), "shape"),
@@ -278,6 +288,11 @@ def _flip_byte(i: int) -> list[bytes]:
                   fix_checksum=True), None, "value"),
     (weights_with(env_steps_allowed=-1), None, "value"),
     (weights_with(env_steps_allowed=DELETE), None, "schema"),
+    (weights_with(actors=DELETE), None, "schema"),
+    (weights_with(actors=5), None, "schema"),
+    (weights_with(actors=[4, 4]), None, "value"),  # ranks need distinct, ordered ids
+    (weights_with(actors=[9, 2]), None, "value"),
+    (weights_with(actors=[-1]), None, "value"),
     (weights_with(epsilon=1.5), None, "value"),
     (weights_with(version=-1), None, "value"),
     (GOOD_W, {"conv1.weight": (32, 4, 8, 8), "conv1.bias": (31,), "scalar": ()}, "shape"),
@@ -296,7 +311,7 @@ def test_bad_weights_rejected(data, expected, reason):
 
 
 def test_weights_padding_must_be_zero_bytes():
-    for version in range(1, 64):  # some header length that needs padding
+    for version in (1, 200, 60_000, 2**20, 2**40):  # 1 to 9 bytes: some needs padding
         data = weights_with(version=version)
         head_len = len(msgpack.packb({**W_HEAD, "version": version}, use_bin_type=True))
         if head_len % 16:

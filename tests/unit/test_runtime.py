@@ -1,0 +1,43 @@
+"""Process plumbing: the run directory's lock, endpoint checks, ranks from the learner's
+list of actors."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from actors.actor import rank_of
+from common.runtime import DirectoryInUse, DirectoryLock
+from common.schedule import actor_epsilon
+from common.transport import check_endpoint
+
+
+def test_a_directory_lock_is_exclusive_names_its_holder_and_is_released(tmp_path):
+    first = DirectoryLock(tmp_path, "a learner")
+    with pytest.raises(DirectoryInUse, match=f"in use by a learner \\(pid {os.getpid()} on"):
+        DirectoryLock(tmp_path, "another learner")
+    first.close()
+    DirectoryLock(tmp_path, "another learner").close()  # free again
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tls/learner:7447", "tcp/[::1]:0",
+                                      "udp/10.0.0.1:7447#iface=eth0", "unixsock-stream//tmp/s"])
+def test_well_formed_endpoints_pass(endpoint):
+    assert check_endpoint(endpoint) == endpoint
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/nohost:abc", "tcp/host", "learner:7447", "tcp/:7447",
+                                      "tcp/h:70000", "", "tcp/h:-1", None])
+def test_malformed_endpoints_say_what_is_wrong(endpoint):
+    with pytest.raises(ValueError, match="bad Zenoh endpoint"):
+        check_endpoint(endpoint)
+
+
+def test_ranks_are_the_ids_order_with_the_actor_itself_counted():
+    assert rank_of(7, (7, 12)) == (0, 2) and rank_of(12, (7, 12)) == (1, 2)
+    assert rank_of(12, ()) == (0, 1)  # not yet seen by the learner: alone
+    assert rank_of(5, (7, 12)) == (0, 3)  # just joined, not yet in the list
+    eps = 0.4
+    assert actor_epsilon(eps, *rank_of(7, (7, 12)), per_actor=True) == eps
+    assert actor_epsilon(eps, *rank_of(12, (7, 12)), per_actor=True) == pytest.approx(eps ** 8)
