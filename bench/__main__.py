@@ -16,6 +16,7 @@ from bench import (
     metrics_bench,
     policy_bench,
     soak,
+    train_speed_bench,
     update_bench,
     weights_bench,
     wire_bench,
@@ -34,6 +35,7 @@ BENCHMARKS = {
     "evaluator_workers": eval_bench.run,
     "policy_latency": policy_bench.run,
     "cluster": cluster_bench.run,
+    "train_speed": train_speed_bench.run,
     "soak": soak.run,
 }
 

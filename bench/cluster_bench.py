@@ -32,14 +32,18 @@ def run(quick: bool = False) -> dict[str, float | str]:
             "learner_updates_per_s": round(updates_s, 2)}
 
 
-def _cluster(tmp: Path, warmup: float, window: float) -> tuple[float, float]:
+def _cluster(tmp: Path, warmup: float, window: float, preset: str = "paper",
+             learner_args: tuple[str, ...] = ()) -> tuple[float, float]:
+    """Env steps/s and updates/s of a learner and `ACTORS` actors with `preset`, over
+    `window` s after `warmup` s."""
     port = free_port()
     config = tmp / "long.toml"
     config.write_text("flights = 1000000\n")
     endpoint, ns = f"tcp/127.0.0.1:{port}", f"bench{port}"
-    common = ["--preset", "paper", "--config", str(config), "--namespace", ns]
+    common = ["--preset", preset, "--config", str(config), "--namespace", ns]
     procs = [subprocess.Popen([sys.executable, "-m", "learner.main", "--run-dir",
-                               str(tmp / "run"), "--listen", endpoint, *common],
+                               str(tmp / "run"), "--listen", endpoint, *common,
+                               *learner_args],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     procs += [subprocess.Popen([sys.executable, "-m", "actors.main", "--id", str(i),
                                 "--connect", endpoint, *common],

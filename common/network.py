@@ -75,7 +75,12 @@ class QNetwork(nn.Module):
         for conv, (kernel, stride, pool_stride) in zip(
             (self.conv1, self.conv2, self.conv3), self.BLOCKS, strict=True
         ):
-            x = F.relu(conv(pad_same(x, kernel, stride)))
+            (top, bottom), (left, right) = (same_padding(x.shape[-2], kernel, stride),
+                                            same_padding(x.shape[-1], kernel, stride))
+            if top == bottom and left == right:  # the convolution pads: no padded copy
+                x = F.relu(F.conv2d(x, conv.weight, conv.bias, stride, (top, left)))
+            else:
+                x = F.relu(conv(pad_same(x, kernel, stride)))
             # -inf padding: a padded cell must never win the max (TF semantics).
             x = pad_same(x, self.POOL_KERNEL, pool_stride, value=-math.inf)
             x = F.max_pool2d(x, self.POOL_KERNEL, pool_stride)
@@ -139,6 +144,21 @@ def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray], *,
                 # One copy, straight into the parameter (state_dict tensors share their
                 # storage); numpy copies from a read-only array where torch would not.
                 np.copyto(ref.numpy(), a, casting="same_kind")
+
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(name: str) -> torch.device:
+    """`--device`: "auto" is CUDA when present, else the CPU; `ValueError` for "cuda" on a
+    machine without it."""
+    if name not in DEVICES:
+        raise ValueError(f"unknown device {name!r} (one of {', '.join(DEVICES)})")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda, but torch sees no CUDA device here")
+    return torch.device(name)
 
 
 def greedy_actions(model: nn.Module, obs: np.ndarray) -> np.ndarray:

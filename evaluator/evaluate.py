@@ -42,6 +42,8 @@ class EvalOptions:
     """Step-limit override; None: the checkpoint's training limit."""
     progress: bool = True
     """Show a tqdm progress bar over flights."""
+    device: str = "cpu"
+    """Where the network computes its actions ("cpu", "cuda")."""
 
     def settings_for(self, policy: Policy) -> FlightSettings:
         # The navigator baseline has no network to be ε-greedy with: it always goes forward.
@@ -49,7 +51,7 @@ class EvalOptions:
         return FlightSettings(split=self.split, scene=self.scene,
                               camera=self.camera or policy.camera,
                               max_steps=self.max_steps or policy.max_steps,
-                              epsilon=epsilon, seed=self.seed)
+                              epsilon=epsilon, seed=self.seed, device=self.device)
 
 
 def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from common import cli
 from common.contracts import run_role
+from common.network import DEVICES, resolve_device
 from common.protocol.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
 from common.sim.scene import SPLITS, load_scene
 from common.spec import CAMERA_MODES, MAX_STEPS
@@ -58,6 +59,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--split", choices=SPLITS, default="test",
                         help="places to fly (default test: never flown in training)")
     parser.add_argument("--scene", metavar="FILE", help="fly this scene file instead")
+    parser.add_argument("--device", choices=DEVICES, default="cpu",
+                        help="where the network computes its actions (default cpu: one "
+                             "observation at a time, the simulator is the cost; auto: CUDA "
+                             "when present)")
     parser.add_argument("--seed", type=cli.non_negative_int, default=0,
                         help="flight i is seeded from (seed, i) (default 0)")
     parser.add_argument("--epsilon", type=cli.probability, default=0.0,
@@ -123,10 +128,14 @@ def main(argv: list[str] | None = None) -> None:
                 load_scene(args.scene)  # fail here, in one line, not in every worker
             except ValueError as e:
                 raise cli.UserError(str(e)) from None
+        try:
+            device = str(resolve_device(args.device))
+        except ValueError as e:
+            raise cli.UserError(str(e)) from None
         options = EvalOptions(flights=args.flights, workers=args.workers, split=args.split,
                               scene=args.scene, seed=args.seed, epsilon=args.epsilon,
                               camera=args.camera, max_steps=args.max_steps,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, device=device)
         out = args.out or default_out(args)
         stop = cli.stop_on_signals()
         if args.follow:

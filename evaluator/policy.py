@@ -57,14 +57,14 @@ class Policy:
         load_named_arrays(model, self.weights)
         return model
 
-    def pilot(self) -> Pilot:
-        """What chooses the actions, in this process."""
+    def pilot(self, device: str = "cpu") -> Pilot:
+        """What chooses the actions, in this process; a network computes on `device`."""
         if self.service is not None:
             from evaluator.remote import ServicePilot  # opens a Zenoh session
 
             return ServicePilot(self.service, self.namespace)
         model = self.network()
-        return NavigatorPilot() if model is None else NetworkPilot(model)
+        return NavigatorPilot() if model is None else NetworkPilot(model.to(device))
 
 
 class Pilot(Protocol):

@@ -67,6 +67,8 @@ class FlightSettings:
     """Chance of a uniformly random action per step (our choice: 0, greedy)."""
     seed: int = 0
     """Flight i is seeded from (seed, i) only."""
+    device: str = "cpu"
+    """Where the network computes its actions (`common.network.resolve_device`'s result)."""
 
 
 def flight_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
@@ -103,7 +105,7 @@ class _Worker:
         self.settings = settings
         self.env = QuadNavEnv(split=settings.split, scene=settings.scene,
                               camera=settings.camera, max_steps=settings.max_steps)
-        self.pilot = policy.pilot()
+        self.pilot = policy.pilot(settings.device)
 
     def run(self, indices: range) -> list[FlightResult]:
         return [fly(self.env, self.pilot, self.settings, i) for i in indices]

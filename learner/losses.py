@@ -77,13 +77,15 @@ def train_step(
     optimizer: torch.optim.Optimizer,
     batch: Batch | TorchBatch,
     cfg: TrainConfig,
+    scaler: torch.amp.GradScaler | None = None,
 ) -> dict[str, float]:
     """One mini-batch update of `online` (paper §III-F); `target` is only read.
 
     Uses `cfg.double_dqn`, `cfg.huber` and `cfg.grad_clip` (> 0: clip the gradient norm).
     gamma and n_step are already in the batch (`discounts`), set by the replay buffer.
     Returns `loss`, `q_mean` (mean Q(s, a) of the taken actions, as CleanRL logs) and
-    `grad_norm` (before clipping).
+    `grad_norm` (before clipping). Under `torch.autocast` the networks compute in the lower
+    precision, the targets and the loss in float32; `scaler` (float16) scales the loss.
     """
     device = next(online.parameters()).device
     if isinstance(batch, Batch):
@@ -91,19 +93,26 @@ def train_step(
     else:
         batch = TorchBatch(*(t.to(device) for t in batch))
     with torch.no_grad():
-        next_q_target = target(batch.next_obs)
-        next_q_online = online(batch.next_obs) if cfg.double_dqn else None
+        next_q_target = target(batch.next_obs).float()
+        next_q_online = online(batch.next_obs).float() if cfg.double_dqn else None
         targets = td_targets(
             batch.rewards, batch.discounts, batch.dones, next_q_target, next_q_online
         )
-    q_values = online(batch.obs)
+    q_values = online(batch.obs).float()
     loss = td_loss(q_values, batch.actions, targets, huber=cfg.huber)
     optimizer.zero_grad(set_to_none=True)
-    loss.backward()
+    scaled = scaler is not None and scaler.is_enabled()
+    (scaler.scale(loss) if scaled else loss).backward()
+    if scaled:
+        scaler.unscale_(optimizer)  # clip and measure the true gradient
     # max_norm=inf only measures the norm (the clip coefficient clamps to 1).
     max_norm = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
     grad_norm = torch.nn.utils.clip_grad_norm_(online.parameters(), max_norm)
-    optimizer.step()
+    if scaled:
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        optimizer.step()
     q_taken = q_values.detach().gather(1, batch.actions.long().unsqueeze(1))
     return {
         "loss": float(loss.item()),

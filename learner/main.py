@@ -10,14 +10,17 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 
 import torch
 
 from common import cli
 from common.contracts import run_role
+from common.network import DEVICES, resolve_device
 from common.protocol.checkpoint import CheckpointError
 from common.runtime import DirectoryInUse
 from learner.service import Learner
+from learner.trainer import PRECISIONS, resolve_precision
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -32,8 +35,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="save the replay buffer with every checkpoint (about 8 KB per "
                              "transition, the newest only) and restore it on --resume "
                              "(default: on)")
-    parser.add_argument("--torch-threads", type=cli.positive_int, default=1,
-                        help="intra-op threads for training (default 1: actors need the rest)")
+    parser.add_argument("--torch-threads", type=cli.positive_int, default=None, metavar="N",
+                        help="intra-op threads for training (default: every core this process "
+                             "may use: paced actors leave cores idle)")
+    parser.add_argument("--device", choices=DEVICES, default="auto",
+                        help="where to train (default auto: CUDA when present, else the CPU)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
+                        help="fp32, or mixed precision: bf16 (CPU, CUDA), fp16 (CUDA). Default "
+                             "auto: mixed on CUDA; on a CPU bf16 where a probe at start finds "
+                             "it faster")
     cli.add_common_args(parser)
     return parser.parse_args(argv)
 
@@ -44,13 +54,21 @@ def main(argv: list[str] | None = None) -> None:
 
     def body() -> int:
         cfg = cli.train_config(args)
-        torch.set_num_threads(args.torch_threads)
+        torch.set_num_threads(args.torch_threads or len(os.sched_getaffinity(0)))
+        try:
+            device = resolve_device(args.device)
+            precision = resolve_precision(args.precision, device, cfg)
+        except ValueError as e:
+            raise cli.UserError(str(e)) from None
+        logging.getLogger("quadnav").info("training on %s in %s with %d threads", device,
+                                          precision, torch.get_num_threads())
         stop = cli.stop_on_signals()
         with cli.open_transport(args) as transport:
             try:
                 learner = Learner(cfg, transport, args.run_dir, namespace=args.namespace,
                                   resume=args.resume, seed=args.seed,
-                                  keep_replay=args.keep_replay)
+                                  keep_replay=args.keep_replay, device=device,
+                                  precision=precision)
             except (CheckpointError, DirectoryInUse) as e:
                 raise cli.UserError(str(e)) from None
             learner.health_timeout = args.health_timeout

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -49,8 +51,13 @@ class Batch(NamedTuple):
     discounts: np.ndarray  #: float32 (B,), gamma^k, k = steps actually summed
 
     def to_torch(self, device: torch.device | str = "cpu") -> TorchBatch:
-        """The same fields as tensors on `device`; obs stay uint8 (the network scales them)."""
-        return TorchBatch(*(torch.from_numpy(a).to(device) for a in self))
+        """The same fields as tensors on `device`; obs stay uint8 (the network scales them).
+        To CUDA they go through pinned memory, without blocking the caller."""
+        device = torch.device(device)
+        if device.type != "cuda":
+            return TorchBatch(*(torch.from_numpy(a) for a in self))
+        return TorchBatch(*(torch.from_numpy(a).pin_memory().to(device, non_blocking=True)
+                            for a in self))
 
 
 class TorchBatch(NamedTuple):
@@ -301,3 +308,23 @@ class ReplayBuffer:
             self._size = int(state["size"])
             self._rng.bit_generator.state = state["rng"]
             self._episodes.clear()
+
+
+class Prefetcher:
+    """Samples the next batch in a background thread while the current one trains (what keeps
+    a GPU fed: the stacks are rebuilt on the CPU meanwhile). A batch is drawn one update
+    ahead, from the replay as it was then."""
+
+    def __init__(self, sample: Callable[[], Batch]) -> None:
+        self._sample = sample
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch")
+        self._next: Future[Batch] | None = None
+
+    def next(self) -> Batch:
+        """The batch drawn ahead (or one drawn now, the first time); draws the one after."""
+        batch = self._next.result() if self._next is not None else self._sample()
+        self._next = self._pool.submit(self._sample)
+        return batch
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)

@@ -39,7 +39,7 @@ from learner import state
 from learner.ledger import Ledger
 from learner.metrics import Metric, learner_metrics
 from learner.publisher import WeightsPublisher
-from learner.replay import ReplayBuffer, StaleEpisodeError
+from learner.replay import Prefetcher, ReplayBuffer, StaleEpisodeError
 from learner.stats import STATS_PERIOD_S, LearnerStats
 from learner.trainer import Trainer
 
@@ -60,7 +60,8 @@ class Learner:
 
     def __init__(self, cfg: TrainConfig, transport: Transport, run_dir: str | Path, *,
                  namespace: str = routes.DEFAULT_NAMESPACE, resume: bool = False,
-                 seed: int = 0, keep_replay: bool = True) -> None:
+                 seed: int = 0, keep_replay: bool = True, device: str = "cpu",
+                 precision: str = "fp32", prefetch: bool | None = None) -> None:
         self.cfg, self.transport = cfg, transport
         self.keep_replay = keep_replay
         """Save the replay with every checkpoint, and restore it on `resume`."""
@@ -68,10 +69,14 @@ class Learner:
         self.run_dir = Path(run_dir)
         self._dir_lock = DirectoryLock(self.run_dir, "a learner")  # DirectoryInUse if held
         self.ratio = ReplayRatio.of(cfg)
-        self.trainer = Trainer(cfg, seed)
+        self.trainer = Trainer(cfg, seed, device=device, precision=precision)
         self.replay = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma,
                                    seed=seed)
         self.ledger = Ledger(cfg.checkpoint_every)
+        if prefetch is None:  # a GPU waits for nothing; a CPU has no core to spare for it
+            prefetch = self.trainer.device.type == "cuda"
+        self._batches = Prefetcher(lambda: self.replay.sample(cfg.batch_size)) if prefetch \
+            else None
         self.stats_out = LearnerStats(self.run_dir)
         try:
             version = self._restore() if resume else 0
@@ -152,6 +157,8 @@ class Learner:
             h.close()
         self._handles.clear()
         self.weights.close()
+        if self._batches is not None:
+            self._batches.close()
         if self._ingest_thread.is_alive():
             self._inbox.put(None)
             self._ingest_thread.join(timeout=10)
@@ -218,8 +225,8 @@ class Learner:
         if verdict.lost:
             self._log.warning(f"gap {actor}", "actor %d: %d transitions lost (got seq %d)",
                               actor, verdict.lost, batch.seq)
-        if verdict.milestone is not None and not self.finished:  # every checkpoint_every
-            self.save_checkpoint(verdict.milestone)  # flights, none after the last one
+        if verdict.milestone is not None and verdict.milestone <= self.cfg.flights:
+            self.save_checkpoint(verdict.milestone)  # every checkpoint_every flights
         if not verdict.usable:
             self.replay.discard_episode(actor)
             self.ledger.drop(actor, n)
@@ -267,7 +274,9 @@ class Learner:
         if due > BEHIND_WARNING:
             self._log.warning("behind", "training is %d updates behind the replay ratio "
                               "(1 per %d env steps)", due, self.cfg.update_every)
-        out = self.trainer.update(self.replay.sample(self.cfg.batch_size))
+        batch = (self._batches.next() if self._batches is not None
+                 else self.replay.sample(self.cfg.batch_size))
+        out = self.trainer.update(batch)
         self._updated_at = time.monotonic()
         self.stats_out.on_update(out, self.epsilon(), self.ledger.counters.env_steps)
         if self.trainer.updates % self.cfg.publish_every == 0:

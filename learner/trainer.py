@@ -3,12 +3,26 @@
 The maths of an update is `learner.losses.train_step` (pure functions of tensors); this class
 owns what it updates and counts what it did. Its lock guards the networks and the optimizer,
 so a checkpoint taken from another thread sees them between two updates, never during one.
+
+Where and how it computes (`--device`, `--precision`, docs/design.md §2.3):
+
+- the device: the CPU, or CUDA (`common.network.resolve_device`); batches go there from
+  pinned memory without blocking;
+- the precision: float32, or mixed precision (`torch.autocast`: bfloat16 on the CPU and on
+  CUDA devices that have it, float16 with a gradient scaler on older GPUs). The parameters,
+  the optimizer's state, the targets and the loss stay float32; the weights the actors get
+  are float32 whatever the precision. "auto" takes mixed precision on CUDA, and on a CPU
+  only where it measurably pays: a CPU with bfloat16 instructions, where a short probe
+  at start finds its update at least `AUTO_GAIN` times faster than float32's.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
+import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,16 +33,76 @@ from common.network import QNetwork, named_arrays
 from learner.losses import train_step
 from learner.replay import Batch
 
+log = logging.getLogger("quadnav.learner")
+
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+AUTO_GAIN = 1.15
+"""On a CPU, "auto" takes bfloat16 only if an update is at least this many times faster."""
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU has bfloat16 instructions (AVX-512 BF16 or AMX), per /proc/cpuinfo."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def resolve_precision(name: str, device: torch.device, cfg: TrainConfig) -> str:
+    """`--precision` for `device`: "fp32", "bf16" or "fp16" (CUDA only)."""
+    if name not in PRECISIONS:
+        raise ValueError(f"unknown precision {name!r} (one of {', '.join(PRECISIONS)})")
+    cuda = device.type == "cuda"
+    if name == "fp16" and not cuda:
+        raise ValueError("--precision fp16 is for CUDA; on a CPU use bf16")
+    if name != "auto":
+        return name
+    if cuda:
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    if not cpu_has_bf16():
+        return "fp32"
+    fp32, bf16 = (_probe(cfg, device, p) for p in ("fp32", "bf16"))
+    choice = "bf16" if fp32 >= AUTO_GAIN * bf16 else "fp32"
+    log.info("precision auto: an update takes %.1f ms in fp32, %.1f ms in bf16: %s",
+             fp32 * 1e3, bf16 * 1e3, choice)
+    return choice
+
+
+def _probe(cfg: TrainConfig, device: torch.device, precision: str, n: int = 4) -> float:
+    """Median seconds of `n` updates of throwaway networks on a random batch."""
+    rng = np.random.default_rng(0)
+    size = cfg.batch_size
+    batch = Batch(obs=rng.integers(0, 256, (size, 4, 80, 80), dtype=np.uint8),
+                  actions=rng.integers(0, 13, size), rewards=np.zeros(size, np.float32),
+                  next_obs=rng.integers(0, 256, (size, 4, 80, 80), dtype=np.uint8),
+                  dones=np.zeros(size, np.float32), discounts=np.full(size, 0.99, np.float32))
+    with torch.random.fork_rng(devices=[]):
+        probe = Trainer(cfg, device=device, precision=precision)
+    times = []
+    for _ in range(n + 1):
+        began = time.perf_counter()
+        probe.update(batch)
+        times.append(time.perf_counter() - began)
+    return float(np.median(times[1:]))
+
 
 class Trainer:
-    """Online and target `QNetwork`s and Adam (paper §III-F)."""
+    """Online and target `QNetwork`s and Adam (paper §III-F), on a device, in a precision."""
 
-    def __init__(self, cfg: TrainConfig, seed: int = 0) -> None:
+    def __init__(self, cfg: TrainConfig, seed: int = 0, *,
+                 device: torch.device | str = "cpu", precision: str = "fp32") -> None:
         self.cfg = cfg
+        self.device = torch.device(device)
+        if precision not in ("fp32", "bf16", "fp16"):
+            raise ValueError(f"precision must be fp32, bf16 or fp16, not {precision!r}")
+        self.precision = precision
         torch.manual_seed(seed)
-        self.online, self.target = QNetwork(), QNetwork()
+        self.online, self.target = QNetwork().to(self.device), QNetwork().to(self.device)
         self.target.load_state_dict(self.online.state_dict())
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
+        self._autocast_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision == "fp16")
         self.updates = 0
         self.target_syncs = 0
         self.loss = math.nan
@@ -37,8 +111,11 @@ class Trainer:
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One mini-batch update; returns `train_step`'s loss, q_mean and grad_norm."""
-        with self.lock:
-            out = train_step(self.online, self.target, self.optimizer, batch, self.cfg)
+        tensors = batch.to_torch(self.device)
+        with self.lock, torch.autocast(self.device.type, dtype=self._autocast_dtype,
+                                       enabled=self._autocast_dtype is not None):
+            out = train_step(self.online, self.target, self.optimizer, tensors, self.cfg,
+                             self.scaler)
             self.updates += 1
         self.loss, self.q_mean = out["loss"], out["q_mean"]
         return out
@@ -67,6 +144,7 @@ class Trainer:
             return {"online": _copy(self.online.state_dict()),
                     "target": _copy(self.target.state_dict()),
                     "optimizer": _copy(self.optimizer.state_dict()),
+                    **({"scaler": self.scaler.state_dict()} if self.scaler.is_enabled() else {}),
                     "updates": self.updates, "target_syncs": self.target_syncs}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -75,6 +153,8 @@ class Trainer:
             self.online.load_state_dict(state["online"])
             self.target.load_state_dict(state["target"])
             self.optimizer.load_state_dict(state["optimizer"])
+            if self.scaler.is_enabled() and "scaler" in state:
+                self.scaler.load_state_dict(state["scaler"])
             self.updates = int(state.get("updates", 0))
             self.target_syncs = int(state.get("target_syncs", 0))
 
@@ -82,7 +162,7 @@ class Trainer:
 def _copy(x: Any) -> Any:
     """A deep copy of tensors in nested dicts and lists (state dicts share their storage)."""
     if isinstance(x, torch.Tensor):
-        return x.detach().clone()
+        return x.detach().to("cpu", copy=True)  # checkpoints load anywhere
     if isinstance(x, dict):
         return {k: _copy(v) for k, v in x.items()}
     if isinstance(x, list):
