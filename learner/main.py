@@ -20,7 +20,7 @@ from common.network import DEVICES, resolve_device
 from common.protocol.checkpoint import CheckpointError
 from common.runtime import DirectoryInUse
 from learner.service import Learner
-from learner.trainer import PRECISIONS, resolve_precision
+from learner.trainer import PRECISIONS
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -54,22 +54,20 @@ def main(argv: list[str] | None = None) -> None:
 
     def body() -> int:
         cfg = cli.train_config(args)
+        cli.check_network_args(args)
         torch.set_num_threads(args.torch_threads or len(os.sched_getaffinity(0)))
         try:
             device = resolve_device(args.device)
-            precision = resolve_precision(args.precision, device, cfg)
         except ValueError as e:
             raise cli.UserError(str(e)) from None
-        logging.getLogger("quadnav").info("training on %s in %s with %d threads", device,
-                                          precision, torch.get_num_threads())
         stop = cli.stop_on_signals()
         with cli.open_transport(args) as transport:
             try:
                 learner = Learner(cfg, transport, args.run_dir, namespace=args.namespace,
                                   resume=args.resume, seed=args.seed,
-                                  keep_replay=args.keep_replay, device=device,
-                                  precision=precision)
-            except (CheckpointError, DirectoryInUse) as e:
+                                  keep_replay=args.keep_replay, device=str(device),
+                                  precision=args.precision)
+            except (CheckpointError, DirectoryInUse, ValueError) as e:  # ValueError: precision
                 raise cli.UserError(str(e)) from None
             learner.health_timeout = args.health_timeout
             with cli.serve_metrics(args, learner):

@@ -29,6 +29,8 @@ from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from common.config import TrainConfig
 from common.contracts import Closeable, Transport
 from common.protocol import checkpoint as ckpt
@@ -41,7 +43,7 @@ from learner.metrics import Metric, learner_metrics
 from learner.publisher import WeightsPublisher
 from learner.replay import Prefetcher, ReplayBuffer, StaleEpisodeError
 from learner.stats import STATS_PERIOD_S, LearnerStats
-from learner.trainer import Trainer
+from learner.trainer import Trainer, resolve_precision
 
 log = logging.getLogger("quadnav.learner")
 
@@ -68,18 +70,8 @@ class Learner:
         self.ns = routes.check_namespace(namespace)
         self.run_dir = Path(run_dir)
         self._dir_lock = DirectoryLock(self.run_dir, "a learner")  # DirectoryInUse if held
-        self.ratio = ReplayRatio.of(cfg)
-        self.trainer = Trainer(cfg, seed, device=device, precision=precision)
-        self.replay = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma,
-                                   seed=seed)
-        self.ledger = Ledger(cfg.checkpoint_every)
-        if prefetch is None:  # a GPU waits for nothing; a CPU has no core to spare for it
-            prefetch = self.trainer.device.type == "cuda"
-        self._batches = Prefetcher(lambda: self.replay.sample(cfg.batch_size)) if prefetch \
-            else None
-        self.stats_out = LearnerStats(self.run_dir)
         try:
-            version = self._restore() if resume else 0
+            version = self._build(cfg, seed, torch.device(device), precision, prefetch, resume)
         except BaseException:
             self._dir_lock.close()
             raise
@@ -98,6 +90,25 @@ class Learner:
                                                daemon=True)
         self._handles: list[Closeable] = []
         self._presence: list[Closeable] = []
+
+    def _build(self, cfg: TrainConfig, seed: int, device: torch.device, precision: str,
+               prefetch: bool | None, resume: bool) -> int:
+        """The parts (under the run directory's lock); returns the weights version to go on
+        from. `ValueError` for a precision the device lacks, `CheckpointError` on resume."""
+        self.ratio = ReplayRatio.of(cfg)
+        precision = resolve_precision(precision, device, cfg)  # "auto" probes: after the lock
+        self.trainer = Trainer(cfg, seed, device=device, precision=precision)
+        log.info("training on %s in %s with %d threads", device, precision,
+                 torch.get_num_threads())
+        self.replay = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma,
+                                   seed=seed)
+        self.ledger = Ledger(cfg.checkpoint_every)
+        if prefetch is None:  # a GPU waits for nothing; a CPU has no core to spare for it
+            prefetch = device.type == "cuda"
+        self._batches = (Prefetcher(lambda: self.replay.sample(cfg.batch_size)) if prefetch
+                         else None)
+        self.stats_out = LearnerStats(self.run_dir)
+        return self._restore() if resume else 0
 
     # --- life cycle ----------------------------------------------------------------------
 
