@@ -4,7 +4,8 @@ Figure: env steps/s over all actors with the `paper` preset (one update per 50 e
 target copy every 500), measured from `learner_stats.json` after a warm-up, together with the
 learner's updates/s. Reference (the peer): Stable-Baselines3's single-process `DQN` on the
 same env and network with the same schedule (`bench/sb3_peer.py`), measured in the same run.
-`ratio` = figure / reference (target >= 1.6).
+`ratio` = figure / reference (target >= 1.6). A second peer, the same DQN with 2 envs in
+subprocesses (so that it uses the second core too), gives `reference_2env` and `ratio_2env`.
 """
 
 from __future__ import annotations
@@ -26,9 +27,12 @@ def run(quick: bool = False) -> dict[str, float | str]:
     warmup, window = (15.0, 20.0) if quick else (30.0, 120.0)
     with tempfile.TemporaryDirectory() as tmp:
         steps_s, updates_s = _cluster(Path(tmp), warmup, window)
-    reference = sb3_peer.steps_per_s(warmup=600, measured=400 if quick else 2000)
+    measured = 400 if quick else 2000
+    reference = sb3_peer.steps_per_s(warmup=600, measured=measured)
+    two_envs = sb3_peer.steps_per_s(warmup=600, measured=measured, envs=2)
     return {"value": round(steps_s, 1), "unit": "env steps/s (2 actors, paper preset)",
             "reference": round(reference, 1), "ratio": round(steps_s / reference, 3),
+            "reference_2env": round(two_envs, 1), "ratio_2env": round(steps_s / two_envs, 3),
             "learner_updates_per_s": round(updates_s, 2)}
 
 

@@ -1,10 +1,11 @@
-"""The peer of the cluster benchmark: Stable-Baselines3's single-process `DQN`.
+"""The peers of the cluster benchmark: Stable-Baselines3's `DQN`, with one env or with two
+in subprocesses (`SubprocVecEnv`: the second core flies too, as in the cluster).
 
 Same environment (`QuadNavEnv`, train split, default camera), same network (the paper's conv
 trunk -> 1600 -> 512 -> 13: SB3's Q-network puts `net_arch=[512]` and the 13 outputs on top
-of our features extractor), the paper's schedule (`train_freq` 50, one gradient step,
-`target_update_interval` 500, batch 32, γ 0.99, ε 0.1 -> 0.001), one torch thread.
-Needs the `bench` extra: `pip install -e '.[bench]'`.
+of our features extractor), the paper's schedule per env step whatever the number of envs
+(one gradient step per 50 env steps, the target copied every 500, batch 32, γ 0.99, ε 0.1 ->
+0.001), one torch thread. Needs the `bench` extra: `pip install -e '.[bench]'`.
 """
 
 from __future__ import annotations
@@ -33,11 +34,17 @@ class QuadNavFeatures(nn.Module):
         return self.trunk.features(obs)
 
 
-def steps_per_s(warmup: int, measured: int) -> float:
-    """SB3 DQN's env steps/s over `measured` steps after `warmup` (learning under way)."""
+def _train_env() -> QuadNavEnv:
+    return QuadNavEnv(split="train")
+
+
+def steps_per_s(warmup: int, measured: int, envs: int = 1) -> float:
+    """SB3 DQN's env steps/s over `measured` env steps after `warmup` (learning under way),
+    with `envs` envs (more than one: each in its own process)."""
     try:
         from stable_baselines3 import DQN
         from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.vec_env import SubprocVecEnv
     except ImportError as e:
         raise RuntimeError("the cluster benchmark's peer needs stable-baselines3: "
                            "pip install -e '.[bench]'") from e
@@ -48,14 +55,19 @@ def steps_per_s(warmup: int, measured: int) -> float:
             self.marks: dict[int, float] = {}
 
         def _on_step(self) -> bool:
-            if self.num_timesteps in (warmup, warmup + measured):
-                self.marks[self.num_timesteps] = time.perf_counter()
+            for mark in (warmup, warmup + measured):  # num_timesteps grows by `envs`
+                if mark not in self.marks and self.num_timesteps >= mark:
+                    self.marks[mark] = time.perf_counter()
             return True
 
     torch.set_num_threads(1)
-    env = QuadNavEnv(split="train")
+    env = (_train_env() if envs == 1
+           else SubprocVecEnv([_train_env] * envs, start_method="spawn"))
+    # train_freq counts vector steps (envs env steps each); SB3 divides the target interval
+    # by the number of envs itself.
     model = DQN("CnnPolicy", env, learning_starts=500, buffer_size=50_000, batch_size=32,
-                gamma=0.99, train_freq=50, gradient_steps=1, target_update_interval=500,
+                gamma=0.99, train_freq=max(1, 50 // envs), gradient_steps=1,
+                target_update_interval=500,
                 exploration_initial_eps=0.1, exploration_final_eps=0.001,
                 exploration_fraction=0.5, learning_rate=1e-4, device="cpu", seed=0,
                 optimize_memory_usage=False,
