@@ -15,6 +15,7 @@ from bench import (
     ingest_bench,
     metrics_bench,
     policy_bench,
+    scale_bench,
     soak,
     train_speed_bench,
     update_bench,
@@ -36,6 +37,7 @@ BENCHMARKS = {
     "policy_latency": policy_bench.run,
     "cluster": cluster_bench.run,
     "train_speed": train_speed_bench.run,
+    "scale": scale_bench.run,
     "soak": soak.run,
 }
 

@@ -42,7 +42,8 @@ COPY evaluator ./evaluator
 COPY deploy ./deploy
 COPY bench ./bench
 RUN python3 -m pip install --no-deps . && rm -rf build *.egg-info \
-    && learner --help >/dev/null && actor --help >/dev/null && evaluator --help >/dev/null
+    && learner --help >/dev/null && actor --help >/dev/null && evaluator --help >/dev/null \
+    && quadnav router --help >/dev/null
 
 # Runs (checkpoints, stats, reports) go to the shared volume mounted here by docker-compose.
 VOLUME /runs

@@ -1,11 +1,13 @@
 """`quadnav`: the user's front door.
 
-    quadnav up [--actors N] [--preset NAME] [--config FILE] [--seed N] [--run-dir DIR]
+    quadnav up [--actors N] [--preset NAME] [--config FILE] [--seed N] [--run-dir DIR] [--router]
     quadnav serve --ckpt FILE [--onnx] [--listen ENDPOINT]
+    quadnav router [--listen ENDPOINT]
 
 `up` starts the local cluster (learner, N actors, evaluator) on this machine and ends with the
 evaluation table (`deploy/cluster.py`); `serve` answers policy requests over Zenoh for flight
-stacks of your own (`deploy/policy_service.py`, docs/policy.md).
+stacks of your own (`deploy/policy_service.py`, docs/policy.md); `router` is a Zenoh router
+that fans the learner's weights out to many actors (`deploy/router.py`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 from common.cli import add_network_args, positive_int
 from common.config import preset_names
 from common.protocol import routes
+from deploy import router
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 """Where `quadnav serve` listens when no endpoint is given."""
@@ -43,6 +46,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="evaluator worker processes (default 1: the actors need the cores)")
     u.add_argument("--namespace", default=None,
                    help="Zenoh key prefix (default: unique per run)")
+    u.add_argument("--router", action="store_true",
+                   help="start a Zenoh router and make every process its client (a weights "
+                        "version leaves the learner once, whatever the number of actors), "
+                        "instead of actors connecting to the learner as peers")
     s = sub.add_parser("serve", help="answer policy requests over Zenoh (docs/policy.md)",
                        description="Serve a trained policy over Zenoh: queryables ns/policy "
                                    "(requests in, actions out) and ns/policy/info (its card). "
@@ -52,7 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--onnx", action="store_true",
                    help="run the network with ONNX Runtime (the onnx extra)")
     add_network_args(s)
+    r = sub.add_parser("router", help="a Zenoh router fanning weights out to many actors",
+                       description=router.__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    router.add_router_args(r)
     args = parser.parse_args(argv)
+    if args.command == "router":
+        router.main(args)
     if args.command == "serve":
         from deploy.policy_service import main as serve
 
@@ -70,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     from deploy.cluster import up
 
     return up(run_dir, args.preset, args.actors, args.eval_flights, args.eval_workers,
-              namespace, config=args.config, seed=args.seed)
+              namespace, config=args.config, seed=args.seed, router=args.router)
 
 
 if __name__ == "__main__":

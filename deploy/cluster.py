@@ -2,11 +2,13 @@
 
 Starts the learner, N actors and a following evaluator as separate OS processes. They talk
 over embedded Zenoh on loopback: the learner listens on a free 127.0.0.1 port, the others
-connect to it (peer mode, no broker to install). Shows progress (flights trained, env steps/s,
-latest collision rate). When the preset's flights are done the learner announces the end: the
-actors stop, the evaluator evaluates the final checkpoint and stops, and `up` prints the
-evaluation table. Ctrl-C stops every process cleanly (the learner writes its checkpoint) and
-prints what was evaluated so far.
+connect to it (peer mode, no broker to install). With `router`, a Zenoh router
+(`quadnav router`) listens there instead and every role is its client
+(deploy/zenoh/client.json5), the topology for many actors. Shows progress (flights trained,
+env steps/s, latest collision rate). When the preset's flights are done the learner announces
+the end: the actors stop, the evaluator evaluates the final checkpoint and stops (then the
+router), and `up` prints the evaluation table. Ctrl-C stops every process cleanly (the learner
+writes its checkpoint) and prints what was evaluated so far.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from evaluator.metrics import Evaluation
 from evaluator.report import REPORT_JSON, format_table, is_evaluated, load_evaluations
 from learner.stats import STATS_FILE
 
+CLIENT_CONFIG = Path(__file__).parent / "zenoh" / "client.json5"
+"""The Zenoh config that makes a role a client of the router."""
 STOP_TIMEOUT_S = 30.0
 """How long a process may take to stop after SIGTERM before it is killed."""
 FINAL_EVAL_TIMEOUT_S = 900.0
@@ -44,6 +48,7 @@ class Cluster:
     namespace: str
     config: Path | None = None
     seed: int = 0
+    router: bool = False
     port: int = 0
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
 
@@ -56,16 +61,26 @@ class Cluster:
         endpoint = f"tcp/127.0.0.1:{self.port}"
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
+        if self.router:
+            self._spawn("router", "deploy.cli", "router", "--listen", endpoint)
+            learner_net = client = ["--zenoh-config", str(CLIENT_CONFIG), "--connect", endpoint]
+        else:
+            learner_net, client = ["--listen", endpoint], ["--connect", endpoint]
         common = ["--preset", self.preset, "--namespace", self.namespace,
                   *(["--config", str(self.config)] if self.config else [])]
-        self._spawn("learner", "learner.main", "--run-dir", str(self.run_dir),
-                    "--listen", endpoint, "--seed", str(self.seed), *common)
+        self._spawn("learner", "learner.main", "--run-dir", str(self.run_dir), *learner_net,
+                    "--seed", str(self.seed), *common)
         for i in range(self.actors):
             self._spawn(f"actor-{i}", "actors.main", "--id", str(i), "--seed", str(self.seed),
-                        "--connect", endpoint, *common)
+                        *client, *common)
         self._spawn("evaluator", "evaluator.main", "--follow", "--run-dir", str(self.run_dir),
                     "--flights", str(self.eval_flights), "--workers", str(self.eval_workers),
-                    "--no-progress", "--connect", endpoint, "--namespace", self.namespace)
+                    "--no-progress", *client, "--namespace", self.namespace)
+
+    @property
+    def roles(self) -> list[str]:
+        """The processes that end by themselves with the run (all but the router)."""
+        return [name for name in self.procs if name != "router"]
 
     def _spawn(self, name: str, module: str, *args: str) -> None:
         log = open(self.run_dir / "logs" / f"{name}.log", "w")
@@ -81,9 +96,12 @@ class Cluster:
                 return name
         return None
 
-    def stop(self, names: list[str] | None = None) -> None:
-        """SIGTERM, then wait; SIGKILL what does not stop in time. Never leaves a process."""
-        stop_processes([self.procs[n] for n in (names or list(self.procs))], STOP_TIMEOUT_S)
+    def stop(self) -> None:
+        """SIGTERM, then wait; SIGKILL what does not stop in time. Never leaves a process.
+        The router goes last, so that the roles' last messages still get through it."""
+        stop_processes([self.procs[n] for n in self.roles], STOP_TIMEOUT_S)
+        if "router" in self.procs:
+            stop_processes([self.procs["router"]], STOP_TIMEOUT_S)
 
     def stats(self) -> dict | None:
         """The learner's `learner_stats.json`, or None while there is none."""
@@ -97,7 +115,8 @@ class Cluster:
 
 
 def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers: int,
-       namespace: str, config: Path | None = None, seed: int = 0) -> int:
+       namespace: str, config: Path | None = None, seed: int = 0,
+       router: bool = False) -> int:
     try:
         cfg = load_config(preset, config)
     except ValueError as e:
@@ -105,16 +124,18 @@ def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers:
         return 2
     run_dir.mkdir(parents=True, exist_ok=True)
     cluster = Cluster(run_dir, preset, actors, eval_flights, eval_workers, namespace,
-                      config=config, seed=seed)
+                      config=config, seed=seed, router=router)
     extra = f" + {config}" if config else ""
-    print(f"quadnav up: learner + {actors} actors + evaluator, preset {preset!r}{extra} "
+    print(f"quadnav up: {'router + ' if router else ''}learner + {actors} actors + evaluator, "
+          f"preset {preset!r}{extra} "
           f"({cfg.flights} training flights, seed {seed}), run directory {run_dir}")
     interrupted = False
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
     began = time.monotonic()
     try:
         cluster.start()
-        print(f"  Zenoh on tcp/127.0.0.1:{cluster.port}; logs in {run_dir / 'logs'}")
+        where = "the router" if router else "the learner"
+        print(f"  Zenoh: {where} on tcp/127.0.0.1:{cluster.port}; logs in {run_dir / 'logs'}")
         code = _watch_training(cluster, cfg.flights)
         if code == 0:
             minutes, seconds = divmod(round(time.monotonic() - began), 60)
@@ -163,9 +184,9 @@ def _wait_final_evaluation(cluster: Cluster) -> int:
     version = ckpt.load_checkpoint(final)["weights_version"]
     print(f"training done; evaluating the final checkpoint {final.name} ...")
     deadline = time.monotonic() + FINAL_EVAL_TIMEOUT_S
-    while any(p.poll() is None for p in cluster.procs.values()):
+    while any(cluster.procs[n].poll() is None for n in cluster.roles):
         if time.monotonic() > deadline:
-            running = [n for n, p in cluster.procs.items() if p.poll() is None]
+            running = [n for n in cluster.roles if cluster.procs[n].poll() is None]
             print(f"{', '.join(running)} still running {FINAL_EVAL_TIMEOUT_S:.0f} s after the "
                   "end of training; stopping")
             return 1

@@ -4,6 +4,7 @@ runs in Docker, from an image deploy/build-image.sh builds without a registry.""
 
 from __future__ import annotations
 
+import contextlib
 import re
 import shutil
 import subprocess
@@ -26,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 COMPOSE = ROOT / "deploy" / "docker-compose.yml"
+ROUTER_COMPOSE = ROOT / "deploy" / "docker-compose.router.yml"
 
 
 ZENOH = ROOT / "deploy" / "zenoh"
@@ -43,7 +45,8 @@ def native_argv(command: list[str], port: int, runs: Path,
     out: list[str] = []
     for arg in command:
         arg = arg.replace("$$", "$").replace("/runs/", f"{runs}/")
-        for host in ("learner", "0.0.0.0"):
+        arg = arg.replace("/opt/quadnav/", f"{ROOT}/")  # the image's copy of the repository
+        for host in ("learner", "router", "0.0.0.0"):
             arg = arg.replace(f"tcp/{host}:{ZENOH_PORT}", f"tcp/127.0.0.1:{port}")
         if out and out[-1] == "--metrics-port":
             assert arg == str(METRICS_PORT), "every service serves its metrics on one port"
@@ -63,13 +66,55 @@ def health(port: int) -> int:
         return 0
 
 
+SMOKE_ENV = {"QUADNAV_RUN": "smoke", "QUADNAV_PRESET": "smoke", "QUADNAV_ACTORS": "2",
+             "QUADNAV_EVAL_FLIGHTS": "4"}
+
+
 @pytest.fixture
 def compose(tmp_path):
     ns = unique_namespace("compose")
-    config = compose_config(COMPOSE, env={"QUADNAV_PRESET": "smoke", "QUADNAV_NAMESPACE": ns,
-                             "QUADNAV_RUN": "smoke", "QUADNAV_ACTORS": "2",
-                             "QUADNAV_EVAL_FLIGHTS": "4"})
+    config = compose_config(COMPOSE, env={**SMOKE_ENV, "QUADNAV_NAMESPACE": ns})
     return config, ns, tmp_path / "runs"
+
+
+def without_topology(command: list[str]) -> list[str]:
+    """A service's command without its Zenoh endpoints and Zenoh config file."""
+    out, skip = [], False
+    for arg in command:
+        if skip:
+            skip = False
+        elif arg in ("--listen", "--connect", "--zenoh-config"):
+            skip = True
+        else:
+            out.append(arg)
+    return out
+
+
+def test_router_compose_file_differs_from_the_base_only_in_the_topology(compose):
+    """deploy/docker-compose.router.yml: a router publishing the Zenoh port, every role its
+    client; otherwise each service is the base file's, so the two cannot drift apart."""
+    base = compose[0]["services"]
+    routed = compose_config(ROUTER_COMPOSE, env={**SMOKE_ENV, "QUADNAV_NAMESPACE": compose[1]})
+    services = routed["services"]
+    assert set(services) == set(base) | {"router"}
+    router = services["router"]
+    assert router["command"][:2] == ["quadnav", "router"]
+    assert router["ports"] == base["learner"]["ports"]
+    assert router["command"][router["command"].index("--listen") + 1] == "tcp/0.0.0.0:7447"
+    assert "--exit-when-idle" in router["command"]  # `up` returns once the run is done
+    for name in base:
+        ours, theirs = dict(services[name]), dict(base[name])
+        command = ours.pop("command")
+        assert without_topology(command) == without_topology(theirs.pop("command")), name
+        i = command.index("--zenoh-config")
+        assert command[i + 1] == "/opt/quadnav/deploy/zenoh/client.json5", name
+        assert (ROOT / "deploy" / "zenoh" / "client.json5").is_file()
+        assert command[command.index("--connect") + 1] == "tcp/router:7447", name
+        assert "--listen" not in command, name
+        assert list(ours.pop("depends_on")) == ["router"], name
+        theirs.pop("depends_on", None)
+        theirs.pop("ports", None)
+        assert ours == theirs, name
 
 
 def test_compose_file_is_valid_and_complete(compose):
@@ -142,6 +187,25 @@ def test_compose_evaluator_service_runs_natively(compose, processes):
     report = read_json(run_dir / "eval" / "report.json")
     assert report and [Path(e["checkpoint"]).name for e in report["evaluations"]] == [
         p.name for p in ckpt.list_checkpoints(run_dir)]
+
+
+@pytest.mark.slow
+def test_router_compose_services_run_natively_and_end_by_themselves(processes, tmp_path):
+    """The router file's four services, as native processes: trained, evaluated, and the
+    router follows the others out once its last client has left."""
+    ns, runs, port = unique_namespace("routed"), tmp_path / "runs", free_port()
+    services = compose_config(ROUTER_COMPOSE, env={**SMOKE_ENV,
+                                                   "QUADNAV_NAMESPACE": ns})["services"]
+    procs = {name: start_command(processes, name,
+                                 native_argv(services[name]["command"], port, runs))
+             for name in ("router", "learner", "evaluator", "actor")}
+    for name, proc in procs.items():
+        wait_for(lambda proc=proc: proc.poll() is not None, 240, f"the {name} to end by itself")
+        assert proc.returncode == 0, processes.output(proc, "err")[-2000:]
+    assert "every client left" in processes.output(procs["router"], "err")
+    report = read_json(runs / "smoke" / "eval" / "report.json")
+    assert report and [Path(e["checkpoint"]).name for e in report["evaluations"]] == [
+        p.name for p in ckpt.list_checkpoints(runs / "smoke")]
 
 
 @pytest.mark.slow
@@ -266,23 +330,30 @@ def image(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> str:
     return "quadnav:latest"
 
 
-@pytest.fixture
-def cluster(engine: Engine, image: str, tmp_path: Path) -> Iterator[Compose]:
-    """A compose project of deploy/docker-compose.yml: smoke preset, 2 actors, 2 test flights
-    per checkpoint, its own namespace and a free host port; `down -v` at the end."""
+@contextlib.contextmanager
+def compose_project(engine: Engine, file: Path, tmp_path: Path) -> Iterator[Compose]:
+    """A compose project of `file`: smoke preset, 2 actors, 2 test flights per checkpoint,
+    its own namespace and a free host port; `down -v` at the end."""
     project = unique_namespace("qn")
     env = {"QUADNAV_PRESET": "smoke", "QUADNAV_ACTORS": "2", "QUADNAV_RUN": RUN,
            "QUADNAV_NAMESPACE": project, "QUADNAV_EVAL_FLIGHTS": "2",
            "QUADNAV_PORT": str(free_port())}
     logs = tmp_path / "logs"
     logs.mkdir()
-    project_compose = Compose(engine, COMPOSE, project, env, logs)
+    project_compose = Compose(engine, file, project, env, logs)
     try:
         yield project_compose
     finally:
         project_compose.down()
         for log in sorted(logs.iterdir()):  # shown when the test failed
             print(f"----- {log.name} (tail) -----\n{log.read_text()[-3000:]}")
+
+
+@pytest.fixture
+def cluster(engine: Engine, image: str, tmp_path: Path) -> Iterator[Compose]:
+    """deploy/docker-compose.yml as a compose project (`compose_project`)."""
+    with compose_project(engine, COMPOSE, tmp_path) as project:
+        yield project
 
 
 def logged_checkpoints(text: str) -> list[str]:
@@ -405,3 +476,33 @@ def test_compose_cluster_in_docker_survives_killed_actor_and_learner(
         assert cluster.state(cid)["ExitCode"] == 0, cluster.logs(cid)[-2000:]
     cluster.down()
     assert_removed(cluster)
+
+
+@pytest.mark.slow
+@pytest.mark.docker
+def test_router_compose_cluster_in_docker_runs_to_its_end(engine: Engine, image: str,
+                                                          tmp_path: Path) -> None:
+    """deploy/docker-compose.router.yml: the roles train and evaluate through the router,
+    every container exits 0 (the router once its clients have left), `up` returns by itself
+    and `down -v` leaves nothing."""
+    with compose_project(engine, ROUTER_COMPOSE, tmp_path) as cluster:
+        up = cluster.run("up", "--no-build", "--no-color", timeout=600)
+        assert up.returncode == 0
+        services = {s: cluster.containers(s) for s in ("router", "learner", "actor",
+                                                        "evaluator")}
+        assert [len(ids) for ids in services.values()] == [1, 1, 2, 1], services
+        for service, ids in services.items():
+            for cid in ids:
+                state = cluster.state(cid)
+                assert (state["Running"], state["ExitCode"], state["RestartCount"]) == (
+                    False, 0, 0), f"{service} {cid}: {state}"
+        assert "every client left" in cluster.logs(services["router"][0])
+        learner, evaluator = services["learner"][0], services["evaluator"][0]
+        written = logged_checkpoints(cluster.logs(learner))
+        report = cluster.read_json(evaluator, f"{RUN_DIR}/eval/report.json")
+        assert report is not None, "no report.json in the volume"
+        assert [Path(e["checkpoint"]).name for e in report["evaluations"]] == written
+        stats = cluster.read_json(learner, f"{RUN_DIR}/learner_stats.json")
+        assert stats and len(stats["actors"]) == 2 and stats["transitions_lost"] == 0
+        cluster.down()
+        assert_removed(cluster)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -31,7 +32,9 @@ def processes_mentioning(text: str) -> list[int]:
     return found
 
 
-def test_quadnav_up_smoke_ends_with_a_report_and_no_process_left(tmp_path):
+@pytest.mark.parametrize("router", [False, True], ids=["peers", "router"])
+def test_quadnav_up_smoke_ends_with_a_report_and_no_process_left(tmp_path, router):
+    """Also with --router: a router process, every role its client; it is stopped last."""
     run_dir = tmp_path / "run"
     quadnav = Path(sys.executable).parent / "quadnav"
     override = tmp_path / "override.toml"  # --config reaches the learner and the actors
@@ -39,7 +42,8 @@ def test_quadnav_up_smoke_ends_with_a_report_and_no_process_left(tmp_path):
     try:
         done = subprocess.run(
             [str(quadnav), "up", "--preset", "smoke", "--config", str(override), "--seed", "3",
-             "--actors", "2", "--eval-flights", "4", "--run-dir", str(run_dir)],
+             "--actors", "2", "--eval-flights", "4", "--run-dir", str(run_dir),
+             *(["--router"] if router else [])],
             capture_output=True, text=True, timeout=300)
     finally:
         leftovers = processes_mentioning(str(run_dir))
@@ -47,6 +51,15 @@ def test_quadnav_up_smoke_ends_with_a_report_and_no_process_left(tmp_path):
             os.kill(pid, 9)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert leftovers == []
+    endpoint = re.search(r"Zenoh: the (router|learner) on (tcp/\S+);", done.stdout)
+    assert endpoint and endpoint.group(1) == ("router" if router else "learner"), done.stdout
+    assert processes_mentioning(endpoint.group(2)) == []  # the router names no run directory
+    logs = {p.stem for p in (run_dir / "logs").iterdir()}
+    assert logs == {"learner", "actor-0", "actor-1", "evaluator"} | ({"router"} if router
+                                                                    else set())
+    if router:  # the learner does not listen: what the actors flew came through the router
+        assert (f"Zenoh router listening on {endpoint.group(2)}"
+                in (run_dir / "logs" / "router.log").read_text())
     assert [p.name for p in ckpt.list_checkpoints(run_dir)][:2] == ["flights-000002.pt",
                                                                      "flights-000004.pt"]
     assert "trained 4 flights in" in done.stdout
