@@ -66,24 +66,36 @@ class QNetwork(nn.Module):
         self.to(memory_format=torch.channels_last)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        """The flattened conv/pool output, (B, 1600); uint8 input is scaled by 1/255."""
+        """The flattened conv/pool output, (B, 1600); uint8 input is scaled by 1/255.
+
+        Two exact rewrites make it cheaper (about a fifth of an update, docs/design.md §2.3):
+        the 1/255 scale of uint8 input goes into conv1's weights (a conv is linear; the
+        pixels 0..255 are exact in bfloat16 and float16, so under autocast they go there in
+        one pass), and each ReLU comes after its max-pool (ReLU is monotonic, so the two
+        commute), on the pooled, smaller tensor.
+        """
+        weight1 = self.conv1.weight
         if x.dtype == torch.uint8:
-            x = x.to(self.conv1.weight.dtype) / 255.0
+            device = x.device.type
+            dtype = (torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device)
+                     else weight1.dtype)
+            x, weight1 = x.to(dtype), weight1 * (1.0 / 255.0)
         else:
-            x = x.to(self.conv1.weight.dtype)
+            x = x.to(weight1.dtype)
         x = x.contiguous(memory_format=torch.channels_last)
-        for conv, (kernel, stride, pool_stride) in zip(
-            (self.conv1, self.conv2, self.conv3), self.BLOCKS, strict=True
+        for conv, weight, (kernel, stride, pool_stride) in zip(
+            (self.conv1, self.conv2, self.conv3), (weight1, self.conv2.weight, self.conv3.weight),
+            self.BLOCKS, strict=True
         ):
             (top, bottom), (left, right) = (same_padding(x.shape[-2], kernel, stride),
                                             same_padding(x.shape[-1], kernel, stride))
             if top == bottom and left == right:  # the convolution pads: no padded copy
-                x = F.relu(F.conv2d(x, conv.weight, conv.bias, stride, (top, left)))
+                x = F.conv2d(x, weight, conv.bias, stride, (top, left))
             else:
-                x = F.relu(conv(pad_same(x, kernel, stride)))
+                x = F.conv2d(pad_same(x, kernel, stride), weight, conv.bias, stride)
             # -inf padding: a padded cell must never win the max (TF semantics).
             x = pad_same(x, self.POOL_KERNEL, pool_stride, value=-math.inf)
-            x = F.max_pool2d(x, self.POOL_KERNEL, pool_stride)
+            x = F.relu(F.max_pool2d(x, self.POOL_KERNEL, pool_stride))
         return torch.flatten(x, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -56,6 +56,10 @@ def main(argv: list[str] | None = None) -> None:
         cfg = cli.train_config(args)
         cli.check_network_args(args)
         torch.set_num_threads(args.torch_threads or len(os.sched_getaffinity(0)))
+        # Denormal floats (gradients and Adam moments decaying towards zero) slow the CPU's
+        # arithmetic: without this, an update in a 2-actor cluster went from 29 to 45 ms
+        # within a minute of training (Intel Xeon); flushed to zero, as TensorFlow does.
+        torch.set_flush_denormal(True)
         try:
             device = resolve_device(args.device)
         except ValueError as e:

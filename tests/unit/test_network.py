@@ -75,6 +75,41 @@ def test_uint8_and_float_inputs_agree(model: QNetwork) -> None:
     torch.testing.assert_close(q_uint8, q_float)
 
 
+def plain_forward(model: QNetwork, x: torch.Tensor) -> torch.Tensor:
+    """The network as the paper draws it: x / 255, then per block TF-same pad, conv, ReLU,
+    pad with -inf, max-pool; then the two fully connected layers."""
+    x = x.float() / 255.0
+    for conv, (kernel, stride, pool_stride) in zip(
+            (model.conv1, model.conv2, model.conv3), QNetwork.BLOCKS, strict=True):
+        x = torch.relu(conv(pad_same(x, kernel, stride)))
+        x = torch.nn.functional.max_pool2d(pad_same(x, 2, pool_stride, value=-float("inf")),
+                                           2, pool_stride)
+    return model.fc2(torch.relu(model.fc1(torch.flatten(x, 1))))
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_cheaper_forward_is_the_plain_network(model: QNetwork, precision: str) -> None:
+    """Scaling conv1's weights instead of the input, and ReLU after the pool, change neither
+    the Q-values nor the gradients (beyond rounding)."""
+    obs = torch.from_numpy(np.random.default_rng(3).integers(0, 256, (4, 4, 80, 80),
+                                                             dtype=np.uint8))
+    tolerance = {"fp32": {}, "bf16": {"atol": 0.05, "rtol": 0.05}}[precision]
+    outs, grads = [], []
+    for forward in (model.forward, lambda x: plain_forward(model, x)):
+        model.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            q = forward(obs).float()
+        q.sum().backward()
+        outs.append(q.detach())
+        grads.append(torch.cat([p.grad.flatten() for p in model.parameters()]))
+    torch.testing.assert_close(outs[0], outs[1], **tolerance)
+    if precision == "fp32":
+        torch.testing.assert_close(grads[0], grads[1], atol=1e-5, rtol=1e-4)
+    else:  # bf16 rounds differently on the two paths: the gradients still point one way
+        cosine = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
+        assert cosine > 0.99
+
+
 def test_greedy_actions(model: QNetwork) -> None:
     obs = np.random.default_rng(2).integers(0, 256, (5, 4, 80, 80), dtype=np.uint8)
     obs.flags.writeable = False  # as when decoded from wire bytes
