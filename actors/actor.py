@@ -69,7 +69,8 @@ class Actor:
         self.max_episodes = max_episodes
         """Stop after this many flights (None: fly until stopped)."""
         self.ns = routes.check_namespace(namespace)
-        self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps)
+        self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps,
+                              depth_noise=cfg.depth_noise, dropout=cfg.dropout)
         self.model = QNetwork().eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()

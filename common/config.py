@@ -15,7 +15,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera
+from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera, check_sensor
 
 PRESET_DIR = Path(__file__).with_name("presets")
 
@@ -81,6 +81,12 @@ class TrainConfig:
     (the paper), "fast" renders 80x80."""
     max_steps: int = MAX_STEPS
     """Episode step limit (truncation). Our choice."""
+    depth_noise: float = 0.0
+    """Gaussian depth noise of the actors' camera, standard deviation as a fraction of the
+    depth (`common.sim.camera.corrupt`); 0 (the paper's clean frames) disables. Our choice."""
+    dropout: float = 0.0
+    """Chance that a pixel of the actors' camera has no return (reads 255, far); 0 disables.
+    Our choice."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
@@ -91,6 +97,7 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
         check_camera(self.camera)
+        check_sensor(self.depth_noise, self.dropout)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:

@@ -26,6 +26,7 @@ the DQN's alone (paper §III-D).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
@@ -129,6 +130,15 @@ def check_camera(mode: object) -> str:
     if mode not in CAMERA_MODES:
         raise ValueError(f"camera mode must be one of {', '.join(CAMERA_MODES)}, not {mode!r}")
     return mode  # type: ignore[return-value]
+
+
+def check_sensor(depth_noise: object, dropout: object) -> None:
+    """`ValueError` unless `depth_noise` >= 0 and 0 <= `dropout` < 1: the depth camera's
+    optional noise (relative standard deviation) and pixel dropout (`common.sim.camera`)."""
+    for name, value, top in (("depth_noise", depth_noise, math.inf), ("dropout", dropout, 1.0)):
+        if (isinstance(value, bool) or not isinstance(value, (int, float))
+                or not 0.0 <= value < top):
+            raise ValueError(f"{name} must be a number in [0, {top:g}), not {value!r}")
 
 
 def policy_card(camera: str, max_steps: int) -> dict[str, Any]:

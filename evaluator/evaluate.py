@@ -40,6 +40,10 @@ class EvalOptions:
     """Camera override; None: the checkpoint's training camera."""
     max_steps: int | None = None
     """Step-limit override; None: the checkpoint's training limit."""
+    depth_noise: float = 0.0
+    """Depth noise of the test flights' camera (relative); 0: clean, whatever the training."""
+    dropout: float = 0.0
+    """Chance a pixel of the test flights' camera has no return; 0: none."""
     progress: bool = True
     """Show a tqdm progress bar over flights."""
     device: str = "cpu"
@@ -51,7 +55,8 @@ class EvalOptions:
         return FlightSettings(split=self.split, scene=self.scene,
                               camera=self.camera or policy.camera,
                               max_steps=self.max_steps or policy.max_steps,
-                              epsilon=epsilon, seed=self.seed, device=self.device)
+                              epsilon=epsilon, seed=self.seed, device=self.device,
+                              depth_noise=self.depth_noise, dropout=self.dropout)
 
 
 def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,

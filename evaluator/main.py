@@ -28,7 +28,7 @@ from common.contracts import run_role
 from common.network import DEVICES, resolve_device
 from common.protocol.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
 from common.sim.scene import SPLITS, load_scene
-from common.spec import CAMERA_MODES, MAX_STEPS
+from common.spec import CAMERA_MODES, MAX_STEPS, check_sensor
 from evaluator import report
 from evaluator.evaluate import EvalOptions, evaluate
 from evaluator.metrics import Evaluation
@@ -72,6 +72,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--max-steps", type=cli.positive_int,
                         help="step limit (default: the checkpoint's training limit, else "
                              f"{MAX_STEPS})")
+    parser.add_argument("--depth-noise", type=float, default=0.0, metavar="SIGMA",
+                        help="Gaussian depth noise, standard deviation as a fraction of the "
+                             "depth (default 0: clean frames, whatever the training used)")
+    parser.add_argument("--dropout", type=float, default=0.0, metavar="P",
+                        help="chance a pixel has no return and reads far (default 0)")
     parser.add_argument("--out", type=Path, metavar="DIR", help="where the report goes")
     parser.add_argument("--poll-interval", type=float, default=5.0, metavar="S",
                         help="--follow: list the run directory every S seconds (default 5)")
@@ -84,14 +89,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--run-dir goes with --follow (to evaluate a run once: --ckpt DIR)")
     if args.poll_interval <= 0:
         parser.error("--poll-interval must be > 0")
+    try:
+        check_sensor(args.depth_noise, args.dropout)
+    except ValueError as e:
+        parser.error(str(e).replace("depth_noise", "--depth-noise").replace("dropout",
+                                                                             "--dropout"))
     return args
 
 
 def default_out(args: argparse.Namespace) -> Path:
     """RUN_DIR/eval for a run's checkpoints, ./eval otherwise, ./eval/baseline-NAME for a
-    baseline; another split, ε or scene gets its own folder (a report holds one protocol)."""
+    baseline; another split, ε, sensor noise or scene gets its own folder (a report holds one
+    protocol)."""
     suffix = "".join([f"-{args.split}" if args.split != "test" else "",
                       f"-eps{args.epsilon:g}" if args.epsilon > 0 else "",
+                      f"-noise{args.depth_noise:g}" if args.depth_noise > 0 else "",
+                      f"-dropout{args.dropout:g}" if args.dropout > 0 else "",
                       f"-{Path(args.scene).stem}" if args.scene else ""])
     if args.baseline:
         return Path("eval") / f"baseline-{args.baseline}{suffix}"
@@ -135,6 +148,7 @@ def main(argv: list[str] | None = None) -> None:
         options = EvalOptions(flights=args.flights, workers=args.workers, split=args.split,
                               scene=args.scene, seed=args.seed, epsilon=args.epsilon,
                               camera=args.camera, max_steps=args.max_steps,
+                              depth_noise=args.depth_noise, dropout=args.dropout,
                               progress=not args.no_progress, device=device)
         out = args.out or default_out(args)
         stop = cli.stop_on_signals()

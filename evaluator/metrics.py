@@ -85,7 +85,8 @@ def short_name(checkpoint: str) -> str:
 
 
 #: Evaluations are comparable (one curve) only when these agree.
-PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", "camera", "max_steps")
+PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", "camera", "max_steps",
+                 "depth_noise", "dropout")
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,10 @@ class Evaluation:
     scene: str | None = None
     camera: str = DEFAULT_CAMERA
     max_steps: int = MAX_STEPS
+    depth_noise: float = 0.0
+    """The camera's depth noise during the flights (relative; 0 in reports before it)."""
+    dropout: float = 0.0
+    """The camera's pixel dropout during the flights (0 in reports before it)."""
     weights_version: int = -1
     env_steps: int = 0
     workers: int = 1

@@ -69,6 +69,10 @@ class FlightSettings:
     """Flight i is seeded from (seed, i) only."""
     device: str = "cpu"
     """Where the network computes its actions (`common.network.resolve_device`'s result)."""
+    depth_noise: float = 0.0
+    """Depth noise of the camera, relative (`QuadNavEnv`'s `depth_noise`); 0: clean frames."""
+    dropout: float = 0.0
+    """Chance a pixel has no return (`QuadNavEnv`'s `dropout`); 0: none."""
 
 
 def flight_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
@@ -104,7 +108,8 @@ class _Worker:
 
         self.settings = settings
         self.env = QuadNavEnv(split=settings.split, scene=settings.scene,
-                              camera=settings.camera, max_steps=settings.max_steps)
+                              camera=settings.camera, max_steps=settings.max_steps,
+                              depth_noise=settings.depth_noise, dropout=settings.dropout)
         self.pilot = policy.pilot(settings.device)
 
     def run(self, indices: range) -> list[FlightResult]:

@@ -4,6 +4,11 @@
 buffer is non-linear; metric depth is `far*near / (far - (far-near)*buf)`, resized to 80x80
 with OpenCV's INTER_AREA and quantised to uint8 over [0, far]. The "fast" mode renders 80x80
 directly with the same 16:9 projection (non-square pixels): about 5x cheaper, not the default.
+
+`corrupt` adds what a real depth camera gives, on request (the env's `depth_noise` and
+`dropout`, off by default): Gaussian noise proportional to depth, and pixels with no return.
+A pixel with no return reads as FAR (255), the code the frame already has for "nothing within
+range", never 0 (which would mean an obstacle touching the lens).
 """
 
 from __future__ import annotations
@@ -31,6 +36,22 @@ def metric_depth(buffer: np.ndarray) -> np.ndarray:
 def quantise(depth_m: np.ndarray) -> np.ndarray:
     """Metres -> uint8 over [0, FAR] (255 = FAR or beyond)."""
     return (np.minimum(depth_m, FAR) * (255.0 / FAR) + 0.5).astype(np.uint8)
+
+
+def corrupt(depth_m: np.ndarray, rng: np.random.Generator, noise: float = 0.0,
+            dropout: float = 0.0) -> np.ndarray:
+    """Metric depth as a real sensor reads it: each pixel with a return (nearer than FAR)
+    gets Gaussian noise of standard deviation `noise` x its depth (kept >= NEAR), then each
+    pixel independently has no return (reads FAR) with probability `dropout`. Draws from
+    `rng` only what is switched on, noise first."""
+    out = depth_m
+    if noise > 0:
+        jitter = rng.standard_normal(depth_m.shape).astype(np.float32) * np.float32(noise)
+        noisy = np.maximum(depth_m * (1 + jitter), np.float32(NEAR))
+        out = np.where(depth_m < FAR, noisy, depth_m)
+    if dropout > 0:
+        out = np.where(rng.random(depth_m.shape) < dropout, np.float32(FAR), out)
+    return out
 
 
 def to_metres(frame: np.ndarray) -> np.ndarray:
@@ -62,7 +83,12 @@ class DepthCamera:
     def frame(self, eye: tuple[float, float, float], forward: tuple[float, float, float],
               up: tuple[float, float, float]) -> np.ndarray:
         """The 80x80 uint8 frame the network sees."""
+        return quantise(self.frame_metric(eye, forward, up))
+
+    def frame_metric(self, eye: tuple[float, float, float], forward: tuple[float, float, float],
+                     up: tuple[float, float, float]) -> np.ndarray:
+        """The 80x80 frame in metres, before quantisation."""
         depth = self.render_metric(eye, forward, up)
         if depth.shape != (FRAME_SIZE, FRAME_SIZE):
             depth = cv2.resize(depth, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
-        return quantise(depth)
+        return depth

@@ -19,7 +19,7 @@ import numpy as np
 import pybullet as p
 
 from common.sim import quadcopter as quad
-from common.sim.camera import DepthCamera
+from common.sim.camera import DepthCamera, corrupt, quantise
 from common.sim.navigator import navigator_turn_deg
 from common.sim.scene import Obstacle, Scene, check_split, generate, load_scene
 from common.spec import (
@@ -30,6 +30,7 @@ from common.spec import (
     NUM_ACTIONS,
     OBS_SHAPE,
     STACK,
+    check_sensor,
     command,
 )
 
@@ -56,22 +57,31 @@ class FlightState:
 class QuadNavEnv(gym.Env):
     """Fly from the start to the goal down a street, around obstacles, from depth images.
 
-    `split` picks the procedural places (`train` or `test`, disjoint); `scene` (a path or a
-    `Scene`) flies one fixed layout instead. `camera="fast"` renders 80x80 directly.
+    `split` picks the procedural places (`train` or `test`, disjoint; `train-hard` or
+    `test-hard` for the hard layouts); `scene` (a path or a `Scene`) flies one fixed layout
+    instead. `camera="fast"` renders 80x80 directly. `depth_noise` (relative standard
+    deviation, e.g. 0.02 for 2 % of the depth) and `dropout` (chance a pixel has no return and
+    reads 255, far) make the frames a real depth camera's (`camera.corrupt`); both are off by
+    default, and their draws come from a generator spawned from the env's RNG at a seeded
+    reset, so a seeded run is reproducible and the layouts and starts stay those without them.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / DECISION_PERIOD)}
 
     def __init__(self, split: str = "train", scene: str | Path | Scene | None = None,
                  camera: str = DEFAULT_CAMERA, max_steps: int = MAX_STEPS,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, depth_noise: float = 0.0,
+                 dropout: float = 0.0) -> None:
         check_split(split)
+        check_sensor(depth_noise, dropout)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
         self.split = split
         self.fixed_scene = load_scene(scene) if isinstance(scene, (str, Path)) else scene
         self.max_steps = max_steps
         self.render_mode = render_mode
+        self.depth_noise, self.dropout = float(depth_noise), float(dropout)
+        self._sensor_rng: np.random.Generator | None = None
         self.observation_space = gym.spaces.Box(0, 255, OBS_SHAPE, np.uint8)
         self.action_space = gym.spaces.Discrete(NUM_ACTIONS)
         self.client = p.connect(p.DIRECT)
@@ -88,6 +98,8 @@ class QuadNavEnv(gym.Env):
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
+        if (self.depth_noise or self.dropout) and (seed is not None or self._sensor_rng is None):
+            self._sensor_rng = self.np_random.spawn(1)[0]  # draws nothing from np_random
         if self.fixed_scene is not None:
             scene = self.fixed_scene
         else:
@@ -173,7 +185,10 @@ class QuadNavEnv(gym.Env):
         return eye, forward, up
 
     def _render_frame(self) -> np.ndarray:
-        return self.camera.frame(*self.camera_pose())
+        if not (self.depth_noise or self.dropout):
+            return self.camera.frame(*self.camera_pose())
+        depth = self.camera.frame_metric(*self.camera_pose())
+        return quantise(corrupt(depth, self._sensor_rng, self.depth_noise, self.dropout))
 
     def _observation(self) -> np.ndarray:
         return np.stack(self._frames)

@@ -45,7 +45,7 @@ def make_env():
         env.close()
 
 
-@pytest.mark.parametrize("split", ["train", "test"])
+@pytest.mark.parametrize("split", ["train", "test", "test-hard"])
 def test_check_env_passes(split):
     env = gym.make("QuadNav-v0", split=split, scene=None)
     try:
@@ -156,6 +156,73 @@ def test_scene_file_flies(make_env, tmp_path):
         assert env.unwrapped.scene == scene
     finally:
         env.close()
+
+
+def test_hard_split_flies(make_env):
+    env = make_env(split="train-hard", camera="fast")
+    obs, info = env.reset(seed=0)
+    assert info["scene"].startswith("train-hard-") and 4 <= len(env.scene.obstacles) <= 8
+    assert obs.shape == (4, 80, 80)
+    *_, terminated, truncated = fly(env, limit=150)
+    assert terminated or truncated
+
+
+def wall_street() -> Scene:
+    wall = Obstacle("wall", (10.0, 0.0), length=30.0, height=7.5, thickness=0.4)
+    return open_street(obstacles=[wall])
+
+
+def frames(env: QuadNavEnv, seed: int, steps: int = 3) -> list[np.ndarray]:
+    out = [env.reset(seed=seed)[0][-1]]
+    out += [env.step(FORWARD)[0][-1] for _ in range(steps)]
+    return out
+
+
+def test_noise_and_dropout_off_give_the_clean_frames_and_places(make_env):
+    plain = make_env(split="train", camera="fast")
+    off = make_env(split="train", camera="fast", depth_noise=0.0, dropout=0.0)
+    noisy = make_env(split="train", camera="fast", depth_noise=0.05, dropout=0.1)
+    for seed in (3, 4):
+        assert all(np.array_equal(a, b) for a, b in zip(frames(plain, seed), frames(off, seed),
+                                                         strict=True))
+        frames(noisy, seed)  # the sensor's draws leave the layouts, starts and flights alone
+        assert noisy.scene == plain.scene and noisy.state.position == plain.state.position
+    with pytest.raises(ValueError, match="dropout"):
+        QuadNavEnv(dropout=1.0)
+    with pytest.raises(ValueError, match="depth_noise"):
+        QuadNavEnv(depth_noise=-0.1)
+
+
+def test_noise_and_dropout_are_seeded(make_env):
+    a = make_env(scene=wall_street(), camera="fast", depth_noise=0.05, dropout=0.1)
+    b = make_env(scene=wall_street(), camera="fast", depth_noise=0.05, dropout=0.1)
+    clean = make_env(scene=wall_street(), camera="fast")
+    first = frames(a, 1)
+    assert all(np.array_equal(x, y) for x, y in zip(first, frames(b, 1), strict=True))
+    assert not any(np.array_equal(x, y) for x, y in zip(first, frames(clean, 1), strict=True))
+    assert not np.array_equal(first[0], frames(a, 2, steps=0)[0])  # another seed, other noise
+    # the same view again without a seed: the sensor's stream goes on
+    again = a.reset()[0][-1], a.reset()[0][-1]
+    assert not np.array_equal(*again)
+    assert np.array_equal(clean.reset()[0][-1], clean.reset()[0][-1])
+
+
+def test_dropout_pixels_read_far(make_env):
+    clean = make_env(scene=wall_street(), camera="fast").reset(seed=0)[0][-1]
+    dropped = make_env(scene=wall_street(), camera="fast", dropout=0.2).reset(seed=0)[0][-1]
+    changed = dropped != clean
+    assert np.all(dropped[changed] == 255)  # no return: the code for nothing within range
+    near = clean < 255
+    assert 0.15 < changed[near].mean() < 0.25
+
+
+def test_depth_noise_is_relative_to_depth(make_env):
+    clean = make_env(scene=wall_street(), camera="fast").reset(seed=0)[0][-1]
+    noisy = make_env(scene=wall_street(), camera="fast", depth_noise=0.05).reset(seed=0)[0][-1]
+    assert np.array_equal(noisy[clean == 255], clean[clean == 255])  # no return, no noise
+    wall = to_metres(clean[30:50, 30:50]), to_metres(noisy[30:50, 30:50])
+    relative = (wall[1] - wall[0]) / wall[0]
+    assert abs(relative.mean()) < 0.01 and 0.04 < relative.std() < 0.06
 
 
 @pytest.mark.slow
