@@ -1,7 +1,8 @@
 """The simulation: the paper's street task rebuilt in PyBullet, as Gymnasium's `QuadNav-v0`.
 
 - `env`: the environment (a template of small hooks: command, fly, observe, reward, end);
-- `scene`: street layouts, procedural from a place id or read from a scene file;
+- `scene`: what a street scene is, the splits, scene files;
+- `layouts`: the procedural layouts of each split, from a place id;
 - `quadcopter`: the force-driven rigid body and its cascaded velocity/yaw controller;
 - `camera`: the forward depth camera;
 - `navigator`: the turn that faces the goal.

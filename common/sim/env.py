@@ -20,8 +20,9 @@ import pybullet as p
 
 from common.sim import quadcopter as quad
 from common.sim.camera import DepthCamera, corrupt, quantise
+from common.sim.layouts import generate
 from common.sim.navigator import navigator_turn_deg
-from common.sim.scene import Obstacle, Scene, check_split, generate, load_scene
+from common.sim.scene import Obstacle, Scene, check_split, load_scene
 from common.spec import (
     DECISION_PERIOD,
     DEFAULT_CAMERA,

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.sim.scene import MIN_GAP, SPLITS, Obstacle, Scene, generate, load_scene, place_id
+from common.sim.layouts import MIN_GAP, generate, place_id
+from common.sim.scene import SPLITS, Obstacle, Scene, load_scene
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "scene-format.md"
 
