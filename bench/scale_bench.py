@@ -87,7 +87,7 @@ def tcp_bytes_sent(pid: int) -> int:
 
 
 def measure(n: int, rounds: int, seconds: float, endpoint: str, *,
-             router: bool) -> dict[str, float]:
+            router: bool) -> dict[str, float]:
     """One topology and N: ingest rate, median weights latency, egress per version."""
     ns = f"scale{n}{'r' if router else 'p'}{free_port()}"
     network = ({"connect": [endpoint], "mode": "client"} if router

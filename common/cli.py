@@ -95,16 +95,22 @@ def add_network_args(parser: argparse.ArgumentParser) -> None:
     z.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh JSON5 config (TLS, auth, router mode, ...); --listen and "
                         "--connect override its endpoints")
+    add_operations_args(parser)
+
+
+def add_operations_args(parser: argparse.ArgumentParser, *, health_timeout: bool = True) -> None:
+    """--log-level, --metrics-port and (with `health_timeout`) --health-timeout."""
     parser.add_argument("--log-level", default="INFO",
                         choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     m = parser.add_argument_group("operations")
     m.add_argument("--metrics-port", type=non_negative_int, default=None, metavar="PORT",
                    help="serve Prometheus metrics on http://0.0.0.0:PORT/metrics and a health "
                         "check on /health (default: off)")
-    m.add_argument("--health-timeout", type=positive_float, default=60.0, metavar="S",
-                   help="/health fails when the work has stalled this long: a learner that "
-                        "made no update while actors send, an actor that heard no weights "
-                        "(default: 60)")
+    if health_timeout:
+        m.add_argument("--health-timeout", type=positive_float, default=60.0, metavar="S",
+                       help="/health fails when the work has stalled this long: a learner "
+                            "that made no update while actors send, an actor that heard no "
+                            "weights (default: 60)")
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:

@@ -12,11 +12,10 @@ own. It forwards every key (it knows nothing of namespaces), so one router can s
 clusters; `--connect` joins routers into a mesh across sites.
 
 This is Zenoh's own router (the `zenoh` library in router mode, as `zenohd` runs it, without
-its plugins), in
-a process that only waits: forwarding runs on Zenoh's threads. With `--metrics-port` it serves
-its link count and a `/health` that is ok while it runs; with `--exit-when-idle S` it ends by
-itself S seconds after its last client left, as the rest of a compose cluster does when the run
-is trained (deploy/docker-compose.router.yml).
+its plugins), in a process that only waits: forwarding runs on Zenoh's threads. With
+`--metrics-port` it serves its link count and a `/health` that is ok while it runs; with
+`--exit-when-idle S` it ends by itself S seconds after its last client left, as the rest of a
+compose cluster does when the run is trained (deploy/docker-compose.router.yml).
 """
 
 from __future__ import annotations
@@ -57,11 +56,7 @@ def add_router_args(parser: argparse.ArgumentParser) -> None:
                         metavar="S", help="exit (0) once every client has left and none came "
                         "back for S seconds: the end of a compose cluster's run (default: "
                         "route until stopped)")
-    parser.add_argument("--metrics-port", type=cli.non_negative_int, default=None,
-                        metavar="PORT", help="serve Prometheus metrics on "
-                        "http://0.0.0.0:PORT/metrics and /health (default: off)")
-    parser.add_argument("--log-level", default="INFO",
-                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    cli.add_operations_args(parser, health_timeout=False)
 
 
 class Router:

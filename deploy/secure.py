@@ -140,6 +140,16 @@ def access_control(namespace: str, actors: int) -> dict[str, Any]:
 # --- the Zenoh configs ---------------------------------------------------------------------
 
 
+def _tls_link(files: str, side: str) -> dict[str, Any]:
+    """TLS only, mutual: the CA, and this process's key and certificate for its `side`
+    ("listen" or "connect") of the links; `files` is its directory's path."""
+    return {"protocols": ["tls"],
+            "tls": {"root_ca_certificate": f"{files}/ca.pem",
+                    f"{side}_private_key": f"{files}/key.pem",
+                    f"{side}_certificate": f"{files}/cert.pem",
+                    "enable_mtls": True}}
+
+
 def learner_config(files: str, namespace: str, actors: int, port: int,
                    password: str) -> dict[str, Any]:
     """The learner's Zenoh config: a router listening on TLS only, mTLS and user/password
@@ -149,13 +159,7 @@ def learner_config(files: str, namespace: str, actors: int, port: int,
         "listen": {"endpoints": [f"tls/0.0.0.0:{port}"]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
-            "link": {
-                "protocols": ["tls"],
-                "tls": {"root_ca_certificate": f"{files}/ca.pem",
-                        "listen_private_key": f"{files}/key.pem",
-                        "listen_certificate": f"{files}/cert.pem",
-                        "enable_mtls": True},
-            },
+            "link": _tls_link(files, "listen"),
             "auth": {"usrpwd": {"user": LEARNER, "password": password,
                                 "dictionary_file": f"{files}/users.txt"}},
         },
@@ -172,13 +176,7 @@ def client_config(files: str, name: str, password: str, host: str,
         "connect": {"endpoints": [f"tls/{host}:{port}"]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
-            "link": {
-                "protocols": ["tls"],
-                "tls": {"root_ca_certificate": f"{files}/ca.pem",
-                        "connect_private_key": f"{files}/key.pem",
-                        "connect_certificate": f"{files}/cert.pem",
-                        "enable_mtls": True},
-            },
+            "link": _tls_link(files, "connect"),
             "auth": {"usrpwd": {"user": name, "password": password}},
         },
     }
