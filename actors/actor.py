@@ -1,6 +1,7 @@
 """The actor (docs/design.md §3.6): env + navigator + ε-greedy copy of the DQN.
 
-An actor flies training-split flights. Each env step's new 80x80 frame travels once, in small
+An actor flies training-split flights (a share `hard_fraction` of them, drawn per flight, on
+the `train-hard` layouts). Each env step's new 80x80 frame travels once, in small
 batches of one episode (`wire.TransitionBatch`) published with backpressure (the route's
 BLOCK), each transition numbered so the learner can count any loss. Weights arrive by push
 (`ns/weights`) and, at start and whenever no new version came for `max_weights_lag_s`, by
@@ -110,7 +111,7 @@ class Actor:
         `max_episodes` flights are flown; then send what is pending."""
         if not self.wait_for_weights(stop):
             return
-        obs, _ = self.env.reset(seed=self._env_seed)
+        obs, _ = self.env.reset(seed=self._env_seed, options=self._next_split())
         self._begin_episode(obs)
         episode_return, steps = 0.0, 0
         while not (stop.is_set() or self._finished.is_set()):
@@ -130,7 +131,7 @@ class Actor:
                 self._summarise(steps, episode_return, info, truncated)
                 if self.max_episodes is not None and self.stats.episodes >= self.max_episodes:
                     break
-                obs, _ = self.env.reset()
+                obs, _ = self.env.reset(options=self._next_split())
                 self._begin_episode(obs)
                 episode_return, steps = 0.0, 0
         self._flush()
@@ -230,6 +231,13 @@ class Actor:
             return int(greedy_actions(self.model, obs[None])[0])
 
     # --- publishing ----------------------------------------------------------------------
+
+    def _next_split(self) -> dict[str, str] | None:
+        """The reset options of the next flight: its split, when some flights are hard."""
+        if self.cfg.hard_fraction <= 0.0:
+            return None  # draws nothing: the actor's stream stays the paper's
+        hard = self._rng.random() < self.cfg.hard_fraction
+        return {"split": "train-hard" if hard else "train"}
 
     def _begin_episode(self, obs: np.ndarray) -> None:
         self._first_frame = obs[-1]

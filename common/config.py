@@ -31,6 +31,9 @@ class TrainConfig:
     """Mini-batch size. Our choice."""
     lr: float = 1e-4
     """Adam learning rate. Our choice."""
+    lr_end: float = 0.0
+    """With > 0, the learning rate falls linearly from `lr` to this over the run's flights
+    (`common.schedule.learning_rate`); 0 (the paper) keeps `lr`. Our choice."""
     update_every: int = 50
     """One mini-batch update per this many env steps, counted over all actors (paper §III-F)."""
     target_every: int = 500
@@ -47,6 +50,15 @@ class TrainConfig:
     """n-step returns. 1 in the paper."""
     grad_clip: float = 0.0
     """Clip the gradient norm to this value; 0 disables. Our choice."""
+    per_alpha: float = 0.0
+    """Prioritized replay's exponent alpha (proportional, `learner.priority`); 0 samples
+    uniformly (the paper). Ape-X: 0.6."""
+    per_beta: float = 0.4
+    """Prioritized replay's importance-weight exponent beta (Ape-X: 0.4); unused when
+    `per_alpha` is 0."""
+    augment_shift: int = 0
+    """DrQ random shift of the learner's batches, in pixels (`learner.augment`; DrQ: 4 for
+    84x84 frames); 0 (the paper) trains on the frames as they are."""
 
     # --- exploration (paper §III-C)
     eps_start: float = 0.1
@@ -87,6 +99,9 @@ class TrainConfig:
     dropout: float = 0.0
     """Chance that a pixel of the actors' camera has no return (reads 255, far); 0 disables.
     Our choice."""
+    hard_fraction: float = 0.0
+    """Share of the training flights flown on the `train-hard` layouts instead of `train`
+    (each flight drawn by its actor); 0 (the paper) flies `train` only. Our choice."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
@@ -96,6 +111,14 @@ class TrainConfig:
                      "transition_batch", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if self.lr <= 0 or self.lr_end < 0:
+            raise ValueError("need lr > 0 and lr_end >= 0")
+        if self.augment_shift < 0:
+            raise ValueError("augment_shift must be >= 0")
+        if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:
+            raise ValueError("need per_alpha >= 0 and 0 <= per_beta <= 1")
+        if not 0.0 <= self.hard_fraction <= 1.0:
+            raise ValueError(f"hard_fraction must be in [0, 1], got {self.hard_fraction}")
         check_camera(self.camera)
         check_sensor(self.depth_noise, self.dropout)
 

@@ -20,6 +20,10 @@ actors do not run ahead of it either:
 `eps_decay_steps` env steps of the whole cluster. The learner computes it (`cluster_epsilon`)
 and sends it with the weights. An actor flies with it, or, with `per_actor_eps`, with the
 Ape-X ε_i = ε^(1 + 7 i / (N - 1)) of its rank i among N actors (`actor_epsilon`).
+
+**Learning rate.** Constant (`lr`), or, with `lr_end` > 0, linear from `lr` at the first
+flight to `lr_end` at the last (`learning_rate`): smaller steps as the run ends, so the
+final checkpoint is not caught mid-swing.
 """
 
 from __future__ import annotations
@@ -47,6 +51,14 @@ def actor_epsilon(epsilon: float, rank: int, cluster_size: int, per_actor: bool)
     if not per_actor or cluster_size <= 1:
         return epsilon
     return epsilon ** (1 + 7 * rank / (cluster_size - 1))
+
+
+def learning_rate(cfg: TrainConfig, flights: int) -> float:
+    """The learning rate after `flights` training flights."""
+    if cfg.lr_end <= 0:
+        return cfg.lr
+    frac = min(1.0, flights / cfg.flights)
+    return cfg.lr + frac * (cfg.lr_end - cfg.lr)
 
 
 # --- replay ratio and pacing

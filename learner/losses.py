@@ -9,6 +9,8 @@ uses it).
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -51,9 +53,11 @@ def td_targets(
 
 
 def td_loss(
-    q_values: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor, huber: bool = False
+    q_values: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor, huber: bool = False,
+    weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Mean over the batch of (y - Q(s, a))^2 (paper eq. 5), or of smooth-L1 (beta 1) if `huber`.
+    """Mean over the batch of (y - Q(s, a))^2 (paper eq. 5), or of smooth-L1 (beta 1) if `huber`,
+    each sample's term times its importance weight when `weights` (prioritized replay) are given.
 
     The targets are detached: DQN is a semi-gradient method, y is a constant.
     """
@@ -66,9 +70,13 @@ def td_loss(
         raise ValueError(f"targets must be {tuple(actions.shape)}, got {tuple(targets.shape)}")
     q_taken = q_values.gather(1, actions.long().unsqueeze(1)).squeeze(1)
     targets = targets.detach().to(q_taken.dtype)
-    if huber:
-        return F.smooth_l1_loss(q_taken, targets, beta=1.0)
-    return F.mse_loss(q_taken, targets)
+    loss = F.smooth_l1_loss if huber else F.mse_loss
+    if weights is None:
+        return loss(q_taken, targets, **({"beta": 1.0} if huber else {}))
+    if weights.shape != actions.shape:
+        raise ValueError(f"weights must be {tuple(actions.shape)}, got {tuple(weights.shape)}")
+    per_sample = loss(q_taken, targets, reduction="none", **({"beta": 1.0} if huber else {}))
+    return (per_sample * weights.to(per_sample.dtype)).mean()
 
 
 def train_step(
@@ -78,20 +86,22 @@ def train_step(
     batch: Batch | TorchBatch,
     cfg: TrainConfig,
     scaler: torch.amp.GradScaler | None = None,
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """One mini-batch update of `online` (paper §III-F); `target` is only read.
 
     Uses `cfg.double_dqn`, `cfg.huber` and `cfg.grad_clip` (> 0: clip the gradient norm).
     gamma and n_step are already in the batch (`discounts`), set by the replay buffer.
     Returns `loss`, `q_mean` (mean Q(s, a) of the taken actions, as CleanRL logs) and
-    `grad_norm` (before clipping). Under `torch.autocast` the networks compute in the lower
-    precision, the targets and the loss in float32; `scaler` (float16) scales the loss.
+    `grad_norm` (before clipping); for a prioritized batch (with `weights`) also `td_errors`,
+    y - Q(s, a) per sample (a numpy array, the new priorities). Under `torch.autocast` the
+    networks compute in the lower precision, the targets and the loss in float32; `scaler`
+    (float16) scales the loss.
     """
     device = next(online.parameters()).device
     if isinstance(batch, Batch):
         batch = batch.to_torch(device)
     else:
-        batch = TorchBatch(*(t.to(device) for t in batch))
+        batch = TorchBatch(*(None if t is None else t.to(device) for t in batch))
     with torch.no_grad():
         next_q_target = target(batch.next_obs).float()
         next_q_online = online(batch.next_obs).float() if cfg.double_dqn else None
@@ -99,7 +109,7 @@ def train_step(
             batch.rewards, batch.discounts, batch.dones, next_q_target, next_q_online
         )
     q_values = online(batch.obs).float()
-    loss = td_loss(q_values, batch.actions, targets, huber=cfg.huber)
+    loss = td_loss(q_values, batch.actions, targets, huber=cfg.huber, weights=batch.weights)
     optimizer.zero_grad(set_to_none=True)
     scaled = scaler is not None and scaler.is_enabled()
     (scaler.scale(loss) if scaled else loss).backward()
@@ -113,9 +123,12 @@ def train_step(
         scaler.update()
     else:
         optimizer.step()
-    q_taken = q_values.detach().gather(1, batch.actions.long().unsqueeze(1))
-    return {
+    q_taken = q_values.detach().gather(1, batch.actions.long().unsqueeze(1)).squeeze(1)
+    out: dict[str, Any] = {
         "loss": float(loss.item()),
         "q_mean": float(q_taken.mean().item()),
         "grad_norm": float(grad_norm.item()),
     }
+    if batch.weights is not None:
+        out["td_errors"] = (targets - q_taken).cpu().numpy()
+    return out

@@ -7,6 +7,9 @@ than (obs, next_obs)).
 Transitions of several actors ("streams") arrive interleaved; each stream has its own open
 episode, whose frame queue starts as the first frame repeated `stack` times (paper §III-B).
 
+Sampling is uniform, or prioritized (`priority_exponent` > 0: proportional, with importance
+weights; `learner.priority`): `update_priorities` then takes each sampled transition's TD error.
+
 n-step returns are formed per stream at insertion; at episode end the remaining partial ones
 are flushed with k < n. Termination stores done = 1; truncation stores done = 0 with the final
 observation as next_obs, so the learner bootstraps through the step limit (docs/design.md §1.6).
@@ -33,6 +36,7 @@ import numpy as np
 import torch
 
 from common.spec import FRAME_SHAPE, STACK
+from learner.priority import EPSILON, SumTree, importance_weights
 
 #: The preallocated arrays (attributes `_NAME`), as saved by `ReplayBuffer.state_dict`.
 _ARRAYS = tuple("frames obs_slots next_slots first_seq actions rewards discounts dones".split())
@@ -41,7 +45,7 @@ _LAYOUT = ("capacity", "frame_capacity", "n_step", "gamma", "stack")
 
 
 class Batch(NamedTuple):
-    """A uniform mini-batch, numpy (the replay's output)."""
+    """A mini-batch, numpy (the replay's output)."""
 
     obs: np.ndarray  #: uint8 (B, stack, H, W)
     actions: np.ndarray  #: int64 (B,)
@@ -49,14 +53,19 @@ class Batch(NamedTuple):
     next_obs: np.ndarray  #: uint8 (B, stack, H, W), the observation k steps later
     dones: np.ndarray  #: float32 (B,), 1 = terminated within the k steps (not truncation)
     discounts: np.ndarray  #: float32 (B,), gamma^k, k = steps actually summed
+    weights: np.ndarray | None = None
+    """float32 (B,) importance weights of a prioritized draw (None: uniform, all 1)."""
+    indices: np.ndarray | None = None
+    """int64 (B,) the transitions' slots, for `ReplayBuffer.update_priorities`."""
 
     def to_torch(self, device: torch.device | str = "cpu") -> TorchBatch:
         """The same fields as tensors on `device`; obs stay uint8 (the network scales them).
         To CUDA they go through pinned memory, without blocking the caller."""
         device = torch.device(device)
         if device.type != "cuda":
-            return TorchBatch(*(torch.from_numpy(a) for a in self))
-        return TorchBatch(*(torch.from_numpy(a).pin_memory().to(device, non_blocking=True)
+            return TorchBatch(*(None if a is None else torch.from_numpy(a) for a in self))
+        return TorchBatch(*(None if a is None else
+                            torch.from_numpy(a).pin_memory().to(device, non_blocking=True)
                             for a in self))
 
 
@@ -69,6 +78,8 @@ class TorchBatch(NamedTuple):
     next_obs: torch.Tensor
     dones: torch.Tensor
     discounts: torch.Tensor
+    weights: torch.Tensor | None = None
+    indices: torch.Tensor | None = None
 
 
 class StaleEpisodeError(ValueError):
@@ -94,7 +105,7 @@ class _Episode:
 
 
 class ReplayBuffer:
-    """Uniform replay over transitions from several interleaved streams (see module doc).
+    """Replay over transitions from several interleaved streams (see module doc).
 
     Thread-safe: every public method holds one lock, so an ingest thread may `add` while a
     training thread samples.
@@ -110,9 +121,12 @@ class ReplayBuffer:
         frame_shape: tuple[int, int] = FRAME_SHAPE,
         seed: int = 0,
         frame_slack: int = 256,
+        priority_exponent: float = 0.0,
     ) -> None:
         if capacity < 1 or n_step < 1 or stack < 1 or frame_slack < 0:
             raise ValueError("need capacity, n_step, stack >= 1 and frame_slack >= 0")
+        if priority_exponent < 0:
+            raise ValueError(f"priority_exponent must be >= 0, got {priority_exponent}")
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
         self.capacity, self.n_step, self.gamma, self.stack = capacity, n_step, gamma, stack
@@ -133,6 +147,9 @@ class ReplayBuffer:
         self._episodes: dict[int, _Episode] = {}
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
+        self.priority_exponent = float(priority_exponent)
+        self._priorities = SumTree(capacity) if priority_exponent > 0 else None
+        self._max_priority = 1.0  # the largest |delta| + EPSILON seen, a new transition's
 
     # --- ingest
 
@@ -212,6 +229,8 @@ class ReplayBuffer:
         self._rewards[i] = ret
         self._discounts[i] = self.gamma**k
         self._dones[i] = done
+        if self._priorities is not None:
+            self._priorities.set(i, self._max_priority ** self.priority_exponent)
         self._next_index = (i + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
 
@@ -237,23 +256,18 @@ class ReplayBuffer:
         """Bytes of the preallocated arrays (constant for the buffer's life)."""
         return sum(getattr(self, f"_{name}").nbytes for name in _ARRAYS)
 
-    def sample(self, batch_size: int) -> Batch:
-        """`batch_size` transitions drawn uniformly, with replacement, from the valid ones."""
+    def sample(self, batch_size: int, beta: float = 0.0) -> Batch:
+        """`batch_size` transitions drawn with replacement from the valid ones: uniformly, or
+        in proportion to their priorities, with importance weights (exponent `beta`)."""
         with self._lock:
             live_from = self._live_from()
             if self._size == 0 or not np.any(self._first_seq >= live_from):
                 raise ValueError("cannot sample from an empty replay buffer")
-            idx = self._rng.integers(0, self._size, batch_size)
-            # Rejection keeps the draw uniform over valid transitions; they are nearly all.
-            for _ in range(16):
-                bad = self._first_seq[idx] < live_from
-                if not bad.any():
-                    break
-                idx[bad] = self._rng.integers(0, self._size, int(bad.sum()))
+            if self._priorities is None:
+                idx, weights = self._draw_uniform(batch_size, live_from), None
             else:
-                bad = self._first_seq[idx] < live_from
-                valid = np.flatnonzero(self._first_seq >= live_from)
-                idx[bad] = self._rng.choice(valid, int(bad.sum()))
+                idx = self._draw_prioritized(batch_size, live_from)
+                weights = importance_weights(self._priorities.get(idx), beta)
             return Batch(
                 obs=self._frames[self._obs_slots[idx]],
                 actions=self._actions[idx].astype(np.int64),
@@ -261,7 +275,51 @@ class ReplayBuffer:
                 next_obs=self._frames[self._next_slots[idx]],
                 dones=self._dones[idx].astype(np.float32),
                 discounts=self._discounts[idx],
+                weights=weights,
+                indices=idx.astype(np.int64),
             )
+
+    def _draw_uniform(self, batch_size: int, live_from: int) -> np.ndarray:
+        idx = self._rng.integers(0, self._size, batch_size)
+        # Rejection keeps the draw uniform over valid transitions; they are nearly all.
+        for _ in range(16):
+            bad = self._first_seq[idx] < live_from
+            if not bad.any():
+                return idx
+            idx[bad] = self._rng.integers(0, self._size, int(bad.sum()))
+        bad = self._first_seq[idx] < live_from
+        valid = np.flatnonzero(self._first_seq >= live_from)
+        idx[bad] = self._rng.choice(valid, int(bad.sum()))
+        return idx
+
+    def _draw_prioritized(self, batch_size: int, live_from: int) -> np.ndarray:
+        """A proportional draw; a transition whose frames left the ring gets priority 0 when
+        drawn, and the draw is repeated without it."""
+        tree = self._priorities
+        assert tree is not None
+        for _ in range(16):
+            if tree.total <= 0.0:
+                break
+            idx = tree.sample(batch_size, self._rng)
+            bad = self._first_seq[idx] < live_from
+            if not bad.any():
+                return idx
+            tree.set(idx[bad], 0.0)
+        # only stale transitions still had priority: the valid ones start over at the max
+        valid = np.flatnonzero(self._first_seq >= live_from)
+        tree.set(valid, self._max_priority ** self.priority_exponent)
+        return tree.sample(batch_size, self._rng)
+
+    def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray) -> None:
+        """Set the priorities of sampled transitions from their new TD errors (prioritized
+        replay only). A slot the ring has since reused takes the error of the transition
+        that was drawn there (rare: the ring turns over every `capacity` transitions)."""
+        if self._priorities is None:
+            raise ValueError("update_priorities needs a prioritized buffer (priority_exponent > 0)")
+        priority = np.abs(np.asarray(td_errors, np.float64)) + EPSILON
+        with self._lock:
+            self._max_priority = max(self._max_priority, float(priority.max()))
+            self._priorities.set(indices, priority ** self.priority_exponent)
 
     # --- snapshot (a checkpoint's replay, for a --resume that loses nothing)
 
@@ -284,6 +342,9 @@ class ReplayBuffer:
             state["next_index"] = self._next_index
             state["size"] = self._size
             state["rng"] = self._rng.bit_generator.state
+            if self._priorities is not None:
+                state["priorities"] = torch.from_numpy(self._priorities.values())
+                state["max_priority"] = self._max_priority
             return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -308,6 +369,21 @@ class ReplayBuffer:
             self._size = int(state["size"])
             self._rng.bit_generator.state = state["rng"]
             self._episodes.clear()
+            if self._priorities is not None:
+                self._load_priorities(state)
+
+    def _load_priorities(self, state: dict[str, Any]) -> None:
+        """The snapshot's priorities, or (a snapshot of a uniform buffer) the largest for
+        every stored transition."""
+        saved = state.get("priorities")
+        tree = self._priorities
+        assert tree is not None
+        if saved is not None and tuple(saved.shape) == (self.capacity,):
+            tree.set(np.arange(self.capacity), saved.numpy())
+            self._max_priority = float(state.get("max_priority", 1.0))
+            return
+        self._max_priority = 1.0
+        tree.set(np.arange(self.capacity), np.where(self._first_seq >= 0, 1.0, 0.0))
 
 
 class Prefetcher:

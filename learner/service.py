@@ -36,12 +36,12 @@ from common.contracts import Closeable, Transport
 from common.protocol import checkpoint as ckpt
 from common.protocol import routes, wire
 from common.runtime import DirectoryLock, RateLimitedLog
-from common.schedule import ReplayRatio, cluster_epsilon
+from common.schedule import ReplayRatio, cluster_epsilon, learning_rate
 from learner import state
 from learner.ledger import Ledger
 from learner.metrics import Metric, learner_metrics
 from learner.publisher import WeightsPublisher
-from learner.replay import Prefetcher, ReplayBuffer, StaleEpisodeError
+from learner.replay import Batch, Prefetcher, ReplayBuffer, StaleEpisodeError
 from learner.stats import STATS_PERIOD_S, LearnerStats
 from learner.trainer import Trainer, resolve_precision
 
@@ -101,12 +101,11 @@ class Learner:
         log.info("training on %s in %s with %d threads", device, precision,
                  torch.get_num_threads())
         self.replay = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma,
-                                   seed=seed)
+                                   seed=seed, priority_exponent=cfg.per_alpha)
         self.ledger = Ledger(cfg.checkpoint_every)
         if prefetch is None:  # a GPU waits for nothing; a CPU has no core to spare for it
             prefetch = device.type == "cuda"
-        self._batches = (Prefetcher(lambda: self.replay.sample(cfg.batch_size)) if prefetch
-                         else None)
+        self._batches = Prefetcher(self._sample) if prefetch else None
         self.stats_out = LearnerStats(self.run_dir)
         return self._restore() if resume else 0
 
@@ -285,14 +284,20 @@ class Learner:
         if due > BEHIND_WARNING:
             self._log.warning("behind", "training is %d updates behind the replay ratio "
                               "(1 per %d env steps)", due, self.cfg.update_every)
-        batch = (self._batches.next() if self._batches is not None
-                 else self.replay.sample(self.cfg.batch_size))
+        batch = self._batches.next() if self._batches is not None else self._sample()
+        if self.cfg.lr_end > 0:
+            self.trainer.set_lr(learning_rate(self.cfg, self.ledger.counters.flights))
         out = self.trainer.update(batch)
+        if "td_errors" in out:  # prioritized replay: the batch's new priorities
+            self.replay.update_priorities(batch.indices, out["td_errors"])
         self._updated_at = time.monotonic()
         self.stats_out.on_update(out, self.epsilon(), self.ledger.counters.env_steps)
         if self.trainer.updates % self.cfg.publish_every == 0:
             self._publish_weights()
         return True
+
+    def _sample(self) -> Batch:
+        return self.replay.sample(self.cfg.batch_size, beta=self.cfg.per_beta)
 
     def epsilon(self) -> float:
         return cluster_epsilon(self.cfg, self.ledger.counters.env_steps)

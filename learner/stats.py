@@ -85,7 +85,7 @@ class LearnerStats:
         self.scalars.add("actor/episode_steps", summary.steps, env_steps)
         self.scalars.add("actor/steps_per_s", summary.steps_per_s, env_steps)
 
-    def on_update(self, out: dict[str, float], epsilon: float, env_steps: int) -> None:
+    def on_update(self, out: dict[str, Any], epsilon: float, env_steps: int) -> None:
         self.scalars.add("train/loss", out["loss"], env_steps)
         self.scalars.add("train/q_mean", out["q_mean"], env_steps)
         self.scalars.add("train/epsilon", epsilon, env_steps)

@@ -30,6 +30,7 @@ import torch
 
 from common.config import TrainConfig
 from common.network import QNetwork, named_arrays
+from learner.augment import random_shift
 from learner.losses import train_step
 from learner.replay import Batch
 
@@ -98,6 +99,7 @@ class Trainer:
             raise ValueError(f"precision must be fp32, bf16 or fp16, not {precision!r}")
         self.precision = precision
         torch.manual_seed(seed)
+        self._rng = np.random.default_rng([seed, 1])  # the augmentation's draws
         self.online, self.target = QNetwork().to(self.device), QNetwork().to(self.device)
         self.target.load_state_dict(self.online.state_dict())
         # fused: one kernel for the whole step; a bf16 update on 2 threads of an Intel Xeon
@@ -111,8 +113,13 @@ class Trainer:
         self.q_mean = math.nan
         self.lock = threading.Lock()
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        """One mini-batch update; returns `train_step`'s loss, q_mean and grad_norm."""
+    def update(self, batch: Batch) -> dict[str, Any]:
+        """One mini-batch update; returns `train_step`'s loss, q_mean and grad_norm (and the
+        TD errors of a prioritized batch)."""
+        if self.cfg.augment_shift:  # DrQ: obs and next_obs shifted apart
+            batch = batch._replace(
+                obs=random_shift(batch.obs, self.cfg.augment_shift, self._rng),
+                next_obs=random_shift(batch.next_obs, self.cfg.augment_shift, self._rng))
         tensors = batch.to_torch(self.device)
         with self.lock, torch.autocast(self.device.type, dtype=self._autocast_dtype,
                                        enabled=self._autocast_dtype is not None):
@@ -121,6 +128,12 @@ class Trainer:
             self.updates += 1
         self.loss, self.q_mean = out["loss"], out["q_mean"]
         return out
+
+    def set_lr(self, lr: float) -> None:
+        """The learning rate of the updates from now on."""
+        with self.lock:
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
 
     def sync_target(self, env_steps: int) -> bool:
         """Copy the value network into the target once per `target_every` env steps of the

@@ -65,6 +65,7 @@ class QuadNavEnv(gym.Env):
     reads 255, far) make the frames a real depth camera's (`camera.corrupt`); both are off by
     default, and their draws come from a generator spawned from the env's RNG at a seeded
     reset, so a seeded run is reproducible and the layouts and starts stay those without them.
+    `reset(options={"split": NAME})` changes the split from that flight on.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / DECISION_PERIOD)}
@@ -99,6 +100,8 @@ class QuadNavEnv(gym.Env):
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
+        if options and "split" in options:
+            self.split = check_split(options["split"])
         if (self.depth_noise or self.dropout) and (seed is not None or self._sensor_rng is None):
             self._sensor_rng = self.np_random.spawn(1)[0]  # draws nothing from np_random
         if self.fixed_scene is not None:

@@ -191,6 +191,29 @@ def test_actor_rejects_bad_weights_and_keeps_flying(tmp_path):
         actor.close()
 
 
+@pytest.mark.parametrize("hard_fraction", [0.0, 0.5, 1.0])
+def test_actor_mixes_hard_layouts_in_by_share(hard_fraction):
+    cfg = dataclasses.replace(load_config("smoke"), hard_fraction=hard_fraction)
+    actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="h", max_episodes=1)
+    try:
+        draws = [actor._next_split() for _ in range(400)]
+        if hard_fraction == 0.0:
+            assert draws == [None] * 400  # no draw: the actor's random stream is untouched
+        else:
+            hard = np.mean([d["split"] == "train-hard" for d in draws])
+            assert hard == pytest.approx(hard_fraction, abs=0.07)
+        with InMemoryTransport(actor.transport.bus) as learner_side:
+            actor.start()
+            learner_side.publish(routes.WEIGHTS.key("h"), wire.encode(wire.Weights(
+                version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=0.1)))
+        actor.run(threading.Event())
+        assert actor.stats.episodes == 1
+        if hard_fraction in (0.0, 1.0):  # the flight flown took its split from the draw
+            assert actor.env.split == ("train-hard" if hard_fraction else "train")
+    finally:
+        actor.close()
+
+
 def test_replay_rebuilds_exactly_the_stacks_the_env_produced(tmp_path):
     """Frames travel once (actor -> wire -> learner); the replay's stacks are the env's."""
     cfg = dataclasses.replace(load_config("smoke"), flights=10**6, learning_starts=10**6,

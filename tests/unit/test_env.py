@@ -167,6 +167,15 @@ def test_hard_split_flies(make_env):
     assert terminated or truncated
 
 
+def test_reset_option_changes_the_split(make_env):
+    env = make_env(split="train", camera="fast")
+    assert env.reset(seed=0)[1]["scene"].startswith("train-")
+    assert env.reset(options={"split": "train-hard"})[1]["scene"].startswith("train-hard-")
+    assert env.reset()[1]["scene"].startswith("train-hard-")  # until told otherwise
+    with pytest.raises(ValueError, match="split must be one of"):
+        env.reset(options={"split": "hard"})
+
+
 def wall_street() -> Scene:
     wall = Obstacle("wall", (10.0, 0.0), length=30.0, height=7.5, thickness=0.4)
     return open_street(obstacles=[wall])

@@ -7,7 +7,15 @@ import dataclasses
 import pytest
 
 from common.config import load_config
-from common.schedule import NO_LIMIT, Pacer, ReplayRatio, actor_epsilon, cluster_epsilon
+from common.schedule import (
+    NO_LIMIT,
+    Pacer,
+    ReplayRatio,
+    actor_epsilon,
+    cluster_epsilon,
+    learning_rate,
+)
+from learner.trainer import Trainer
 
 
 def test_epsilon_decays_linearly_then_stays():
@@ -16,6 +24,20 @@ def test_epsilon_decays_linearly_then_stays():
     assert cluster_epsilon(cfg, 0) == 0.1
     assert cluster_epsilon(cfg, 500) == pytest.approx(0.0505)
     assert cluster_epsilon(cfg, 1000) == cluster_epsilon(cfg, 10**6) == pytest.approx(0.001)
+
+
+def test_learning_rate_constant_or_linear_over_the_flights():
+    cfg = dataclasses.replace(load_config("improved"), lr=5e-4, flights=300)
+    assert learning_rate(cfg, 0) == learning_rate(cfg, 300) == 5e-4
+    cfg = dataclasses.replace(cfg, lr_end=5e-5)
+    assert learning_rate(cfg, 0) == 5e-4
+    assert learning_rate(cfg, 150) == pytest.approx(2.75e-4)
+    assert learning_rate(cfg, 300) == learning_rate(cfg, 900) == pytest.approx(5e-5)
+    trainer = Trainer(cfg)
+    trainer.set_lr(learning_rate(cfg, 150))
+    assert [g["lr"] for g in trainer.optimizer.param_groups] == [pytest.approx(2.75e-4)]
+    with pytest.raises(ValueError, match="lr_end"):
+        dataclasses.replace(cfg, lr_end=-1.0)
 
 
 def test_ape_x_epsilon_per_rank():
