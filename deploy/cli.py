@@ -3,11 +3,14 @@
     quadnav up [--actors N] [--preset NAME] [--config FILE] [--seed N] [--run-dir DIR] [--router]
     quadnav serve --ckpt FILE [--onnx] [--listen ENDPOINT]
     quadnav router [--listen ENDPOINT]
+    quadnav sweep --seeds N --out DIR [--preset NAME] [--config FILE] [--split S ...]
 
 `up` starts the local cluster (learner, N actors, evaluator) on this machine and ends with the
 evaluation table (`deploy/cluster.py`); `serve` answers policy requests over Zenoh for flight
 stacks of your own (`deploy/policy_service.py`, docs/policy.md); `router` is a Zenoh router
-that fans the learner's weights out to many actors (`deploy/router.py`).
+that fans the learner's weights out to many actors (`deploy/router.py`); `sweep` trains one
+configuration from several seeds and reports each figure over them with its interval
+(`deploy/sweep.py`).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from pathlib import Path
 from common.cli import add_network_args, positive_int
 from common.config import preset_names
 from common.protocol import routes
-from deploy import router
+from deploy import router, sweep
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 """Where `quadnav serve` listens when no endpoint is given."""
@@ -63,7 +66,13 @@ def main(argv: list[str] | None = None) -> int:
                        description=router.__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     router.add_router_args(r)
+    w = sub.add_parser("sweep", help="train from several seeds; figures over seeds, intervals",
+                       description=sweep.__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    sweep.add_sweep_args(w)
     args = parser.parse_args(argv)
+    if args.command == "sweep":
+        return sweep.main(args)
     if args.command == "router":
         router.main(args)
     if args.command == "serve":

@@ -49,6 +49,8 @@ class Cluster:
     config: Path | None = None
     seed: int = 0
     router: bool = False
+    follow: bool = True
+    """Run the following evaluator (off: every core trains; `quadnav sweep` tests later)."""
     port: int = 0
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
 
@@ -73,6 +75,8 @@ class Cluster:
         for i in range(self.actors):
             self._spawn(f"actor-{i}", "actors.main", "--id", str(i), "--seed", str(self.seed),
                         *client, *common)
+        if not self.follow:
+            return
         self._spawn("evaluator", "evaluator.main", "--follow", "--run-dir", str(self.run_dir),
                     "--flights", str(self.eval_flights), "--workers", str(self.eval_workers),
                     "--no-progress", *client, "--namespace", self.namespace)
@@ -116,7 +120,7 @@ class Cluster:
 
 def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers: int,
        namespace: str, config: Path | None = None, seed: int = 0,
-       router: bool = False) -> int:
+       router: bool = False, follow: bool = True) -> int:
     try:
         cfg = load_config(preset, config)
     except ValueError as e:
@@ -124,9 +128,10 @@ def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers:
         return 2
     run_dir.mkdir(parents=True, exist_ok=True)
     cluster = Cluster(run_dir, preset, actors, eval_flights, eval_workers, namespace,
-                      config=config, seed=seed, router=router)
+                      config=config, seed=seed, router=router, follow=follow)
     extra = f" + {config}" if config else ""
-    print(f"quadnav up: {'router + ' if router else ''}learner + {actors} actors + evaluator, "
+    print(f"quadnav up: {'router + ' if router else ''}learner + {actors} actors"
+          f"{' + evaluator' if follow else ''}, "
           f"preset {preset!r}{extra} "
           f"({cfg.flights} training flights, seed {seed}), run directory {run_dir}")
     interrupted = False
@@ -147,7 +152,8 @@ def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers:
     finally:
         cluster.stop()
         signal.signal(signal.SIGTERM, previous)
-    _print_table(cluster, interrupted)
+    if follow:
+        _print_table(cluster, interrupted)
     return code
 
 
@@ -182,7 +188,8 @@ def _wait_final_evaluation(cluster: Cluster) -> int:
     final = ckpt.list_checkpoints(cluster.run_dir)[-1]
     # the final save may rewrite a milestone's file: check *its* weights version
     version = ckpt.load_checkpoint(final)["weights_version"]
-    print(f"training done; evaluating the final checkpoint {final.name} ...")
+    if cluster.follow:
+        print(f"training done; evaluating the final checkpoint {final.name} ...")
     deadline = time.monotonic() + FINAL_EVAL_TIMEOUT_S
     while any(cluster.procs[n].poll() is None for n in cluster.roles):
         if time.monotonic() > deadline:
@@ -195,7 +202,7 @@ def _wait_final_evaluation(cluster: Cluster) -> int:
         print(f"{name} exited with {cluster.procs[name].returncode}; see "
               f"{cluster.run_dir / 'logs' / name}.log")
         return 1
-    if not is_evaluated(cluster.eval_dir, final, weights_version=version):
+    if cluster.follow and not is_evaluated(cluster.eval_dir, final, weights_version=version):
         print(f"the evaluator ended without evaluating {final.name}; see "
               f"{cluster.run_dir / 'logs'}/evaluator.log")
         return 1

@@ -5,8 +5,9 @@
         --out docs/figures
 
 Each `--run LABEL=DIR` is an evaluator output directory (its `report.json`); several `--run`
-with the same label are training runs of one configuration (seeds): the figures then show
-their mean and, as a band, their range. `--baseline LABEL=DIR` adds a horizontal line.
+with the same label are training runs of one configuration (seeds): the table and the
+figures then show their mean and its 95 % bootstrap interval over the runs, as a band
+(`evaluator.intervals`). `--baseline LABEL=DIR` adds a horizontal line.
 Only evaluations with the same protocol (flights, split or scene, seed, ε) are compared; a
 mismatch is an error, not a silent mix. Writes `compare_collision.png` and
 `compare_reward_per_step.png` to `--out` and prints a Markdown table.
@@ -21,6 +22,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from evaluator.intervals import bootstrap
 from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
 from evaluator.report import load_evaluations, markdown_table
 
@@ -81,14 +83,12 @@ COLUMNS = ("configuration", "flights trained", "runs", "collision %", "success %
 
 
 def comparison_table(series: Series, baselines: Series) -> str:
-    """Rows per (label, training flights): mean over runs, and the range when several."""
+    """Rows per (label, training flights): the mean over runs, and its 95 % bootstrap
+    interval when there are several."""
     rows = []
 
     def cell(values: list[float], scale: float = 100.0, fmt: str = ".1f") -> str:
-        mean = statistics.fmean(values) * scale
-        if len(values) == 1:
-            return f"{mean:{fmt}}"
-        return f"{mean:{fmt}} ({min(values) * scale:{fmt}}–{max(values) * scale:{fmt}})"
+        return bootstrap(values).format(scale, fmt)
 
     for group in (baselines, series):
         for label, runs in group.items():
@@ -114,7 +114,8 @@ def plot(series: Series, baselines: Series, protocol: dict[str, Any],
     out.mkdir(parents=True, exist_ok=True)
     written = []
     note = (f"{protocol['flights']} test flights per point, {protocol['split']} split, "
-            f"seed {protocol['seed']}, ε = {protocol['epsilon']:g}; bands: range over runs")
+            f"seed {protocol['seed']}, ε = {protocol['epsilon']:g}; "
+            "bands: 95 % bootstrap interval of the mean over runs")
     for key, name, ylabel, scale in (
             ("collision_rate", "compare_collision.png", "collision % (paper Fig. 3)", 100.0),
             ("reward_per_step_mean", "compare_reward_per_step.png",
@@ -127,9 +128,9 @@ def plot(series: Series, baselines: Series, protocol: dict[str, Any],
             ax.plot(xs, means, "o-", color=color, label=f"{label} ({len(runs)} run"
                     f"{'s' if len(runs) > 1 else ''})")
             if len(runs) > 1:
-                ax.fill_between(xs, [min(v) * scale for v in values.values()],
-                                [max(v) * scale for v in values.values()], color=color,
-                                alpha=0.15)
+                bands = [bootstrap(v) for v in values.values()]
+                ax.fill_between(xs, [b.low * scale for b in bands],
+                                [b.high * scale for b in bands], color=color, alpha=0.15)
             if key == "reward_per_step_mean" and len(runs) == 1:
                 se = [e.reward_per_step_stderr for e in runs[0]]
                 ax.errorbar(xs, means, yerr=se, fmt="none", ecolor=color, capsize=3)

@@ -11,25 +11,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from support.procs import processes_mentioning
 from support.waits import read_json, wait_for
 
 from common.protocol import checkpoint as ckpt
 
 pytestmark = pytest.mark.slow
-
-
-def processes_mentioning(text: str) -> list[int]:
-    """Pids of live processes whose command line contains `text` (this test's run dir)."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit() and int(entry.name) != os.getpid():
-            try:
-                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if text in cmdline:
-                found.append(int(entry.name))
-    return found
 
 
 @pytest.mark.parametrize("router", [False, True], ids=["peers", "router"])

@@ -15,6 +15,20 @@ BIN = Path(sys.executable).parent
 """Where the project's commands (`learner`, `actor`, `evaluator`, `quadnav`) are installed."""
 
 
+def processes_mentioning(text: str) -> list[int]:
+    """Pids of live processes whose command line contains `text` (this test's run dir)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmdline:
+                found.append(int(entry.name))
+    return found
+
+
 class Processes:
     """Start commands as separate OS processes; every one is stopped by its pid at teardown."""
 

@@ -1,4 +1,4 @@
-"""`python -m evaluator.compare`: runs side by side, mean and range over seeds."""
+"""`python -m evaluator.compare`: runs side by side, mean and bootstrap interval over seeds."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def evaluation(flights_trained: int, collision: float, seed: int = 0, flights: i
                          steps_mean=30.0, reward_per_step_stderr=0.01)
 
 
-def test_two_seeds_give_mean_and_range_and_baselines_a_line(tmp_path, capsys):
+def test_two_seeds_give_mean_and_interval_and_baselines_a_line(tmp_path, capsys):
     for name, rates in (("a", (0.5, 0.2)), ("b", (0.3, 0.1))):
         write_report(tmp_path / name, [evaluation(100, rates[0]), evaluation(200, rates[1])])
     write_report(tmp_path / "nav", [evaluation(0, 1.0, checkpoint="baseline:navigator")])
@@ -27,8 +27,8 @@ def test_two_seeds_give_mean_and_range_and_baselines_a_line(tmp_path, capsys):
                          f"navigator={tmp_path / 'nav'}", "--out", str(tmp_path / "fig")])
     assert code == 0
     out = capsys.readouterr().out
-    assert "| improved | 100 | 2 | 40.0 (30.0–50.0) |" in out
-    assert "| improved | 200 | 2 | 15.0 (10.0–20.0) |" in out
+    assert "| improved | 100 | 2 | 40.0 [30.0, 50.0] |" in out
+    assert "| improved | 200 | 2 | 15.0 [10.0, 20.0] |" in out
     assert "| navigator | 0 | 1 | 100.0 |" in out
     for name in ("compare_collision.png", "compare_reward_per_step.png"):
         assert (tmp_path / "fig" / name).read_bytes()[:4] == b"\x89PNG"

@@ -1,0 +1,230 @@
+"""`quadnav sweep`: one configuration trained from several seeds, with figures over the seeds.
+
+    quadnav sweep --preset improved --seeds 5 --out runs/sweep-improved
+    quadnav sweep --preset improved --config docs/ablations/NAME.toml --seeds 3 --out ...
+
+Seed N trains with `quadnav up` in OUT/seed-N, without the following evaluator (both cores
+train), and takes its own time. Then `evaluator --ckpt` tests its final checkpoint on
+--flights flights of each --split (OUT/seed-N/eval-SPLIT): the same flights for every seed.
+A seed already trained, or already tested, is not run again, so an interrupted sweep goes
+on where it stopped.
+
+Writes OUT/sweep.json and OUT/sweep.md: each seed's training time and rates, and over the
+seeds each rate's mean with its 95 % bootstrap interval and its interquartile mean
+(`evaluator.intervals`). The median seed, by collision rate on the first split, is named:
+the rule, fixed before the runs, for the run a document shows or ships.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common.cli import positive_int
+from common.config import load_config, preset_names
+from common.protocol import checkpoint as ckpt
+from common.sim.scene import SPLITS
+from evaluator.intervals import bootstrap, median_index
+from evaluator.metrics import Evaluation
+from evaluator.report import load_evaluations, markdown_table
+
+RATES = ("collision_rate", "success_rate", "timeout_rate")
+TRAINED = "trained.json"
+"""A seed's record that its training finished: seed, seconds, flights."""
+
+
+@dataclass
+class SweepSpec:
+    preset: str
+    seeds: list[int]
+    out: Path
+    config: Path | None = None
+    flights: int = 1000
+    splits: tuple[str, ...] = ("test", "test-hard")
+    workers: int = 2
+    actors: int = 2
+
+
+def add_sweep_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="improved", choices=preset_names(),
+                        help="training preset (default improved)")
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE",
+                        help="TOML file overriding fields of the preset")
+    parser.add_argument("--seeds", type=_seeds, default=list(range(5)), metavar="N|A-B|A,B,..",
+                        help="how many seeds (0..N-1), a range or a list (default 5: 0-4)")
+    parser.add_argument("--out", type=Path, required=True, help="the sweep's directory")
+    parser.add_argument("--flights", type=positive_int, default=1000,
+                        help="test flights per split for each final checkpoint (default 1000)")
+    parser.add_argument("--split", action="append", choices=SPLITS, dest="splits",
+                        help="test split (repeatable; default test and test-hard); the "
+                             "median seed is chosen on the first")
+    parser.add_argument("--workers", type=positive_int, default=2,
+                        help="evaluator worker processes (default 2)")
+    parser.add_argument("--actors", type=positive_int, default=2, help="actors per run (default 2)")
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        if "," in text:
+            seeds = [int(s) for s in text.split(",")]
+        elif "-" in text:
+            first, last = (int(s) for s in text.split("-", 1))
+            seeds = list(range(first, last + 1))
+        else:
+            seeds = list(range(positive_int(text)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want N, A-B or A,B,...; got {text!r}") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"need distinct seeds >= 0, got {text!r}")
+    return seeds
+
+
+def seed_dir(spec: SweepSpec, seed: int) -> Path:
+    return spec.out / f"seed-{seed}"
+
+
+def eval_dir(spec: SweepSpec, seed: int, split: str) -> Path:
+    return seed_dir(spec, seed) / f"eval-{split}"
+
+
+def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
+    """Train seed `seed` (unless done before); its record from `TRAINED`."""
+    run = seed_dir(spec, seed)
+    record_file = run / TRAINED
+    if record_file.is_file():
+        return json.loads(record_file.read_text())
+    from deploy.cluster import up
+
+    began = time.monotonic()
+    code = up(run, spec.preset, spec.actors, 100, 1, f"sweep-{time.strftime('%H%M%S')}-s{seed}",
+              config=spec.config, seed=seed, follow=False)
+    if code != 0:
+        raise RuntimeError(f"seed {seed}: training failed (exit {code}); see {run / 'logs'}")
+    final = ckpt.list_checkpoints(run)[-1]
+    counters = ckpt.load_checkpoint(final)["counters"]
+    record = {"seed": seed, "train_s": round(time.monotonic() - began, 1),
+              "checkpoint": str(final), "flights": int(counters["flights"]),
+              "env_steps": int(counters["env_steps"]), "updates": int(counters["updates"])}
+    record_file.write_text(json.dumps(record, indent=1) + "\n")
+    return record
+
+
+def test(spec: SweepSpec, seed: int, checkpoint: Path, split: str) -> Evaluation:
+    """The final checkpoint's evaluation on `split` (flown unless it is there already)."""
+    out = eval_dir(spec, seed, split)
+    want = str(checkpoint.resolve())
+    found = [e for e in load_evaluations(out) if e.checkpoint == want]
+    if not found:
+        subprocess.run([sys.executable, "-m", "evaluator.main", "--ckpt", str(checkpoint),
+                        "--flights", str(spec.flights), "--workers", str(spec.workers),
+                        "--split", split, "--out", str(out)], check=True)
+        found = [e for e in load_evaluations(out) if e.checkpoint == want]
+    if not found or found[0].flights != spec.flights:
+        raise RuntimeError(f"seed {seed}: no {spec.flights}-flight evaluation in {out}")
+    return found[0]
+
+
+def summarise(spec: SweepSpec, records: list[dict[str, Any]],
+              evaluations: dict[str, list[Evaluation]]) -> dict[str, Any]:
+    """The sweep's figures: per seed, and over seeds (mean [95 % CI], IQM [95 % CI])."""
+    first = spec.splits[0]
+    median = median_index([e.collision_rate for e in evaluations[first]])
+    over: dict[str, Any] = {}
+    for split, runs in evaluations.items():
+        over[split] = {}
+        for key in (*RATES, "reward_per_step_mean"):
+            values = [float(getattr(e, key)) for e in runs]
+            mean, middle = bootstrap(values), bootstrap(values, "iqm")
+            over[split][key] = {"mean": mean.value, "ci95": [mean.low, mean.high],
+                                "iqm": middle.value, "iqm_ci95": [middle.low, middle.high]}
+    return {
+        "preset": spec.preset, "config": str(spec.config) if spec.config else None,
+        "flights": spec.flights, "splits": list(spec.splits),
+        "config_fields": load_config(spec.preset, spec.config).to_dict(),
+        "seeds": [{**r, **{split: {k: getattr(evaluations[split][i], k)
+                                   for k in (*RATES, "reward_per_step_mean")}
+                           for split in spec.splits}}
+                  for i, r in enumerate(records)],
+        "over_seeds": over,
+        "median_seed": records[median]["seed"],
+        "median_rule": f"median collision rate on the {first} split",
+    }
+
+
+def markdown(summary: dict[str, Any]) -> str:
+    """The sweep as Markdown: the seeds, then the figures over seeds."""
+    splits = summary["splits"]
+    lines = [f"# Sweep: preset {summary['preset']}"
+             + (f" + {summary['config']}" if summary["config"] else ""),
+             "",
+             f"{len(summary['seeds'])} seed{'s' if len(summary['seeds']) > 1 else ''}; "
+             "each final checkpoint tested on "
+             f"{summary['flights']} flights of each split. Median seed "
+             f"({summary['median_rule']}): **{summary['median_seed']}**.", ""]
+    columns = ("seed", "training", "flights", "env steps", "updates",
+               *(f"{s} collision %" for s in splits), *(f"{s} success %" for s in splits))
+    rows = []
+    for r in summary["seeds"]:
+        minutes, seconds = divmod(round(r["train_s"]), 60)
+        rows.append((str(r["seed"]), f"{minutes} min {seconds:02d} s", str(r["flights"]),
+                     f"{r['env_steps']:,}", f"{r['updates']:,}",
+                     *(f"{r[s]['collision_rate'] * 100:.1f}" for s in splits),
+                     *(f"{r[s]['success_rate'] * 100:.1f}" for s in splits)))
+    lines += markdown_table(columns, rows)
+    lines += ["", "Over seeds: mean [95 % bootstrap interval]; IQM [95 % bootstrap interval].",
+              ""]
+    rows = []
+    for split in splits:
+        for key in (*RATES, "reward_per_step_mean"):
+            f = summary["over_seeds"][split][key]
+            scale, fmt = (1.0, "+.3f") if key == "reward_per_step_mean" else (100.0, ".1f")
+            rows.append((split, key.replace("_rate", " %").replace("_", " "),
+                         f"{f['mean'] * scale:{fmt}} [{f['ci95'][0] * scale:{fmt}}, "
+                         f"{f['ci95'][1] * scale:{fmt}}]",
+                         f"{f['iqm'] * scale:{fmt}} [{f['iqm_ci95'][0] * scale:{fmt}}, "
+                         f"{f['iqm_ci95'][1] * scale:{fmt}}]"))
+    lines += markdown_table(("split", "figure", "mean [95 % CI]", "IQM [95 % CI]"), rows)
+    return "\n".join(lines) + "\n"
+
+
+def run_sweep(spec: SweepSpec) -> dict[str, Any]:
+    """Train and test every seed (what is not done yet), then write the summary."""
+    spec.out.mkdir(parents=True, exist_ok=True)
+    records, evaluations = [], {split: [] for split in spec.splits}
+    for n, seed in enumerate(spec.seeds, 1):
+        print(f"sweep: seed {seed} ({n}/{len(spec.seeds)})", flush=True)
+        record = train(spec, seed)
+        records.append(record)
+        for split in spec.splits:
+            evaluations[split].append(test(spec, seed, Path(record["checkpoint"]), split))
+    summary = summarise(spec, records, evaluations)
+    (spec.out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (spec.out / "sweep.md").write_text(markdown(summary))
+    return summary
+
+
+def main(args: argparse.Namespace) -> int:
+    spec = SweepSpec(args.preset, args.seeds, args.out, args.config, args.flights,
+                     tuple(args.splits or ("test", "test-hard")), args.workers, args.actors)
+    try:
+        load_config(spec.preset, spec.config)
+    except ValueError as e:
+        print(f"quadnav sweep: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        summary = run_sweep(spec)
+    except (RuntimeError, subprocess.CalledProcessError) as e:
+        print(f"quadnav sweep: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("\nquadnav sweep: interrupted; run the same command again to go on")
+        return 130
+    print(markdown(summary))
+    print(f"wrote {spec.out / 'sweep.json'} and {spec.out / 'sweep.md'}")
+    return 0

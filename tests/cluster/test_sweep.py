@@ -1,0 +1,77 @@
+"""`quadnav sweep`: seeds trained and tested, figures over seeds, and a resume that redoes
+nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from support.procs import processes_mentioning
+
+pytestmark = pytest.mark.slow
+
+
+def sweep(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    override = out.parent / "override.toml"
+    override.write_text("flights = 6\ncheckpoint_every = 6\nhard_fraction = 0.5\n"
+                        "per_alpha = 0.6\n")
+    try:
+        return subprocess.run(
+            [str(Path(sys.executable).parent / "quadnav"), "sweep", "--preset", "smoke",
+             "--config", str(override), "--seeds", "2", "--flights", "6", "--workers", "1",
+             "--split", "test", "--split", "test-hard", "--out", str(out), *extra],
+            capture_output=True, text=True, timeout=400)
+    finally:
+        for pid in (leftovers := processes_mentioning(str(out))):
+            os.kill(pid, 9)  # never leave one behind, even when an assertion fails
+        assert leftovers == []
+
+
+def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
+    out = tmp_path / "sweep"
+    done = sweep(out)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    summary = json.loads((out / "sweep.json").read_text())
+    assert [s["seed"] for s in summary["seeds"]] == [0, 1]
+    assert summary["config_fields"]["hard_fraction"] == 0.5
+    for seed in summary["seeds"]:
+        assert seed["flights"] >= 6 and seed["env_steps"] > 0 and seed["train_s"] > 0
+        assert isinstance(seed["updates"], int)
+        assert Path(seed["checkpoint"]).parent == out / f"seed-{seed['seed']}" / "checkpoints"
+        for split in ("test", "test-hard"):
+            report = json.loads((out / f"seed-{seed['seed']}" / f"eval-{split}" /
+                                 "report.json").read_text())
+            (e,) = report["evaluations"]
+            assert (e["split"], e["flights"]) == (split, 6)
+            assert seed[split]["collision_rate"] == e["collision_rate"]
+    collisions = [s["test"]["collision_rate"] for s in summary["seeds"]]
+    over = summary["over_seeds"]["test"]["collision_rate"]
+    assert over["mean"] == pytest.approx(sum(collisions) / 2)
+    assert over["ci95"] == [min(collisions), max(collisions)]  # 2 runs: all resamples' span
+    lower = min(range(2), key=lambda i: (collisions[i], i))
+    assert summary["median_seed"] == lower
+    md = (out / "sweep.md").read_text()
+    assert f"Median seed (median collision rate on the test split): **{lower}**" in md
+    assert "test-hard" in md and "IQM" in md
+    # again: nothing is trained or flown again, the same summary comes out
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()
+              and p.name != "sweep.json" and p.name != "sweep.md"}
+    again = sweep(out)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert json.loads((out / "sweep.json").read_text()) == summary
+
+
+def test_sweep_bad_input_is_one_line(tmp_path):
+    quadnav = str(Path(sys.executable).parent / "quadnav")
+    for args, text in ((["--seeds", "1,1"], "distinct seeds"),
+                       (["--seeds", "0"], "--seeds"),
+                       (["--config", str(tmp_path / "none.toml")], "cannot read config")):
+        done = subprocess.run([quadnav, "sweep", "--out", str(tmp_path / "s"), *args],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and text in done.stderr, done.stderr
+        assert not (tmp_path / "s").exists()

@@ -1,0 +1,47 @@
+"""Figures over seeds: the bootstrap interval, the interquartile mean, the median run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evaluator.intervals import Interval, bootstrap, iqm, median_index
+
+
+def test_iqm_is_the_mean_of_the_middle_half() -> None:
+    assert iqm([1, 2, 3, 4]) == pytest.approx(2.5)  # the middle two
+    assert iqm([0, 1, 2, 3, 100, 4, 5, 6]) == pytest.approx(3.5)  # 3, 4 (and 2, 5)
+    assert iqm([5.0]) == 5.0 and iqm([1.0, 3.0]) == 2.0
+    # 5 runs: the middle 2.5 of them, the quartile runs at half weight
+    assert iqm([0, 10, 20, 30, 1000]) == pytest.approx((0.25 * 10 + 20 + 0.25 * 30) / 1.5)
+    with pytest.raises(ValueError):
+        iqm([])
+
+
+def test_bootstrap_interval_covers_the_mean_and_narrows_with_runs() -> None:
+    rng = np.random.default_rng(3)
+    few, many = rng.normal(0.05, 0.02, 5), rng.normal(0.05, 0.02, 200)
+    a, b = bootstrap(few), bootstrap(many)
+    assert a.low <= a.value <= a.high and a.value == pytest.approx(few.mean())
+    assert (b.high - b.low) < (a.high - a.low) / 3
+    assert b.low < 0.05 < b.high
+    assert bootstrap(few) == a  # seeded: a document's figures are reproducible
+    robust = bootstrap([0.02, 0.03, 0.01, 0.02, 0.9], "iqm")
+    assert robust.value < 0.05 < bootstrap([0.02, 0.03, 0.01, 0.02, 0.9]).value
+    with pytest.raises(ValueError):
+        bootstrap([0.1, 0.2], "median")
+
+
+def test_one_run_has_no_interval() -> None:
+    one = bootstrap([0.04])
+    assert one == Interval(0.04, 0.04, 0.04, 1)
+    assert one.format() == "4.0"
+    assert Interval(0.042, 0.021, 0.069, 5).format() == "4.2 [2.1, 6.9]"
+
+
+def test_median_run() -> None:
+    assert median_index([0.05, 0.01, 0.30, 0.02, 0.04]) == 4  # 0.04 is the 3rd of 5
+    assert median_index([0.2, 0.1, 0.4, 0.3]) == 0  # even: the lower middle one
+    assert median_index([0.1, 0.1, 0.1]) == 1  # ties: by order
+    with pytest.raises(ValueError):
+        median_index([])
