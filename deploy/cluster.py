@@ -34,6 +34,10 @@ CLIENT_CONFIG = Path(__file__).parent / "zenoh" / "client.json5"
 """The Zenoh config that makes a role a client of the router."""
 STOP_TIMEOUT_S = 30.0
 """How long a process may take to stop after SIGTERM before it is killed."""
+EVALUATOR_NICE = 10
+"""The following evaluator's CPU priority, lowered (`nice`): training goes first on the
+shared cores, and the evaluator flies in the time the paced actors leave idle, then catches
+up with the checkpoints once training is done."""
 FINAL_EVAL_TIMEOUT_S = 900.0
 """How long to wait for the evaluation of the final checkpoint once training is done."""
 
@@ -79,7 +83,8 @@ class Cluster:
             return
         self._spawn("evaluator", "evaluator.main", "--follow", "--run-dir", str(self.run_dir),
                     "--flights", str(self.eval_flights), "--workers", str(self.eval_workers),
-                    "--no-progress", *client, "--namespace", self.namespace)
+                    "--no-progress", "--nice", str(EVALUATOR_NICE), *client,
+                    "--namespace", self.namespace)
 
     @property
     def roles(self) -> list[str]:

@@ -81,6 +81,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--poll-interval", type=float, default=5.0, metavar="S",
                         help="--follow: list the run directory every S seconds (default 5)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--nice", type=cli.non_negative_int, default=0, metavar="N",
+                        help="lower the CPU priority of this process and its workers by N "
+                             "(0-19), so that training on the same cores goes first; "
+                             "quadnav up uses 10 (default 0)")
     cli.add_common_args(parser)  # --preset/--config are accepted for uniformity, unused
     args = parser.parse_args(argv)
     if args.follow and args.run_dir is None:
@@ -89,6 +93,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--run-dir goes with --follow (to evaluate a run once: --ckpt DIR)")
     if args.poll_interval <= 0:
         parser.error("--poll-interval must be > 0")
+    if args.nice > 19:
+        parser.error("--nice must be at most 19")
     try:
         check_sensor(args.depth_noise, args.dropout)
     except ValueError as e:
@@ -134,6 +140,8 @@ def checkpoint_files(path: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     cli.setup_logging(args.log_level, "evaluator")
+    if args.nice:
+        os.nice(args.nice)  # before any worker starts: they inherit it
 
     def body() -> int:
         if args.scene:

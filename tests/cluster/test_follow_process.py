@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import time
 from pathlib import Path
 
 import pytest
@@ -52,16 +51,32 @@ def test_follow_process_over_zenoh(processes, smoke_run_dir, tmp_path):
     assert "flights-000003.pt" in processes.output(proc)  # the final table
 
 
+def niceness_in_group(pgid: int) -> dict[int, int]:
+    """pid -> nice value of each process in the process group `pgid` (from /proc)."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) == pgid:  # fields after "(comm)": state ppid pgrp ... nice
+                found[int(entry.name)] = int(fields[16])
+    return found
+
+
 @pytest.mark.slow
 def test_follow_process_stops_mid_evaluation_with_its_workers(processes, smoke_run_dir,
                                                               tmp_path):
     run, ns, port = tmp_path / "run", unique_namespace(), free_port()
     (run / "checkpoints").mkdir(parents=True)
     shutil.copy(smoke_run_dir / "checkpoints" / "flights-000003.pt", run / "checkpoints")
-    proc = _start(processes, run, ns, port, "--flights", "1000000", "--workers", "2")
+    proc = _start(processes, run, ns, port, "--flights", "1000000", "--workers", "2",
+                  "--nice", "7")
     wait_for(lambda: "flights-000003.pt" in processes.output(proc, "err"), 60,
              "the evaluation to start")
-    time.sleep(2)  # the spawned workers are flying
+    wait_for(lambda: len(niceness_in_group(proc.pid)) >= 3, 30, "the two workers")
+    assert set(niceness_in_group(proc.pid).values()) == {7}  # the workers inherit it
     assert processes.stop(proc, signal.SIGINT, timeout=20) == 0
     assert not (run / "eval" / report.REPORT_JSON).exists()
 
