@@ -16,3 +16,9 @@ scrape_configs:
     scrape_interval: 15s
     static_configs:
       - targets: ["evaluator:9100"]
+  - job_name: router  # docker-compose.router.yml; no target where there is no router
+    scrape_interval: 15s
+    dns_sd_configs:
+      - names: ["router"]
+        type: A
+        port: 9100

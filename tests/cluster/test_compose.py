@@ -15,7 +15,14 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support.docker import Compose, Engine, compose_config, docker_engine, unavailable
+from support.docker import (
+    Compose,
+    Engine,
+    compose_config,
+    docker_engine,
+    parse_yaml,
+    unavailable,
+)
 from support.evaluations import REPORT_KEYS
 from support.procs import last_json_line, start_command
 from support.waits import long_run_config, read_json, stats_of, unique_namespace, wait_for
@@ -115,6 +122,18 @@ def test_router_compose_file_differs_from_the_base_only_in_the_topology(compose)
         theirs.pop("depends_on", None)
         theirs.pop("ports", None)
         assert ours == theirs, name
+
+
+def test_prometheus_scrapes_every_service_that_serves_metrics(compose):
+    scraped = set()
+    for job in parse_yaml((ROOT / "deploy" / "prometheus.yml").read_text())["scrape_configs"]:
+        scraped |= {t.split(":")[0] for c in job.get("static_configs", []) for t in c["targets"]}
+        scraped |= {n for c in job.get("dns_sd_configs", []) for n in c["names"]}
+    for file in (COMPOSE, ROUTER_COMPOSE):
+        services = compose_config(file, env={**SMOKE_ENV, "QUADNAV_NAMESPACE": compose[1]})
+        serving = {name for name, service in services["services"].items()
+                   if "--metrics-port" in service["command"]}
+        assert serving and serving <= scraped, (file.name, serving - scraped)
 
 
 def test_compose_file_is_valid_and_complete(compose):

@@ -25,7 +25,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, NoReturn
+from typing import IO, Any, NoReturn
 
 import pytest
 
@@ -305,8 +305,15 @@ def compose_config(*files: Path, env: dict[str, str] | None = None) -> dict:
     done = subprocess.run(argv, capture_output=True, text=True, timeout=60,
                           env={**os.environ, **(env or {})})
     assert done.returncode == 0, f"docker-compose config rejects the files:\n{done.stderr}"
+    return parse_yaml(done.stdout)
+
+
+def parse_yaml(text: str) -> Any:
+    """`text` parsed by the PyYAML of docker-compose's own Python (see `compose_config`)."""
+    if not shutil.which("docker-compose"):
+        pytest.skip("docker-compose is not installed (Debian: apt-get install docker-compose)")
     interpreter = Path(os.path.realpath(shutil.which("docker-compose"))).read_text().split()[0]
     to_json = "import json, sys, yaml; print(json.dumps(yaml.safe_load(sys.stdin)))"
-    parsed = subprocess.run([interpreter.removeprefix("#!"), "-c", to_json], input=done.stdout,
+    parsed = subprocess.run([interpreter.removeprefix("#!"), "-c", to_json], input=text,
                             capture_output=True, text=True, timeout=60, check=True)
     return json.loads(parsed.stdout)
