@@ -191,8 +191,6 @@ def _wait_final_evaluation(cluster: Cluster) -> int:
     """The learner announced the end: the actors stop by themselves, the evaluator once it
     has evaluated the final checkpoint. Each must end with exit code 0."""
     final = ckpt.list_checkpoints(cluster.run_dir)[-1]
-    # the final save may rewrite a milestone's file: check *its* weights version
-    version = ckpt.load_checkpoint(final)["weights_version"]
     if cluster.follow:
         print(f"training done; evaluating the final checkpoint {final.name} ...")
     deadline = time.monotonic() + FINAL_EVAL_TIMEOUT_S
@@ -207,7 +205,11 @@ def _wait_final_evaluation(cluster: Cluster) -> int:
         print(f"{name} exited with {cluster.procs[name].returncode}; see "
               f"{cluster.run_dir / 'logs' / name}.log")
         return 1
-    if cluster.follow and not is_evaluated(cluster.eval_dir, final, weights_version=version):
+    if not cluster.follow:
+        return 0
+    # the final save may rewrite a milestone's file: check *its* weights version
+    version = ckpt.load_checkpoint(final)["weights_version"]
+    if not is_evaluated(cluster.eval_dir, final, weights_version=version):
         print(f"the evaluator ended without evaluating {final.name}; see "
               f"{cluster.run_dir / 'logs'}/evaluator.log")
         return 1

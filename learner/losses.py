@@ -9,6 +9,7 @@ uses it).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import torch
@@ -70,12 +71,12 @@ def td_loss(
         raise ValueError(f"targets must be {tuple(actions.shape)}, got {tuple(targets.shape)}")
     q_taken = q_values.gather(1, actions.long().unsqueeze(1)).squeeze(1)
     targets = targets.detach().to(q_taken.dtype)
-    loss = F.smooth_l1_loss if huber else F.mse_loss
+    loss = functools.partial(F.smooth_l1_loss, beta=1.0) if huber else F.mse_loss
     if weights is None:
-        return loss(q_taken, targets, **({"beta": 1.0} if huber else {}))
+        return loss(q_taken, targets)
     if weights.shape != actions.shape:
         raise ValueError(f"weights must be {tuple(actions.shape)}, got {tuple(weights.shape)}")
-    per_sample = loss(q_taken, targets, reduction="none", **({"beta": 1.0} if huber else {}))
+    per_sample = loss(q_taken, targets, reduction="none")
     return (per_sample * weights.to(per_sample.dtype)).mean()
 
 

@@ -27,6 +27,7 @@ class SumTree:
             raise ValueError("capacity must be >= 1")
         self.capacity = capacity
         self._leaves = 1 << max(0, (capacity - 1).bit_length())  # a power of two >= capacity
+        self._depth = self._leaves.bit_length() - 1  # levels above the leaves
         self._tree = np.zeros(2 * self._leaves, np.float64)  # node k's children: 2k, 2k + 1
 
     @property
@@ -50,18 +51,15 @@ class SumTree:
             raise ValueError("values must be finite and >= 0")
         nodes = slots + self._leaves
         self._tree[nodes] = values
-        nodes = np.unique(nodes >> 1)
-        while nodes.size and nodes[0] >= 1:
-            self._tree[nodes] = self._tree[2 * nodes] + self._tree[2 * nodes + 1]
-            if nodes[-1] == 1:
-                break
+        for _ in range(self._depth):
             nodes = np.unique(nodes >> 1)
+            self._tree[nodes] = self._tree[2 * nodes] + self._tree[2 * nodes + 1]
 
     def find(self, prefix: np.ndarray) -> np.ndarray:
         """For each prefix sum in [0, total), the slot whose value's interval holds it."""
         prefix = np.array(prefix, np.float64)
         nodes = np.ones(prefix.shape, np.int64)
-        for _ in range(self._leaves.bit_length() - 1):  # the tree's depth
+        for _ in range(self._depth):
             left = self._tree[2 * nodes]
             right = prefix >= left
             prefix -= np.where(right, left, 0.0)
