@@ -29,6 +29,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="seed of flights and ε-greedy")
     parser.add_argument("--episodes", type=cli.positive_int, default=None,
                         help="stop after this many flights (default: run until stopped)")
+    parser.add_argument("--nice", type=cli.nice_increment, default=0, metavar="N",
+                        help="lower this actor's CPU priority by N (0-19): where the learner "
+                             "shares its cores, paced actors wait for its updates anyway, so "
+                             "the updates should go first; quadnav up uses 5 (default 0)")
     cli.add_common_args(parser)
     return parser.parse_args(argv)
 
@@ -38,6 +42,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.id is None:
         args.id = routes.new_actor_id()
     cli.setup_logging(args.log_level, f"actor-{args.id}")
+    cli.lower_priority(args.nice)
 
     def body() -> int:
         cfg = cli.train_config(args)

@@ -2,8 +2,9 @@
 
 Figure: env steps/s over all actors with the `paper` preset (one update per 50 env steps,
 target copy every 500), measured from `learner_stats.json` after a warm-up, together with the
-learner's updates/s. Reference (the peer): Stable-Baselines3's single-process `DQN` on the
-same env and network with the same schedule (`bench/sb3_peer.py`), measured in the same run.
+learner's updates/s; the processes as `quadnav up` runs them (the actors `nice`d).
+Reference (the peer): Stable-Baselines3's single-process `DQN` on the same env and network
+with the same schedule (`bench/sb3_peer.py`), measured in the same run.
 `ratio` = figure / reference (target >= 1.6). A second peer, the same DQN with 2 envs in
 subprocesses (so that it uses the second core too), gives `reference_2env` and `ratio_2env`.
 """
@@ -19,6 +20,7 @@ from pathlib import Path
 
 from bench import sb3_peer
 from common.runtime import free_port, stop_processes
+from deploy.cluster import ACTOR_NICE
 
 ACTORS = 2
 
@@ -37,9 +39,10 @@ def run(quick: bool = False) -> dict[str, float | str]:
 
 
 def _cluster(tmp: Path, warmup: float, window: float, preset: str = "paper",
-             learner_args: tuple[str, ...] = ()) -> tuple[float, float]:
+             learner_args: tuple[str, ...] = (),
+             actor_nice: int = ACTOR_NICE) -> tuple[float, float]:
     """Env steps/s and updates/s of a learner and `ACTORS` actors with `preset`, over
-    `window` s after `warmup` s."""
+    `window` s after `warmup` s; the actors at `quadnav up`'s priority unless told."""
     port = free_port()
     config = tmp / "long.toml"
     config.write_text("flights = 1000000\n")
@@ -50,7 +53,7 @@ def _cluster(tmp: Path, warmup: float, window: float, preset: str = "paper",
                                *learner_args],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     procs += [subprocess.Popen([sys.executable, "-m", "actors.main", "--id", str(i),
-                                "--connect", endpoint, *common],
+                                "--nice", str(actor_nice), "--connect", endpoint, *common],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
               for i in range(ACTORS)]
     stats_file = tmp / "run" / "learner_stats.json"

@@ -2,12 +2,14 @@
 
 Figure: the learner's updates/s in a cluster of a learner and 2 actors (real processes over
 Zenoh on loopback) with the `improved` preset (one update per 2 env steps, actors paced to
-the learner), the learner with its defaults (every core, the precision `auto` picks), from
-`learner_stats.json` after a warm-up. Reference: 1 / the time of a bare update of the same
-network, loss and optimizer on one ready-made batch, float32 and one thread, in this process
-(what the learner did before it used the idle core and mixed precision). `ratio` = figure /
-reference (target >= 2). The full run also measures the same cluster with the learner at one
-thread in float32 (`before_updates_per_s`), the learner's previous defaults.
+the learner), run as `quadnav up` runs them: the learner with its defaults (the pipeline on
+the two cores, the precision `auto` picks), the actors `nice`d; from `learner_stats.json`
+after a warm-up. Reference: 1 / the time of a bare update of the same network, loss and
+optimizer on one ready-made batch, float32 and one thread, in this process (what the learner
+did before it used the idle core and mixed precision). `ratio` = figure / reference (target
+>= 2). The full run also measures the same cluster as it ran before: the learner on one
+thread in float32 without the pipeline, the actors at the learner's priority
+(`before_updates_per_s`).
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ def run(quick: bool = False) -> dict[str, float | str]:
     if not quick:
         with tempfile.TemporaryDirectory() as tmp:
             _, before_s = _cluster(Path(tmp), warmup, window, preset="improved",
-                                   learner_args=("--torch-threads", "1", "--precision", "fp32"))
+                                   learner_args=("--no-pipeline", "--torch-threads", "1",
+                                                 "--precision", "fp32"), actor_nice=0)
         before = {"before_updates_per_s": round(before_s, 2)}
     torch.set_num_threads(1)
     cfg = load_config("improved")

@@ -12,6 +12,7 @@ import argparse
 import atexit
 import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
@@ -48,6 +49,17 @@ def positive_int(text: str) -> int:
 def non_negative_int(text: str) -> int:
     """An argparse type: an int >= 0 (seeds, ids)."""
     return _checked(int(text), 0, None)
+
+
+def nice_increment(text: str) -> int:
+    """An argparse type: how much to lower a process's CPU priority (`nice`), 0 to 19."""
+    return _checked(int(text), 0, 19)
+
+
+def lower_priority(increment: int) -> None:
+    """`nice` this process by `increment` (a no-op at 0); processes it starts inherit it."""
+    if increment:
+        os.nice(increment)
 
 
 def positive_float(text: str) -> float:

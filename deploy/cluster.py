@@ -34,8 +34,11 @@ CLIENT_CONFIG = Path(__file__).parent / "zenoh" / "client.json5"
 """The Zenoh config that makes a role a client of the router."""
 STOP_TIMEOUT_S = 30.0
 """How long a process may take to stop after SIGTERM before it is killed."""
+ACTOR_NICE = 5
+"""The actors' CPU priority, lowered (`nice`): paced actors wait for the learner's updates
+anyway, so on shared cores the updates go first (docs/design.md §2.3)."""
 EVALUATOR_NICE = 10
-"""The following evaluator's CPU priority, lowered (`nice`): training goes first on the
+"""The following evaluator's CPU priority, lowered further: training goes first on the
 shared cores, and the evaluator flies in the time the paced actors leave idle, then catches
 up with the checkpoints once training is done."""
 FINAL_EVAL_TIMEOUT_S = 900.0
@@ -78,7 +81,7 @@ class Cluster:
                     "--seed", str(self.seed), *common)
         for i in range(self.actors):
             self._spawn(f"actor-{i}", "actors.main", "--id", str(i), "--seed", str(self.seed),
-                        *client, *common)
+                        "--nice", str(ACTOR_NICE), *client, *common)
         if not self.follow:
             return
         self._spawn("evaluator", "evaluator.main", "--follow", "--run-dir", str(self.run_dir),

@@ -81,7 +81,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--poll-interval", type=float, default=5.0, metavar="S",
                         help="--follow: list the run directory every S seconds (default 5)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--nice", type=cli.non_negative_int, default=0, metavar="N",
+    parser.add_argument("--nice", type=cli.nice_increment, default=0, metavar="N",
                         help="lower the CPU priority of this process and its workers by N "
                              "(0-19), so that training on the same cores goes first; "
                              "quadnav up uses 10 (default 0)")
@@ -93,8 +93,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--run-dir goes with --follow (to evaluate a run once: --ckpt DIR)")
     if args.poll_interval <= 0:
         parser.error("--poll-interval must be > 0")
-    if args.nice > 19:
-        parser.error("--nice must be at most 19")
     try:
         check_sensor(args.depth_noise, args.dropout)
     except ValueError as e:
@@ -140,8 +138,7 @@ def checkpoint_files(path: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     cli.setup_logging(args.log_level, "evaluator")
-    if args.nice:
-        os.nice(args.nice)  # before any worker starts: they inherit it
+    cli.lower_priority(args.nice)  # before any worker starts: they inherit it
 
     def body() -> int:
         if args.scene:

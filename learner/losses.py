@@ -10,6 +10,7 @@ uses it).
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -80,6 +81,16 @@ def td_loss(
     return (per_sample * weights.to(per_sample.dtype)).mean()
 
 
+NextQ = tuple[torch.Tensor, torch.Tensor | None]
+"""Q_target(s', .) and, for Double DQN, Q_online(s', .): what the TD target needs of s'."""
+
+
+def next_q_values(net: nn.Module, next_obs: torch.Tensor) -> torch.Tensor:
+    """`net`'s Q-values of s' as float32, without a graph (the targets are constants)."""
+    with torch.no_grad():
+        return net(next_obs).float()
+
+
 def train_step(
     online: nn.Module,
     target: nn.Module,
@@ -87,6 +98,7 @@ def train_step(
     batch: Batch | TorchBatch,
     cfg: TrainConfig,
     scaler: torch.amp.GradScaler | None = None,
+    next_q: Callable[[], NextQ] | None = None,
 ) -> dict[str, Any]:
     """One mini-batch update of `online` (paper §III-F); `target` is only read.
 
@@ -97,19 +109,25 @@ def train_step(
     y - Q(s, a) per sample (a numpy array, the new priorities). Under `torch.autocast` the
     networks compute in the lower precision, the targets and the loss in float32; `scaler`
     (float16) scales the loss.
+
+    `next_q`, if given, returns the Q-values of s' (`NextQ`, from the networks as they are
+    now) instead of this function computing them: it is called after the forward pass of s
+    and before anything changes `online`, so that another thread can compute them meanwhile
+    (the learner's pipeline, `learner.trainer`).
     """
     device = next(online.parameters()).device
     if isinstance(batch, Batch):
         batch = batch.to_torch(device)
     else:
         batch = TorchBatch(*(None if t is None else t.to(device) for t in batch))
-    with torch.no_grad():
-        next_q_target = target(batch.next_obs).float()
-        next_q_online = online(batch.next_obs).float() if cfg.double_dqn else None
-        targets = td_targets(
-            batch.rewards, batch.discounts, batch.dones, next_q_target, next_q_online
-        )
     q_values = online(batch.obs).float()
+    if next_q is None:
+        next_q_target = next_q_values(target, batch.next_obs)
+        next_q_online = next_q_values(online, batch.next_obs) if cfg.double_dqn else None
+    else:
+        next_q_target, next_q_online = next_q()
+    targets = td_targets(batch.rewards, batch.discounts, batch.dones, next_q_target,
+                         next_q_online)
     loss = td_loss(q_values, batch.actions, targets, huber=cfg.huber, weights=batch.weights)
     optimizer.zero_grad(set_to_none=True)
     scaled = scaler is not None and scaler.is_enabled()

@@ -35,9 +35,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="save the replay buffer with every checkpoint (about 8 KB per "
                              "transition, the newest only) and restore it on --resume "
                              "(default: on)")
+    parser.add_argument("--pipeline", action=argparse.BooleanOptionalAction, default=None,
+                        help="a helper thread draws the next batch during an update and, on "
+                             "a CPU, computes the Q-values of s' alongside it (default: on "
+                             "with CUDA or with 2 or more cores: paced actors leave one idle)")
     parser.add_argument("--torch-threads", type=cli.positive_int, default=None, metavar="N",
-                        help="intra-op threads for training (default: every core this process "
-                             "may use: paced actors leave cores idle)")
+                        help="intra-op threads of each training thread (default: the cores "
+                             "this process may use, halved on a CPU with the pipeline)")
     parser.add_argument("--device", choices=DEVICES, default="auto",
                         help="where to train (default auto: CUDA when present, else the CPU)")
     parser.add_argument("--precision", choices=PRECISIONS, default="auto",
@@ -55,22 +59,26 @@ def main(argv: list[str] | None = None) -> None:
     def body() -> int:
         cfg = cli.train_config(args)
         cli.check_network_args(args)
-        torch.set_num_threads(args.torch_threads or len(os.sched_getaffinity(0)))
-        # Denormal floats (gradients and Adam moments decaying towards zero) slow the CPU's
-        # arithmetic: without this, an update in a 2-actor cluster went from 29 to 45 ms
-        # within a minute of training (Intel Xeon); flushed to zero, as TensorFlow does.
-        torch.set_flush_denormal(True)
         try:
             device = resolve_device(args.device)
         except ValueError as e:
             raise cli.UserError(str(e)) from None
+        cores = len(os.sched_getaffinity(0))
+        pipeline = args.pipeline if args.pipeline is not None else (
+            device.type == "cuda" or cores >= 2)
+        torch.set_num_threads(args.torch_threads or (
+            max(1, cores // 2) if pipeline and device.type == "cpu" else cores))
+        # Denormal floats (gradients and Adam moments decaying towards zero) slow the CPU's
+        # arithmetic: without this, an update in a 2-actor cluster went from 29 to 45 ms
+        # within a minute of training (Intel Xeon); flushed to zero, as TensorFlow does.
+        torch.set_flush_denormal(True)
         stop = cli.stop_on_signals()
         with cli.open_transport(args) as transport:
             try:
                 learner = Learner(cfg, transport, args.run_dir, namespace=args.namespace,
                                   resume=args.resume, seed=args.seed,
                                   keep_replay=args.keep_replay, device=str(device),
-                                  precision=args.precision)
+                                  precision=args.precision, pipeline=pipeline)
             except (CheckpointError, DirectoryInUse, ValueError) as e:  # ValueError: precision
                 raise cli.UserError(str(e)) from None
             learner.health_timeout = args.health_timeout

@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import threading
 from collections import deque
-from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -384,23 +382,3 @@ class ReplayBuffer:
             return
         self._max_priority = 1.0
         tree.set(np.arange(self.capacity), np.where(self._first_seq >= 0, 1.0, 0.0))
-
-
-class Prefetcher:
-    """Samples the next batch in a background thread while the current one trains (what keeps
-    a GPU fed: the stacks are rebuilt on the CPU meanwhile). A batch is drawn one update
-    ahead, from the replay as it was then."""
-
-    def __init__(self, sample: Callable[[], Batch]) -> None:
-        self._sample = sample
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch")
-        self._next: Future[Batch] | None = None
-
-    def next(self) -> Batch:
-        """The batch drawn ahead (or one drawn now, the first time); draws the one after."""
-        batch = self._next.result() if self._next is not None else self._sample()
-        self._next = self._pool.submit(self._sample)
-        return batch
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)

@@ -41,7 +41,7 @@ from learner import state
 from learner.ledger import Ledger
 from learner.metrics import Metric, learner_metrics
 from learner.publisher import WeightsPublisher
-from learner.replay import Batch, Prefetcher, ReplayBuffer, StaleEpisodeError
+from learner.replay import Batch, ReplayBuffer, StaleEpisodeError
 from learner.stats import STATS_PERIOD_S, LearnerStats
 from learner.trainer import Trainer, resolve_precision
 
@@ -63,7 +63,7 @@ class Learner:
     def __init__(self, cfg: TrainConfig, transport: Transport, run_dir: str | Path, *,
                  namespace: str = routes.DEFAULT_NAMESPACE, resume: bool = False,
                  seed: int = 0, keep_replay: bool = True, device: str = "cpu",
-                 precision: str = "fp32", prefetch: bool | None = None) -> None:
+                 precision: str = "fp32", pipeline: bool = False) -> None:
         self.cfg, self.transport = cfg, transport
         self.keep_replay = keep_replay
         """Save the replay with every checkpoint, and restore it on `resume`."""
@@ -71,7 +71,7 @@ class Learner:
         self.run_dir = Path(run_dir)
         self._dir_lock = DirectoryLock(self.run_dir, "a learner")  # DirectoryInUse if held
         try:
-            version = self._build(cfg, seed, torch.device(device), precision, prefetch, resume)
+            version = self._build(cfg, seed, torch.device(device), precision, pipeline, resume)
         except BaseException:
             self._dir_lock.close()
             raise
@@ -92,20 +92,17 @@ class Learner:
         self._presence: list[Closeable] = []
 
     def _build(self, cfg: TrainConfig, seed: int, device: torch.device, precision: str,
-               prefetch: bool | None, resume: bool) -> int:
+               pipeline: bool, resume: bool) -> int:
         """The parts (under the run directory's lock); returns the weights version to go on
         from. `ValueError` for a precision the device lacks, `CheckpointError` on resume."""
         self.ratio = ReplayRatio.of(cfg)
         precision = resolve_precision(precision, device, cfg)  # "auto" probes: after the lock
-        self.trainer = Trainer(cfg, seed, device=device, precision=precision)
-        log.info("training on %s in %s with %d threads", device, precision,
-                 torch.get_num_threads())
+        self.trainer = Trainer(cfg, seed, device=device, precision=precision, pipeline=pipeline)
+        log.info("training on %s in %s with %d threads%s", device, precision,
+                 torch.get_num_threads(), " and a helper thread" if pipeline else "")
         self.replay = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma,
                                    seed=seed, priority_exponent=cfg.per_alpha)
         self.ledger = Ledger(cfg.checkpoint_every)
-        if prefetch is None:  # a GPU waits for nothing; a CPU has no core to spare for it
-            prefetch = device.type == "cuda"
-        self._batches = Prefetcher(self._sample) if prefetch else None
         self.stats_out = LearnerStats(self.run_dir)
         return self._restore() if resume else 0
 
@@ -167,8 +164,7 @@ class Learner:
             h.close()
         self._handles.clear()
         self.weights.close()
-        if self._batches is not None:
-            self._batches.close()
+        self.trainer.close()
         if self._ingest_thread.is_alive():
             self._inbox.put(None)
             self._ingest_thread.join(timeout=10)
@@ -284,10 +280,9 @@ class Learner:
         if due > BEHIND_WARNING:
             self._log.warning("behind", "training is %d updates behind the replay ratio "
                               "(1 per %d env steps)", due, self.cfg.update_every)
-        batch = self._batches.next() if self._batches is not None else self._sample()
         if self.cfg.lr_end > 0:
             self.trainer.set_lr(learning_rate(self.cfg, self.ledger.counters.flights))
-        out = self.trainer.update(batch)
+        batch, out = self.trainer.step(self._sample)
         if "td_errors" in out:  # prioritized replay: the batch's new priorities
             self.replay.update_priorities(batch.indices, out["td_errors"])
         self._updated_at = time.monotonic()

@@ -8,6 +8,17 @@ Where and how it computes (`--device`, `--precision`, docs/design.md §2.3):
 
 - the device: the CPU, or CUDA (`common.network.resolve_device`); batches go there from
   pinned memory without blocking;
+- the pipeline (`pipeline=True`): a helper thread draws the next batch while the current one
+  trains (what keeps a GPU fed). On a CPU it also computes, alongside the update, the
+  Q-values of s' that the TD target needs: the online network's for this batch (while the
+  main thread runs the forward pass of s) and the target network's for the next one (while
+  the main thread runs the backward pass and the optimizer step). Two threads each running
+  single-threaded kernels, meeting twice per update, use a second core that paced actors
+  leave idle better than intra-op threads, whose many parallel regions per update each wait
+  for the slower thread when an actor takes a core. The maths is the serial update's: each
+  Q-value comes from the same weights it would (a target network copied in between is
+  noticed, and its Q-values computed again); a batch is drawn one update ahead, from the
+  replay as it was then;
 - the precision: float32, or mixed precision (`torch.autocast`: bfloat16 on the CPU and on
   CUDA devices that have it, float16 with a gradient scaler on older GPUs). The parameters,
   the optimizer's state, the targets and the loss stay float32; the weights the actors get
@@ -18,12 +29,15 @@ Where and how it computes (`--device`, `--precision`, docs/design.md §2.3):
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
 import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -31,8 +45,8 @@ import torch
 from common.config import TrainConfig
 from common.network import QNetwork, named_arrays
 from learner.augment import random_shift
-from learner.losses import train_step
-from learner.replay import Batch
+from learner.losses import NextQ, next_q_values, train_step
+from learner.replay import Batch, TorchBatch
 
 log = logging.getLogger("quadnav.learner")
 
@@ -92,7 +106,8 @@ class Trainer:
     """Online and target `QNetwork`s and Adam (paper §III-F), on a device, in a precision."""
 
     def __init__(self, cfg: TrainConfig, seed: int = 0, *,
-                 device: torch.device | str = "cpu", precision: str = "fp32") -> None:
+                 device: torch.device | str = "cpu", precision: str = "fp32",
+                 pipeline: bool = False) -> None:
         self.cfg = cfg
         self.device = torch.device(device)
         if precision not in ("fp32", "bf16", "fp16"):
@@ -112,22 +127,83 @@ class Trainer:
         self.loss = math.nan
         self.q_mean = math.nan
         self.lock = threading.Lock()
+        # The target network's writers (copies, loads) against the helper's target forwards,
+        # which run while an update holds `lock`; `_target_version` counts the writes.
+        self._target_lock = threading.Lock()
+        self._target_version = 0
+        self._helper: ThreadPoolExecutor | None = None
+        self._ahead: Future[_Ready] | None = None
+        self._forwards_alongside = pipeline and self.device.type == "cpu"
+        if pipeline:
+            self._helper = ThreadPoolExecutor(1, thread_name_prefix="trainer-helper",
+                                              initializer=_helper_thread_setup,
+                                              initargs=(torch.get_num_threads(),))
 
     def update(self, batch: Batch) -> dict[str, Any]:
-        """One mini-batch update; returns `train_step`'s loss, q_mean and grad_norm (and the
-        TD errors of a prioritized batch)."""
+        """One mini-batch update on `batch`, in this thread alone; returns `train_step`'s
+        loss, q_mean and grad_norm (and the TD errors of a prioritized batch)."""
+        return self._train(self._prepare(lambda: batch, ahead=False), None)
+
+    def step(self, sample: Callable[[], Batch]) -> tuple[Batch, dict[str, Any]]:
+        """One update on the next batch `sample` draws: that batch and `update`'s result.
+
+        With the pipeline, the batch was drawn during the update before, and the one after
+        is drawn (by `sample`, in the helper thread) during this one."""
+        if self._helper is None:
+            batch = sample()
+            return batch, self.update(batch)
+        ready = self._ahead.result() if self._ahead is not None else self._prepare(sample)
+        online_next: Future[torch.Tensor] | None = None
+        if self._forwards_alongside and self.cfg.double_dqn:  # first: the update waits for it
+            online_next = self._helper.submit(self._forward, self.online, ready.tensors.next_obs)
+        self._ahead = self._helper.submit(self._prepare, sample)
+
+        def next_q() -> NextQ:
+            target_q = ready.next_q_target
+            if target_q is None or ready.target_version != self._target_version:
+                target_q = next_q_values(self.target, ready.tensors.next_obs)
+            return target_q, None if online_next is None else online_next.result()
+
+        return ready.batch, self._train(ready, next_q if self._forwards_alongside else None)
+
+    def close(self) -> None:
+        """Stop the helper thread (after the batch it is drawing)."""
+        if self._helper is not None:
+            self._helper.shutdown(wait=True, cancel_futures=True)
+
+    def _prepare(self, sample: Callable[[], Batch], ahead: bool = True) -> _Ready:
+        """The next batch, augmented and on the device; drawn ahead with forwards alongside,
+        also the target network's Q-values of its s' and the target's version they are of."""
+        drawn = batch = sample()
         if self.cfg.augment_shift:  # DrQ: obs and next_obs shifted apart
             batch = batch._replace(
                 obs=random_shift(batch.obs, self.cfg.augment_shift, self._rng),
                 next_obs=random_shift(batch.next_obs, self.cfg.augment_shift, self._rng))
         tensors = batch.to_torch(self.device)
-        with self.lock, torch.autocast(self.device.type, dtype=self._autocast_dtype,
-                                       enabled=self._autocast_dtype is not None):
-            out = train_step(self.online, self.target, self.optimizer, tensors, self.cfg,
-                             self.scaler)
+        if not (ahead and self._forwards_alongside):
+            return _Ready(drawn, tensors, None, -1)
+        with self._target_lock:
+            return _Ready(drawn, tensors, self._forward(self.target, tensors.next_obs),
+                          self._target_version)
+
+    def _forward(self, net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+        with self._precision():
+            return next_q_values(net, x)
+
+    def _train(self, ready: _Ready, next_q: Callable[[], NextQ] | None) -> dict[str, Any]:
+        with self.lock, self._precision():
+            out = train_step(self.online, self.target, self.optimizer, ready.tensors, self.cfg,
+                             self.scaler, next_q)
             self.updates += 1
         self.loss, self.q_mean = out["loss"], out["q_mean"]
         return out
+
+    @contextlib.contextmanager
+    def _precision(self) -> Iterator[None]:
+        """Autocast to the trainer's precision (a per-thread setting)."""
+        with torch.autocast(self.device.type, dtype=self._autocast_dtype,
+                            enabled=self._autocast_dtype is not None):
+            yield
 
     def set_lr(self, lr: float) -> None:
         """The learning rate of the updates from now on."""
@@ -141,9 +217,10 @@ class Trainer:
         syncs = env_steps // self.cfg.target_every
         if syncs <= self.target_syncs:
             return False
-        with self.lock:
+        with self.lock, self._target_lock:
             self.target.load_state_dict(self.online.state_dict())
             self.target_syncs = syncs
+            self._target_version += 1
         return True
 
     def weights(self) -> dict[str, np.ndarray]:
@@ -164,14 +241,32 @@ class Trainer:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Raises `RuntimeError`, `ValueError` or `KeyError` when `state` does not fit."""
-        with self.lock:
+        with self.lock, self._target_lock:
             self.online.load_state_dict(state["online"])
             self.target.load_state_dict(state["target"])
+            self._target_version += 1
             self.optimizer.load_state_dict(state["optimizer"])
             if self.scaler.is_enabled() and "scaler" in state:
                 self.scaler.load_state_dict(state["scaler"])
             self.updates = int(state.get("updates", 0))
             self.target_syncs = int(state.get("target_syncs", 0))
+
+
+class _Ready(NamedTuple):
+    """A batch ready to train on: as drawn (its replay indices), and augmented on the device;
+    the target network's Q-values of its s' if computed ahead, from `target_version`."""
+
+    batch: Batch
+    tensors: TorchBatch
+    next_q_target: torch.Tensor | None
+    target_version: int
+
+
+def _helper_thread_setup(threads: int) -> None:
+    """The helper thread computes as the learner's thread does: intra-op threads and
+    denormals flushed to zero are per-thread settings (see learner.main)."""
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
 
 
 def _copy(x: Any) -> Any:

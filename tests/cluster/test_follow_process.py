@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 from support.evaluations import announce, evaluated
+from support.procs import niceness_in_group
 from support.waits import read_json, unique_namespace, wait_for
 
 from common.protocol import routes, wire
@@ -49,20 +50,6 @@ def test_follow_process_over_zenoh(processes, smoke_run_dir, tmp_path):
     data = read_json(run / "eval" / report.REPORT_JSON)
     assert data["checkpoint"] == str(path.resolve()) and data["flights"] == 6
     assert "flights-000003.pt" in processes.output(proc)  # the final table
-
-
-def niceness_in_group(pgid: int) -> dict[int, int]:
-    """pid -> nice value of each process in the process group `pgid` (from /proc)."""
-    found = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[2]) == pgid:  # fields after "(comm)": state ppid pgrp ... nice
-                found[int(entry.name)] = int(fields[16])
-    return found
 
 
 @pytest.mark.slow

@@ -11,10 +11,11 @@ import sys
 from pathlib import Path
 
 import pytest
-from support.procs import processes_mentioning
+from support.procs import command_line, niceness, processes_mentioning
 from support.waits import read_json, wait_for
 
 from common.protocol import checkpoint as ckpt
+from deploy.cluster import ACTOR_NICE, EVALUATOR_NICE
 
 pytestmark = pytest.mark.slow
 
@@ -79,6 +80,7 @@ def test_ctrl_c_stops_every_process_and_keeps_the_checkpoint(tmp_path):
     try:
         wait_for(lambda: (s := read_json(run_dir / "learner_stats.json")) and s["env_steps"] > 0,
                  120, "training under way")
+        priorities = role_niceness(run_dir)
         up.send_signal(signal.SIGINT)  # what Ctrl-C sends
         out, _ = up.communicate(timeout=90)
     finally:
@@ -89,6 +91,25 @@ def test_ctrl_c_stops_every_process_and_keeps_the_checkpoint(tmp_path):
             os.kill(pid, 9)
     assert up.returncode == 130, out[-3000:]
     assert leftovers == []
+    # the learner's updates go first, then the paced actors, then the following evaluator
+    assert priorities == {"learner": 0, "actors": ACTOR_NICE, "evaluator": EVALUATOR_NICE}
     assert "interrupted" in out
     # the learner wrote its checkpoint on the way out
     assert ckpt.list_checkpoints(run_dir)
+
+
+def role_niceness(run_dir: Path) -> dict[str, int]:
+    """The nice value of each role `quadnav up` runs for `run_dir` (one value per role)."""
+    learner = [pid for pid in processes_mentioning(str(run_dir))
+               if "learner.main" in command_line(pid)]
+    assert len(learner) == 1, learner
+    namespace = command_line(learner[0]).split("--namespace ")[1].split()[0]
+    found: dict[str, set[int]] = {}
+    for pid in processes_mentioning(f"--namespace {namespace}"):
+        args = command_line(pid)
+        role = next((r for m, r in (("learner.main", "learner"), ("actors.main", "actors"),
+                                    ("evaluator.main", "evaluator")) if m in args), None)
+        if role is not None:
+            found.setdefault(role, set()).add(niceness(pid))
+    assert all(len(values) == 1 for values in found.values()), found
+    return {role: values.pop() for role, values in found.items()}

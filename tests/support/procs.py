@@ -17,16 +17,43 @@ BIN = Path(sys.executable).parent
 
 def processes_mentioning(text: str) -> list[int]:
     """Pids of live processes whose command line contains `text` (this test's run dir)."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit() and int(entry.name) != os.getpid():
-            try:
-                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if text in cmdline:
-                found.append(int(entry.name))
+    return [pid for pid in _pids() if pid != os.getpid() and text in command_line(pid)]
+
+
+def command_line(pid: int) -> str:
+    """The process's arguments joined by spaces ("" once it has gone)."""
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def niceness(pid: int) -> int | None:
+    """The process's nice value (None once it has gone)."""
+    stat = _stat(pid)
+    return None if stat is None else int(stat[16])
+
+
+def niceness_in_group(pgid: int) -> dict[int, int]:
+    """pid -> nice value of each live process in the process group `pgid`."""
+    found = {}
+    for pid in _pids():
+        stat = _stat(pid)
+        if stat is not None and int(stat[2]) == pgid:
+            found[pid] = int(stat[16])
     return found
+
+
+def _pids() -> list[int]:
+    return [int(entry.name) for entry in Path("/proc").iterdir() if entry.name.isdigit()]
+
+
+def _stat(pid: int) -> list[str] | None:
+    """/proc/PID/stat's fields after "(comm)": state ppid pgrp ... (nice is [16])."""
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
 
 
 class Processes:

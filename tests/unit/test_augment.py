@@ -43,7 +43,7 @@ def test_the_trainer_shifts_obs_and_next_obs_apart_only_when_asked(monkeypatch) 
                   dones=np.zeros(8, np.float32), discounts=np.full(8, 0.99, np.float32))
     seen = []
 
-    def record(online, target, optimizer, tensors, cfg, scaler):
+    def record(online, target, optimizer, tensors, cfg, scaler, next_q):
         seen.append(tensors)
         return {"loss": 0.0, "q_mean": 0.0, "grad_norm": 0.0}
 

@@ -1,8 +1,10 @@
-"""Where and how the learner computes: devices, mixed precision, prefetched batches. Every
+"""Where and how the learner computes: devices, mixed precision, the pipeline. Every
 path runs on the CPU here (float16 with its gradient scaler included, which CUDA uses); the
 CUDA tests run where a GPU is."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from support.waits import wait_for
 from common.config import load_config
 from common.network import resolve_device
 from learner import trainer as trainer_module
-from learner.replay import Batch, Prefetcher
+from learner.replay import Batch
 from learner.trainer import Trainer, resolve_precision
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
@@ -81,19 +83,53 @@ def test_mixed_precision_trains_in_float32_state_and_checkpoints_anywhere(cfg, p
     assert np.array_equal(other.weights()["fc1.weight"], mixed.weights()["fc1.weight"])
 
 
-def test_prefetched_batches_are_drawn_one_ahead():
-    drawn: list[int] = []
-
-    def sample() -> int:
+def batches_drawn(drawn: list[int]):
+    """A `sample` function over `a_batch(seed=0)`, `a_batch(seed=1)`, ... noting each draw."""
+    def sample() -> Batch:
         drawn.append(len(drawn))
-        return drawn[-1]
+        return a_batch(seed=drawn[-1])
+    return sample
 
-    batches = Prefetcher(sample)
+
+def test_the_pipelined_trainer_makes_the_serial_updates(cfg):
+    """The helper thread computes the Q-values of s' alongside the update, and the next batch
+    ahead: the weights come out the same, bit for bit, with DrQ's random shift (its draws in
+    the same order) and a target copy in the middle (the Q-values computed ahead from the old
+    target are computed again)."""
+    cfg = dataclasses.replace(cfg, augment_shift=4)
+    weights, batches = {}, {}
+    for pipeline in (False, True):
+        trainer, drawn = Trainer(cfg, seed=3, pipeline=pipeline), []
+        sample = batches_drawn(drawn)
+        try:
+            steps = []
+            for i in range(6):
+                steps.append(trainer.step(sample))
+                if i == 2:
+                    assert trainer.sync_target(cfg.target_every)
+        finally:
+            trainer.close()
+        assert trainer.updates == 6
+        weights[pipeline] = trainer.weights()
+        batches[pipeline] = [batch.rewards for batch, _ in steps]
+        losses = [out["loss"] for _, out in steps]
+        assert all(np.isfinite(losses))
+    assert all(np.array_equal(weights[True][k], weights[False][k]) for k in weights[False])
+    for serial, pipelined in zip(batches[False], batches[True], strict=True):
+        assert np.array_equal(serial, pipelined)  # the batches as drawn, in order
+
+
+def test_the_pipeline_draws_the_next_batch_during_an_update(cfg):
+    trainer, drawn = Trainer(cfg, pipeline=True), []
     try:
-        assert [batches.next() for _ in range(3)] == [0, 1, 2]
-        wait_for(lambda: len(drawn) == 4, 10, "the next batch drawn ahead")
+        batch, _ = trainer.step(batches_drawn(drawn))
+        assert np.array_equal(batch.rewards, a_batch(seed=0).rewards)
+        wait_for(lambda: len(drawn) == 2, 10, "the next batch drawn ahead")
+        batch, _ = trainer.step(batches_drawn(drawn))
+        assert np.array_equal(batch.rewards, a_batch(seed=1).rewards)
     finally:
-        batches.close()
+        trainer.close()
+    assert len(drawn) == 3
 
 
 @CUDA
@@ -104,5 +140,13 @@ def test_a_learner_update_on_cuda_matches_the_cpu(cfg):
         cpu.update(a_batch(seed=i))
     np.testing.assert_allclose(gpu.weights()["fc2.bias"], cpu.weights()["fc2.bias"],
                                rtol=1e-3, atol=1e-4)
+    fed, sample = Trainer(cfg, seed=0, device="cuda", pipeline=True), batches_drawn([])
+    try:  # batches drawn ahead
+        for _ in range(2):
+            fed.step(sample)
+    finally:
+        fed.close()
+    np.testing.assert_allclose(fed.weights()["fc2.bias"], gpu.weights()["fc2.bias"],
+                               rtol=1e-5, atol=1e-6)
     assert Trainer(cfg, device="cuda", precision=resolve_precision(
         "auto", torch.device("cuda"), cfg)).update(a_batch())["loss"] > 0
