@@ -159,6 +159,8 @@ def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray], *,
 
 
 DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+"""The learner's `--precision` choices (`learner.trainer.resolve_precision`)."""
 
 
 def resolve_device(name: str) -> torch.device:

@@ -23,7 +23,7 @@ from pathlib import Path
 from common.cli import add_network_args, positive_int
 from common.config import preset_names
 from common.protocol import routes
-from deploy import router, sweep
+from deploy import cluster, router, sweep
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 """Where `quadnav serve` listens when no endpoint is given."""
@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="evaluator worker processes (default 1: the actors need the cores)")
     u.add_argument("--namespace", default=None,
                    help="Zenoh key prefix (default: unique per run)")
+    cluster.add_precision_arg(u)
     u.add_argument("--router", action="store_true",
                    help="start a Zenoh router and make every process its client (a weights "
                         "version leaves the learner once, whatever the number of actors), "
@@ -89,10 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         routes.check_namespace(namespace)
     except ValueError as e:
         parser.error(str(e))
-    from deploy.cluster import up
-
-    return up(run_dir, args.preset, args.actors, args.eval_flights, args.eval_workers,
-              namespace, config=args.config, seed=args.seed, router=args.router)
+    return cluster.up(run_dir, args.preset, args.actors, args.eval_flights, args.eval_workers,
+                      namespace, config=args.config, seed=args.seed, router=args.router,
+                      precision=args.precision)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ writes its checkpoint) and prints what was evaluated so far.
 
 from __future__ import annotations
 
+import argparse
 import json
 import signal
 import subprocess
@@ -24,6 +25,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from common.config import load_config
+from common.network import PRECISIONS
 from common.protocol import checkpoint as ckpt
 from common.runtime import free_port, stop_processes
 from evaluator.metrics import Evaluation
@@ -45,6 +47,13 @@ FINAL_EVAL_TIMEOUT_S = 900.0
 """How long to wait for the evaluation of the final checkpoint once training is done."""
 
 
+def add_precision_arg(parser: argparse.ArgumentParser) -> None:
+    """The learner's `--precision`, for the commands that start one."""
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
+                        help="the learner's (learner --precision; default auto: bfloat16 "
+                             "where the CPU has it and it is faster)")
+
+
 @dataclass
 class Cluster:
     run_dir: Path
@@ -56,6 +65,8 @@ class Cluster:
     config: Path | None = None
     seed: int = 0
     router: bool = False
+    precision: str = "auto"
+    """The learner's `--precision`."""
     follow: bool = True
     """Run the following evaluator (off: every core trains; `quadnav sweep` tests later)."""
     port: int = 0
@@ -78,7 +89,7 @@ class Cluster:
         common = ["--preset", self.preset, "--namespace", self.namespace,
                   *(["--config", str(self.config)] if self.config else [])]
         self._spawn("learner", "learner.main", "--run-dir", str(self.run_dir), *learner_net,
-                    "--seed", str(self.seed), *common)
+                    "--seed", str(self.seed), "--precision", self.precision, *common)
         for i in range(self.actors):
             self._spawn(f"actor-{i}", "actors.main", "--id", str(i), "--seed", str(self.seed),
                         "--nice", str(ACTOR_NICE), *client, *common)
@@ -128,7 +139,7 @@ class Cluster:
 
 def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers: int,
        namespace: str, config: Path | None = None, seed: int = 0,
-       router: bool = False, follow: bool = True) -> int:
+       router: bool = False, follow: bool = True, precision: str = "auto") -> int:
     try:
         cfg = load_config(preset, config)
     except ValueError as e:
@@ -136,7 +147,8 @@ def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers:
         return 2
     run_dir.mkdir(parents=True, exist_ok=True)
     cluster = Cluster(run_dir, preset, actors, eval_flights, eval_workers, namespace,
-                      config=config, seed=seed, router=router, follow=follow)
+                      config=config, seed=seed, router=router, follow=follow,
+                      precision=precision)
     extra = f" + {config}" if config else ""
     print(f"quadnav up: {'router + ' if router else ''}learner + {actors} actors"
           f"{' + evaluator' if follow else ''}, "

@@ -30,6 +30,7 @@ from common.cli import positive_int
 from common.config import load_config, preset_names
 from common.protocol import checkpoint as ckpt
 from common.sim.scene import SPLITS
+from deploy import cluster
 from evaluator.intervals import bootstrap, median_index
 from evaluator.metrics import Evaluation
 from evaluator.report import load_evaluations, markdown_table
@@ -49,6 +50,7 @@ class SweepSpec:
     splits: tuple[str, ...] = ("test", "test-hard")
     workers: int = 2
     actors: int = 2
+    precision: str = "auto"
 
 
 def add_sweep_args(parser: argparse.ArgumentParser) -> None:
@@ -67,6 +69,7 @@ def add_sweep_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int, default=2,
                         help="evaluator worker processes (default 2)")
     parser.add_argument("--actors", type=positive_int, default=2, help="actors per run (default 2)")
+    cluster.add_precision_arg(parser)
 
 
 def _seeds(text: str) -> list[int]:
@@ -99,11 +102,10 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
     record_file = run / TRAINED
     if record_file.is_file():
         return json.loads(record_file.read_text())
-    from deploy.cluster import up
-
     began = time.monotonic()
-    code = up(run, spec.preset, spec.actors, 100, 1, f"sweep-{time.strftime('%H%M%S')}-s{seed}",
-              config=spec.config, seed=seed, follow=False)
+    namespace = f"sweep-{time.strftime('%H%M%S')}-s{seed}"
+    code = cluster.up(run, spec.preset, spec.actors, 100, 1, namespace, config=spec.config,
+                      seed=seed, follow=False, precision=spec.precision)
     if code != 0:
         raise RuntimeError(f"seed {seed}: training failed (exit {code}); see {run / 'logs'}")
     final = ckpt.list_checkpoints(run)[-1]
@@ -145,7 +147,7 @@ def summarise(spec: SweepSpec, records: list[dict[str, Any]],
                                 "iqm": middle.value, "iqm_ci95": [middle.low, middle.high]}
     return {
         "preset": spec.preset, "config": str(spec.config) if spec.config else None,
-        "flights": spec.flights, "splits": list(spec.splits),
+        "flights": spec.flights, "splits": list(spec.splits), "precision": spec.precision,
         "config_fields": load_config(spec.preset, spec.config).to_dict(),
         "seeds": [{**r, **{split: {k: getattr(evaluations[split][i], k)
                                    for k in (*RATES, "reward_per_step_mean")}
@@ -211,7 +213,8 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
 
 def main(args: argparse.Namespace) -> int:
     spec = SweepSpec(args.preset, args.seeds, args.out, args.config, args.flights,
-                     tuple(args.splits or ("test", "test-hard")), args.workers, args.actors)
+                     tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
+                     args.precision)
     try:
         load_config(spec.preset, spec.config)
     except ValueError as e:

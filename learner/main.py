@@ -16,11 +16,10 @@ import torch
 
 from common import cli
 from common.contracts import run_role
-from common.network import DEVICES, resolve_device
+from common.network import DEVICES, PRECISIONS, resolve_device
 from common.protocol.checkpoint import CheckpointError
 from common.runtime import DirectoryInUse
 from learner.service import Learner
-from learner.trainer import PRECISIONS
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

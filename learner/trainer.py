@@ -43,14 +43,13 @@ import numpy as np
 import torch
 
 from common.config import TrainConfig
-from common.network import QNetwork, named_arrays
+from common.network import PRECISIONS, QNetwork, named_arrays
 from learner.augment import random_shift
 from learner.losses import NextQ, next_q_values, train_step
 from learner.replay import Batch, TorchBatch
 
 log = logging.getLogger("quadnav.learner")
 
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 AUTO_GAIN = 1.15
 """On a CPU, "auto" takes bfloat16 only if an update is at least this many times faster."""
 

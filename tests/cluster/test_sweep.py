@@ -33,12 +33,15 @@ def sweep(out: Path, *extra: str) -> subprocess.CompletedProcess:
 
 def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
     out = tmp_path / "sweep"
-    done = sweep(out)
+    done = sweep(out, "--precision", "fp32")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     summary = json.loads((out / "sweep.json").read_text())
     assert [s["seed"] for s in summary["seeds"]] == [0, 1]
     assert summary["config_fields"]["hard_fraction"] == 0.5
+    assert summary["precision"] == "fp32"
     for seed in summary["seeds"]:
+        log = (out / f"seed-{seed['seed']}" / "logs" / "learner.log").read_text()
+        assert "training on cpu in fp32" in log  # the learner was told
         assert seed["flights"] >= 6 and seed["env_steps"] > 0 and seed["train_s"] > 0
         assert isinstance(seed["updates"], int)
         assert Path(seed["checkpoint"]).parent == out / f"seed-{seed['seed']}" / "checkpoints"
@@ -60,7 +63,7 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
     # again: nothing is trained or flown again, the same summary comes out
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()
               and p.name != "sweep.json" and p.name != "sweep.md"}
-    again = sweep(out)
+    again = sweep(out, "--precision", "fp32")
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert json.loads((out / "sweep.json").read_text()) == summary
