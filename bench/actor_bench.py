@@ -35,6 +35,7 @@ def run(quick: bool = False) -> dict[str, float | str]:
     actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="b", max_episodes=episodes)
     try:
         actor.start()
+        torch.manual_seed(0)  # the same random network, so the same flights, in every run
         sink.publish(routes.WEIGHTS.key("b"), wire.encode(wire.Weights(
             version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=0.1)))
         start = time.perf_counter()

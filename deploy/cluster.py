@@ -187,11 +187,12 @@ def _watch_training(cluster: Cluster, flights: int) -> int:
             stats = cluster.stats()
             if stats:
                 bar.n = min(stats["flights"], flights)
-                evaluations = cluster.evaluations()
-                collision = evaluations[-1].collision_rate if evaluations else None
-                bar.set_postfix_str(
-                    f"{stats['env_steps_per_s']:.0f} env steps/s, {stats['updates']} updates, "
-                    f"collision {'-' if collision is None else f'{collision:.0%}'}")
+                postfix = f"{stats['env_steps_per_s']:.0f} env steps/s, {stats['updates']} updates"
+                if cluster.follow:  # the latest checkpoint's test collisions
+                    evaluations = cluster.evaluations()
+                    postfix += (", collision " + (f"{evaluations[-1].collision_rate:.0%}"
+                                                  if evaluations else "-"))
+                bar.set_postfix_str(postfix)
                 bar.refresh()
             time.sleep(1.0)
         bar.n = min((cluster.stats() or {}).get("flights", bar.n), flights)

@@ -9,6 +9,11 @@ train), and takes its own time. Then `evaluator --ckpt` tests its final checkpoi
 A seed already trained, or already tested, is not run again, so an interrupted sweep goes
 on where it stopped.
 
+With `--select N`, each seed's checkpoint is chosen before any test flight: every checkpoint
+of the run flies N validation flights on the training split (OUT/seed-N/eval-validation,
+flights seeded apart from the tests'), and the one with the most successes is tested (ties:
+fewer collisions, then the later one). Without it, the final checkpoint is tested.
+
 Writes OUT/sweep.json and OUT/sweep.md: each seed's training time and rates, and over the
 seeds each rate's mean with its 95 % bootstrap interval and its interquartile mean
 (`evaluator.intervals`). The median seed, by collision rate on the first split, is named:
@@ -51,6 +56,13 @@ class SweepSpec:
     workers: int = 2
     actors: int = 2
     precision: str = "auto"
+    select: int = 0
+    """Validation flights per checkpoint to choose each seed's by; 0: test the final one."""
+
+
+VALIDATION_SPLIT = "train"
+VALIDATION_SEED = 1
+"""The validation flights' seed: flight i is seeded from (1, i), the tests' from (0, i)."""
 
 
 def add_sweep_args(parser: argparse.ArgumentParser) -> None:
@@ -70,6 +82,10 @@ def add_sweep_args(parser: argparse.ArgumentParser) -> None:
                         help="evaluator worker processes (default 2)")
     parser.add_argument("--actors", type=positive_int, default=2, help="actors per run (default 2)")
     cluster.add_precision_arg(parser)
+    parser.add_argument("--select", type=positive_int, default=None, metavar="N",
+                        help="choose each seed's checkpoint by N validation flights of each "
+                             "on the training split (the most successes) instead of "
+                             "testing the final one")
 
 
 def _seeds(text: str) -> list[int]:
@@ -118,17 +134,36 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
 
 
 def test(spec: SweepSpec, seed: int, checkpoint: Path, split: str) -> Evaluation:
-    """The final checkpoint's evaluation on `split` (flown unless it is there already)."""
-    out = eval_dir(spec, seed, split)
+    """The checkpoint's evaluation on `split` (flown unless it is there already)."""
+    return _evaluation(spec, seed, checkpoint, eval_dir(spec, seed, split), split,
+                       spec.flights, 0)
+
+
+def select(spec: SweepSpec, seed: int, record: dict[str, Any]) -> tuple[Path, list[Evaluation]]:
+    """The checkpoint of seed `seed` to test, and the validation evaluations it was chosen by
+    (none without `spec.select`: the final checkpoint)."""
+    if not spec.select:
+        return Path(record["checkpoint"]), []
+    out = seed_dir(spec, seed) / "eval-validation"
+    validated = [_evaluation(spec, seed, path, out, VALIDATION_SPLIT, spec.select,
+                             VALIDATION_SEED)
+                 for path in ckpt.list_checkpoints(seed_dir(spec, seed))]
+    best = max(validated, key=lambda e: (e.success_rate, -e.collision_rate, e.flights_trained))
+    return Path(best.checkpoint), validated
+
+
+def _evaluation(spec: SweepSpec, seed: int, checkpoint: Path, out: Path, split: str,
+                flights: int, flight_seed: int) -> Evaluation:
     want = str(checkpoint.resolve())
     found = [e for e in load_evaluations(out) if e.checkpoint == want]
     if not found:
         subprocess.run([sys.executable, "-m", "evaluator.main", "--ckpt", str(checkpoint),
-                        "--flights", str(spec.flights), "--workers", str(spec.workers),
-                        "--split", split, "--out", str(out)], check=True)
+                        "--flights", str(flights), "--workers", str(spec.workers),
+                        "--split", split, "--seed", str(flight_seed), "--out", str(out)],
+                       check=True)
         found = [e for e in load_evaluations(out) if e.checkpoint == want]
-    if not found or found[0].flights != spec.flights:
-        raise RuntimeError(f"seed {seed}: no {spec.flights}-flight evaluation in {out}")
+    if not found or (found[0].flights, found[0].seed) != (flights, flight_seed):
+        raise RuntimeError(f"seed {seed}: no {flights}-flight evaluation in {out}")
     return found[0]
 
 
@@ -156,6 +191,8 @@ def summarise(spec: SweepSpec, records: list[dict[str, Any]],
         "over_seeds": over,
         "median_seed": records[median]["seed"],
         "median_rule": f"median collision rate on the {first} split",
+        "selection": (f"the most successes in {spec.select} validation flights on the "
+                      f"{VALIDATION_SPLIT} split" if spec.select else "the final checkpoint"),
     }
 
 
@@ -166,15 +203,16 @@ def markdown(summary: dict[str, Any]) -> str:
              + (f" + {summary['config']}" if summary["config"] else ""),
              "",
              f"{len(summary['seeds'])} seed{'s' if len(summary['seeds']) > 1 else ''}; "
-             "each final checkpoint tested on "
+             f"each seed's checkpoint ({summary['selection']}) tested on "
              f"{summary['flights']} flights of each split. Median seed "
              f"({summary['median_rule']}): **{summary['median_seed']}**.", ""]
-    columns = ("seed", "training", "flights", "env steps", "updates",
+    columns = ("seed", "training", "flights", "tested", "env steps", "updates",
                *(f"{s} collision %" for s in splits), *(f"{s} success %" for s in splits))
     rows = []
     for r in summary["seeds"]:
         minutes, seconds = divmod(round(r["train_s"]), 60)
         rows.append((str(r["seed"]), f"{minutes} min {seconds:02d} s", str(r["flights"]),
+                     Path(r.get("tested", r["checkpoint"])).name,
                      f"{r['env_steps']:,}", f"{r['updates']:,}",
                      *(f"{r[s]['collision_rate'] * 100:.1f}" for s in splits),
                      *(f"{r[s]['success_rate'] * 100:.1f}" for s in splits)))
@@ -202,9 +240,14 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
     for n, seed in enumerate(spec.seeds, 1):
         print(f"sweep: seed {seed} ({n}/{len(spec.seeds)})", flush=True)
         record = train(spec, seed)
+        chosen, validated = select(spec, seed, record)
+        if validated:
+            record = {**record, "tested": str(chosen), "validation": [
+                {"checkpoint": e.checkpoint, "flights_trained": e.flights_trained,
+                 **{k: getattr(e, k) for k in RATES}} for e in validated]}
         records.append(record)
         for split in spec.splits:
-            evaluations[split].append(test(spec, seed, Path(record["checkpoint"]), split))
+            evaluations[split].append(test(spec, seed, chosen, split))
     summary = summarise(spec, records, evaluations)
     (spec.out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
     (spec.out / "sweep.md").write_text(markdown(summary))
@@ -214,7 +257,7 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
 def main(args: argparse.Namespace) -> int:
     spec = SweepSpec(args.preset, args.seeds, args.out, args.config, args.flights,
                      tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
-                     args.precision)
+                     args.precision, args.select or 0)
     try:
         load_config(spec.preset, spec.config)
     except ValueError as e:

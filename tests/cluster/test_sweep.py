@@ -15,15 +15,16 @@ from support.procs import processes_mentioning
 pytestmark = pytest.mark.slow
 
 
-def sweep(out: Path, *extra: str) -> subprocess.CompletedProcess:
+def sweep(out: Path, *extra: str, fields: str = "checkpoint_every = 6\nhard_fraction = 0.5\n"
+          "per_alpha = 0.6\n") -> subprocess.CompletedProcess:
     override = out.parent / "override.toml"
-    override.write_text("flights = 6\ncheckpoint_every = 6\nhard_fraction = 0.5\n"
-                        "per_alpha = 0.6\n")
+    override.write_text("flights = 6\n" + fields)
+    splits = [] if "--split" in extra else ["--split", "test", "--split", "test-hard"]
     try:
         return subprocess.run(
             [str(Path(sys.executable).parent / "quadnav"), "sweep", "--preset", "smoke",
-             "--config", str(override), "--seeds", "2", "--flights", "6", "--workers", "1",
-             "--split", "test", "--split", "test-hard", "--out", str(out), *extra],
+             "--config", str(override), "--flights", "6", "--workers", "1", "--out", str(out),
+             *splits, *(["--seeds", "2"] if "--seeds" not in extra else []), *extra],
             capture_output=True, text=True, timeout=400)
     finally:
         for pid in (leftovers := processes_mentioning(str(out))):
@@ -67,6 +68,26 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert json.loads((out / "sweep.json").read_text()) == summary
+
+
+def test_sweep_select_tests_the_checkpoint_with_the_most_validation_successes(tmp_path):
+    out = tmp_path / "sweep"
+    done = sweep(out, "--seeds", "1", "--split", "test", "--select", "4",
+                 fields="checkpoint_every = 3\n")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    (record,) = json.loads((out / "sweep.json").read_text())["seeds"]
+    saved = sorted(str(p.resolve()) for p in (out / "seed-0" / "checkpoints").glob("*.pt"))
+    validation = json.loads((out / "seed-0" / "eval-validation" / "report.json").read_text())
+    flown = validation["evaluations"]
+    assert sorted(e["checkpoint"] for e in flown) == saved and len(saved) >= 2
+    assert {(e["split"], e["seed"], e["flights"]) for e in flown} == {("train", 1, 4)}
+    best = max(flown, key=lambda e: (e["success_rate"], -e["collision_rate"],
+                                     e["flights_trained"]))
+    assert record["tested"] == best["checkpoint"]
+    (tested,) = json.loads((out / "seed-0" / "eval-test" / "report.json").read_text())[
+        "evaluations"]
+    assert (tested["checkpoint"], tested["seed"], tested["flights"]) == (best["checkpoint"], 0, 6)
+    assert "most successes in 4 validation flights" in (out / "sweep.md").read_text()
 
 
 def test_sweep_bad_input_is_one_line(tmp_path):
