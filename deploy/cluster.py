@@ -155,7 +155,10 @@ def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers:
           f"preset {preset!r}{extra} "
           f"({cfg.flights} training flights, seed {seed}), run directory {run_dir}")
     interrupted = False
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    # SIGINT and SIGTERM stop the cluster cleanly, even where SIGINT came ignored (a command
+    # started in the background, as the roles' own handlers do: `cli.stop_on_signals`)
+    previous = {sig: signal.signal(sig, signal.default_int_handler)
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     began = time.monotonic()
     try:
         cluster.start()
@@ -171,7 +174,8 @@ def up(run_dir: Path, preset: str, actors: int, eval_flights: int, eval_workers:
         print("\ninterrupted: stopping the cluster (the learner keeps its checkpoint)")
     finally:
         cluster.stop()
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if follow:
         _print_table(cluster, interrupted)
     return code
