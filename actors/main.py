@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 
 import torch
 
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.id is None:
         args.id = routes.new_actor_id()
     cli.setup_logging(args.log_level, f"actor-{args.id}")
-    cli.lower_priority(args.nice)
+    os.nice(args.nice)  # 0: unchanged
 
     def body() -> int:
         cfg = cli.train_config(args)

@@ -12,7 +12,6 @@ import argparse
 import atexit
 import contextlib
 import logging
-import os
 import signal
 import sys
 import threading
@@ -54,12 +53,6 @@ def non_negative_int(text: str) -> int:
 def nice_increment(text: str) -> int:
     """An argparse type: how much to lower a process's CPU priority (`nice`), 0 to 19."""
     return _checked(int(text), 0, 19)
-
-
-def lower_priority(increment: int) -> None:
-    """`nice` this process by `increment` (a no-op at 0); processes it starts inherit it."""
-    if increment:
-        os.nice(increment)
 
 
 def positive_float(text: str) -> float:

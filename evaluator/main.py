@@ -138,7 +138,7 @@ def checkpoint_files(path: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     cli.setup_logging(args.log_level, "evaluator")
-    cli.lower_priority(args.nice)  # before any worker starts: they inherit it
+    os.nice(args.nice)  # before any worker starts: they inherit it (0: unchanged)
 
     def body() -> int:
         if args.scene:

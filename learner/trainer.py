@@ -158,8 +158,8 @@ class Trainer:
         self._ahead = self._helper.submit(self._prepare, sample)
 
         def next_q() -> NextQ:
-            target_q = ready.next_q_target
-            if target_q is None or ready.target_version != self._target_version:
+            target_q = ready.next_q_target  # from the target of then (-1: none computed)
+            if ready.target_version != self._target_version:
                 target_q = next_q_values(self.target, ready.tensors.next_obs)
             return target_q, None if online_next is None else online_next.result()
 
