@@ -7,12 +7,18 @@ Seed N trains with `quadnav up` in OUT/seed-N, without the following evaluator (
 train), and takes its own time. Then `evaluator --ckpt` tests its final checkpoint on
 --flights flights of each --split (OUT/seed-N/eval-SPLIT): the same flights for every seed.
 A seed already trained, or already tested, is not run again, so an interrupted sweep goes
-on where it stopped.
+on where it stopped (with the same preset, configuration, precision and actors, or it stops
+with an error: the seeds of one sweep train alike).
 
 With `--select N`, each seed's checkpoint is chosen before any test flight: every checkpoint
 of the run flies N validation flights on the training split (OUT/seed-N/eval-validation,
 flights seeded apart from the tests'), and the one with the most successes is tested (ties:
 fewer collisions, then the later one). Without it, the final checkpoint is tested.
+
+With `--curves`, every checkpoint written each `checkpoint_every` flights is tested too, on
+the first split (the paper's protocol: Fig. 3 and Fig. 4 over training), and the sweep draws
+them with their mean and 95 % bootstrap band over the seeds (`evaluator.compare`):
+OUT/compare_collision.png and OUT/compare_reward_per_step.png.
 
 Writes OUT/sweep.json and OUT/sweep.md: each seed's training time and rates, and over the
 seeds each rate's mean with its 95 % bootstrap interval and its interquartile mean
@@ -36,6 +42,7 @@ from common.config import load_config, preset_names
 from common.protocol import checkpoint as ckpt
 from common.sim.scene import SPLITS
 from deploy import cluster
+from evaluator import compare
 from evaluator.intervals import bootstrap, median_index
 from evaluator.metrics import Evaluation
 from evaluator.report import load_evaluations, markdown_table
@@ -58,6 +65,8 @@ class SweepSpec:
     precision: str = "auto"
     select: int = 0
     """Validation flights per checkpoint to choose each seed's by; 0: test the final one."""
+    curves: bool = False
+    """Test every periodic checkpoint on the first split too, and draw the curves."""
 
 
 VALIDATION_SPLIT = "train"
@@ -86,6 +95,10 @@ def add_sweep_args(parser: argparse.ArgumentParser) -> None:
                         help="choose each seed's checkpoint by N validation flights of each "
                              "on the training split (the most successes) instead of "
                              "testing the final one")
+    parser.add_argument("--curves", action="store_true",
+                        help="also test every checkpoint written each checkpoint_every "
+                             "flights on the first split, and draw the curves over training "
+                             "with a band over the seeds")
 
 
 def _seeds(text: str) -> list[int]:
@@ -116,8 +129,14 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
     """Train seed `seed` (unless done before); its record from `TRAINED`."""
     run = seed_dir(spec, seed)
     record_file = run / TRAINED
+    inputs = trained_with(spec)
     if record_file.is_file():
-        return json.loads(record_file.read_text())
+        record = json.loads(record_file.read_text())
+        if record.get("trained_with", inputs) != inputs:
+            raise RuntimeError(f"seed {seed} in {spec.out} was trained with other inputs "
+                               f"({_differences(record['trained_with'], inputs)}); "
+                               "give a new --out, or the first run's options")
+        return record
     began = time.monotonic()
     namespace = f"sweep-{time.strftime('%H%M%S')}-s{seed}"
     code = cluster.up(run, spec.preset, spec.actors, 100, 1, namespace, config=spec.config,
@@ -128,9 +147,25 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
     counters = ckpt.load_checkpoint(final)["counters"]
     record = {"seed": seed, "train_s": round(time.monotonic() - began, 1),
               "checkpoint": str(final), "flights": int(counters["flights"]),
-              "env_steps": int(counters["env_steps"]), "updates": int(counters["updates"])}
+              "env_steps": int(counters["env_steps"]), "updates": int(counters["updates"]),
+              "trained_with": inputs}
     record_file.write_text(json.dumps(record, indent=1) + "\n")
     return record
+
+
+def trained_with(spec: SweepSpec) -> dict[str, Any]:
+    """What a seed's training depends on; a resumed sweep must give the same."""
+    return {"preset": spec.preset, "config_fields": load_config(spec.preset, spec.config).to_dict(),
+            "precision": spec.precision, "actors": spec.actors}
+
+
+def _differences(was: dict[str, Any], now: dict[str, Any]) -> str:
+    changed = [f"{key} {was.get(key)!r}, now {now[key]!r}" for key in now
+               if key != "config_fields" and was.get(key) != now[key]]
+    fields_was, fields_now = was.get("config_fields", {}), now["config_fields"]
+    changed += [f"{key} = {fields_was.get(key)!r}, now {fields_now[key]!r}"
+                for key in fields_now if fields_was.get(key) != fields_now[key]]
+    return "; ".join(changed)
 
 
 def test(spec: SweepSpec, seed: int, checkpoint: Path, split: str) -> Evaluation:
@@ -152,6 +187,16 @@ def select(spec: SweepSpec, seed: int, record: dict[str, Any]) -> tuple[Path, li
     return Path(best.checkpoint), validated
 
 
+def curve(spec: SweepSpec, seed: int) -> list[Evaluation]:
+    """Seed `seed`'s checkpoints of every `checkpoint_every` flights, tested on the first
+    split (in its report, so a tested checkpoint among them is flown once)."""
+    cfg, run, split = load_config(spec.preset, spec.config), seed_dir(spec, seed), spec.splits[0]
+    paths = [ckpt.checkpoint_path(run, flights)
+             for flights in range(cfg.checkpoint_every, cfg.flights + 1, cfg.checkpoint_every)]
+    return [_evaluation(spec, seed, path, eval_dir(spec, seed, split), split, spec.flights, 0)
+            for path in paths if path.is_file()]
+
+
 def _evaluation(spec: SweepSpec, seed: int, checkpoint: Path, out: Path, split: str,
                 flights: int, flight_seed: int) -> Evaluation:
     want = str(checkpoint.resolve())
@@ -168,8 +213,10 @@ def _evaluation(spec: SweepSpec, seed: int, checkpoint: Path, out: Path, split: 
 
 
 def summarise(spec: SweepSpec, records: list[dict[str, Any]],
-              evaluations: dict[str, list[Evaluation]]) -> dict[str, Any]:
-    """The sweep's figures: per seed, and over seeds (mean [95 % CI], IQM [95 % CI])."""
+              evaluations: dict[str, list[Evaluation]],
+              curves: list[list[Evaluation]] | None = None) -> dict[str, Any]:
+    """The sweep's figures: per seed, and over seeds (mean [95 % CI], IQM [95 % CI]); with
+    `curves`, over seeds at each checkpoint every seed has."""
     first = spec.splits[0]
     median = median_index([e.collision_rate for e in evaluations[first]])
     over: dict[str, Any] = {}
@@ -193,7 +240,18 @@ def summarise(spec: SweepSpec, records: list[dict[str, Any]],
         "median_rule": f"median collision rate on the {first} split",
         "selection": (f"the most successes in {spec.select} validation flights on the "
                       f"{VALIDATION_SPLIT} split" if spec.select else "the final checkpoint"),
+        **({"curves": _curve_figures(first, curves)} if curves else {}),
     }
+
+
+def _curve_figures(split: str, curves: list[list[Evaluation]]) -> dict[str, Any]:
+    points: dict[int, dict[str, Any]] = {}
+    for key in (*RATES, "reward_per_step_mean"):
+        for flights, values in compare.by_flights(curves, key, complete=True).items():
+            mean = bootstrap(values)
+            points.setdefault(flights, {"flights_trained": flights, "runs": len(values)})[
+                key] = {"mean": mean.value, "ci95": [mean.low, mean.high]}
+    return {"split": split, "points": list(points.values())}
 
 
 def markdown(summary: dict[str, Any]) -> str:
@@ -230,6 +288,17 @@ def markdown(summary: dict[str, Any]) -> str:
                          f"{f['iqm'] * scale:{fmt}} [{f['iqm_ci95'][0] * scale:{fmt}}, "
                          f"{f['iqm_ci95'][1] * scale:{fmt}}]"))
     lines += markdown_table(("split", "figure", "mean [95 % CI]", "IQM [95 % CI]"), rows)
+    if "curves" in summary:
+        curves = summary["curves"]
+        lines += ["", f"Over training, on the {curves['split']} split: mean [95 % bootstrap "
+                  "interval] over the seeds (compare_collision.png, compare_reward_per_step.png).",
+                  ""]
+        rows = [(str(c["flights_trained"]), str(c["runs"]),
+                 *(f"{c[k]['mean'] * 100:.1f} [{c[k]['ci95'][0] * 100:.1f}, "
+                   f"{c[k]['ci95'][1] * 100:.1f}]" for k in RATES[:2]),
+                 f"{c['reward_per_step_mean']['mean']:+.3f}") for c in curves["points"]]
+        lines += markdown_table(("training flights", "seeds", "collision %", "success %",
+                                 "reward/step"), rows)
     return "\n".join(lines) + "\n"
 
 
@@ -237,6 +306,7 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
     """Train and test every seed (what is not done yet), then write the summary."""
     spec.out.mkdir(parents=True, exist_ok=True)
     records, evaluations = [], {split: [] for split in spec.splits}
+    curves: list[list[Evaluation]] = []
     for n, seed in enumerate(spec.seeds, 1):
         print(f"sweep: seed {seed} ({n}/{len(spec.seeds)})", flush=True)
         record = train(spec, seed)
@@ -246,18 +316,24 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
                 {"checkpoint": e.checkpoint, "flights_trained": e.flights_trained,
                  **{k: getattr(e, k) for k in RATES}} for e in validated]}
         records.append(record)
+        if spec.curves:
+            curves.append(curve(spec, seed))
         for split in spec.splits:
             evaluations[split].append(test(spec, seed, chosen, split))
-    summary = summarise(spec, records, evaluations)
+    summary = summarise(spec, records, evaluations, curves)
     (spec.out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
     (spec.out / "sweep.md").write_text(markdown(summary))
+    if curves:
+        label = spec.preset + (f" + {spec.config.stem}" if spec.config else "")
+        series = {label: curves}
+        compare.plot(series, {}, compare.check_protocol(series), spec.out)
     return summary
 
 
 def main(args: argparse.Namespace) -> int:
     spec = SweepSpec(args.preset, args.seeds, args.out, args.config, args.flights,
                      tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
-                     args.precision, args.select or 0)
+                     args.precision, args.select or 0, args.curves)
     try:
         load_config(spec.preset, spec.config)
     except ValueError as e:

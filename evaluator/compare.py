@@ -7,7 +7,9 @@
 Each `--run LABEL=DIR` is an evaluator output directory (its `report.json`); several `--run`
 with the same label are training runs of one configuration (seeds): the table and the
 figures then show their mean and its 95 % bootstrap interval over the runs, as a band
-(`evaluator.intervals`). `--baseline LABEL=DIR` adds a horizontal line.
+(`evaluator.intervals`); a figure draws only the checkpoints every run of a label has (a
+run's extra final checkpoint, a flight past the others', is in the table alone).
+`--baseline LABEL=DIR` adds a horizontal line.
 Only evaluations with the same protocol (flights, split or scene, seed, ε) are compared; a
 mismatch is an error, not a silent mix. Writes `compare_collision.png` and
 `compare_reward_per_step.png` to `--out` and prints a Markdown table.
@@ -69,13 +71,15 @@ def check_protocol(*groups: Series) -> dict[str, Any]:
     return seen
 
 
-def by_flights(runs: list[list[Evaluation]], key: str) -> dict[int, list[float]]:
-    """training flights -> the value of `key` in each run that has that checkpoint."""
+def by_flights(runs: list[list[Evaluation]], key: str,
+               complete: bool = False) -> dict[int, list[float]]:
+    """training flights -> the value of `key` in each run that has that checkpoint; with
+    `complete`, only the training flights every run has a checkpoint of."""
     out: dict[int, list[float]] = defaultdict(list)
     for run in runs:
         for e in run:
             out[e.flights_trained].append(float(getattr(e, key)))
-    return dict(sorted(out.items()))
+    return {f: v for f, v in sorted(out.items()) if not complete or len(v) == len(runs)}
 
 
 COLUMNS = ("configuration", "flights trained", "runs", "collision %", "success %",
@@ -122,7 +126,7 @@ def plot(series: Series, baselines: Series, protocol: dict[str, Any],
              "reward per step (paper Fig. 4)", 1.0)):
         fig, ax = plt.subplots(figsize=(7.0, 4.4))
         for (label, runs), color in zip(series.items(), COLORS, strict=False):
-            values = by_flights(runs, key)
+            values = by_flights(runs, key, complete=True)  # a band of all the runs
             xs = list(values)
             means = [statistics.fmean(v) * scale for v in values.values()]
             ax.plot(xs, means, "o-", color=color, label=f"{label} ({len(runs)} run"

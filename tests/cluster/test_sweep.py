@@ -68,11 +68,17 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert json.loads((out / "sweep.json").read_text()) == summary
+    # a resume with other training inputs stops before training anything
+    other = sweep(out, "--precision", "bf16")
+    assert other.returncode == 1
+    assert "seed 0" in other.stderr and "precision 'fp32', now 'bf16'" in other.stderr
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
 
 
 def test_sweep_select_tests_the_checkpoint_with_the_most_validation_successes(tmp_path):
+    """... and `--curves` tests every periodic checkpoint too, and draws them."""
     out = tmp_path / "sweep"
-    done = sweep(out, "--seeds", "1", "--split", "test", "--select", "4",
+    done = sweep(out, "--seeds", "1", "--split", "test", "--select", "4", "--curves",
                  fields="checkpoint_every = 3\n")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     (record,) = json.loads((out / "sweep.json").read_text())["seeds"]
@@ -84,10 +90,21 @@ def test_sweep_select_tests_the_checkpoint_with_the_most_validation_successes(tm
     best = max(flown, key=lambda e: (e["success_rate"], -e["collision_rate"],
                                      e["flights_trained"]))
     assert record["tested"] == best["checkpoint"]
-    (tested,) = json.loads((out / "seed-0" / "eval-test" / "report.json").read_text())[
-        "evaluations"]
+    tests = json.loads((out / "seed-0" / "eval-test" / "report.json").read_text())["evaluations"]
+    by_name = {Path(e["checkpoint"]).name: e for e in tests}
+    tested = by_name[Path(best["checkpoint"]).name]
     assert (tested["checkpoint"], tested["seed"], tested["flights"]) == (best["checkpoint"], 0, 6)
+    assert record["test"]["collision_rate"] == tested["collision_rate"]
     assert "most successes in 4 validation flights" in (out / "sweep.md").read_text()
+    # the curves: the checkpoints of flights 3 and 6, each flown once, in the tests' report
+    assert {"flights-000003.pt", "flights-000006.pt"} <= set(by_name)
+    assert len(by_name) == len(tests) and {e["flights"] for e in tests} == {6}
+    points = json.loads((out / "sweep.json").read_text())["curves"]["points"]
+    assert [(c["flights_trained"], c["runs"]) for c in points] == [(3, 1), (6, 1)]
+    for c in points:
+        flown = by_name[f"flights-{c['flights_trained']:06d}.pt"]
+        assert c["collision_rate"]["mean"] == flown["collision_rate"]
+    assert (out / "compare_collision.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_sweep_bad_input_is_one_line(tmp_path):

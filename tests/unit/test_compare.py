@@ -52,3 +52,14 @@ def test_different_protocols_are_refused(tmp_path, capsys):
 def test_a_directory_without_a_report_is_an_error(tmp_path, capsys):
     assert compare.main(["--run", f"x={tmp_path}", "--out", str(tmp_path)]) == 2
     assert "no report.json" in capsys.readouterr().err
+
+
+def test_figures_draw_only_the_checkpoints_every_run_has():
+    """A run's final checkpoint a flight past the others' is a row of the table, not a
+    point of the band (whose interval would be over one run)."""
+    runs = [[evaluation(100, 0.5), evaluation(200, 0.2), evaluation(201, 0.1)],
+            [evaluation(100, 0.3), evaluation(200, 0.1)]]
+    assert compare.by_flights(runs, "collision_rate") == {100: [0.5, 0.3], 200: [0.2, 0.1],
+                                                          201: [0.1]}
+    assert compare.by_flights(runs, "collision_rate", complete=True) == {100: [0.5, 0.3],
+                                                                        200: [0.2, 0.1]}
