@@ -144,9 +144,10 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
     if code != 0:
         raise RuntimeError(f"seed {seed}: training failed (exit {code}); see {run / 'logs'}")
     final = ckpt.list_checkpoints(run)[-1]
-    counters = ckpt.load_checkpoint(final)["counters"]
+    saved = ckpt.load_checkpoint(final)
+    counters = saved["counters"]
     record = {"seed": seed, "train_s": round(time.monotonic() - began, 1),
-              "checkpoint": str(final), "flights": int(counters["flights"]),
+              "checkpoint": str(final), "flights": int(saved["flights"]),
               "env_steps": int(counters["env_steps"]), "updates": int(counters["updates"]),
               "trained_with": inputs}
     record_file.write_text(json.dumps(record, indent=1) + "\n")

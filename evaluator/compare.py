@@ -4,12 +4,16 @@
         --baseline navigator=eval/baseline-navigator --baseline untrained=eval/baseline-untrained \\
         --out docs/figures
 
-Each `--run LABEL=DIR` is an evaluator output directory (its `report.json`); several `--run`
-with the same label are training runs of one configuration (seeds): the table and the
-figures then show their mean and its 95 % bootstrap interval over the runs, as a band
+Each `--run LABEL=DIR` is an evaluator output directory (its `report.json`), or a `quadnav
+sweep` directory, whose seeds' evaluations on `--split` (OUT/seed-N/eval-SPLIT) are its runs;
+several `--run` with the same label are training runs of one configuration (seeds): the
+table and the figures then show their mean and its 95 % bootstrap interval over the runs, as
+a band
 (`evaluator.intervals`); a figure draws only the checkpoints every run of a label has (a
 run's extra final checkpoint, a flight past the others', is in the table alone).
-`--baseline LABEL=DIR` adds a horizontal line.
+`--baseline LABEL=DIR` adds a horizontal line. With several labels, a second table gives
+each label's mean collision and success rates minus the first label's, with the 95 %
+bootstrap interval of the difference (each label's runs resampled apart).
 Only evaluations with the same protocol (flights, split or scene, seed, ε) are compared; a
 mismatch is an error, not a silent mix. Writes `compare_collision.png` and
 `compare_reward_per_step.png` to `--out` and prints a Markdown table.
@@ -24,7 +28,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from evaluator.intervals import bootstrap
+from common.sim.scene import SPLITS
+from evaluator.intervals import bootstrap, bootstrap_difference
 from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
 from evaluator.report import load_evaluations, markdown_table
 
@@ -42,14 +47,24 @@ def _labelled(text: str) -> tuple[str, Path]:
     return label, Path(path)
 
 
-def load_series(pairs: list[tuple[str, Path]]) -> Series:
-    """label -> one list of evaluations (by training flights) per directory given."""
+def run_dirs(path: Path, split: str = "test") -> list[Path]:
+    """The evaluator output directories `path` stands for: itself, or, for a sweep's
+    directory, each seed's evaluation on `split` (in seed order)."""
+    if (path / "report.json").is_file():
+        return [path]
+    seeds = [d for d in path.glob(f"seed-*/eval-{split}") if d.parent.name[5:].isdigit()]
+    return sorted(seeds, key=lambda d: int(d.parent.name[5:])) or [path]
+
+
+def load_series(pairs: list[tuple[str, Path]], split: str = "test") -> Series:
+    """label -> one list of evaluations (by training flights) per run directory given."""
     series: Series = defaultdict(list)
-    for label, path in pairs:
-        evaluations = load_evaluations(path)
-        if not evaluations:
-            raise ValueError(f"{path}: no report.json with evaluations")
-        series[label].append(sorted(evaluations, key=lambda e: e.flights_trained))
+    for label, given in pairs:
+        for path in run_dirs(given, split):
+            evaluations = load_evaluations(path)
+            if not evaluations:
+                raise ValueError(f"{path}: no report.json with evaluations")
+            series[label].append(sorted(evaluations, key=lambda e: e.flights_trained))
     return dict(series)
 
 
@@ -108,6 +123,26 @@ def comparison_table(series: Series, baselines: Series) -> str:
     return "\n".join(markdown_table(COLUMNS, rows))
 
 
+def difference_table(series: Series) -> str:
+    """Each label after the first, minus the first: the difference of the mean collision and
+    success rates over runs, at each training-flights point both have every run of."""
+    (first, reference), *others = series.items()
+    rows = []
+    for label, runs in others:
+        for flights in by_flights(runs, "collision_rate", complete=True):
+            cells = []
+            for key in ("collision_rate", "success_rate"):
+                ours, theirs = (by_flights(r, key, complete=True).get(flights)
+                                for r in (runs, reference))
+                if theirs is None:
+                    break
+                cells.append(bootstrap_difference(ours, theirs).format(100.0, "+.1f"))
+            if len(cells) == 2:
+                rows.append((f"{label} − {first}", str(flights), *cells))
+    return "\n".join(markdown_table(("difference", "flights trained", "collision points",
+                                      "success points"), rows))
+
+
 def plot(series: Series, baselines: Series, protocol: dict[str, Any],
          out: Path) -> list[Path]:
     import matplotlib
@@ -164,15 +199,21 @@ def main(argv: list[str] | None = None) -> int:
                         metavar="LABEL=DIR", help="an evaluator output directory (repeatable)")
     parser.add_argument("--baseline", type=_labelled, action="append", default=[],
                         metavar="LABEL=DIR", help="a baseline's output directory (repeatable)")
+    parser.add_argument("--split", choices=SPLITS, default="test",
+                        help="a sweep directory's evaluations on this split (default test)")
     parser.add_argument("--out", type=Path, default=Path("."), help="where the PNGs go")
     args = parser.parse_args(argv)
     try:
-        series, baselines = load_series(args.run), load_series(args.baseline)
+        series = load_series(args.run, args.split)
+        baselines = load_series(args.baseline, args.split)
         protocol = check_protocol(series, baselines)
     except (OSError, ValueError) as e:
         print(f"compare: error: {e}", file=sys.stderr)
         return 2
     print(comparison_table(series, baselines))
+    if len(series) > 1:
+        print()
+        print(difference_table(series))
     for path in plot(series, baselines, protocol, args.out):
         print(f"wrote {path}")
     return 0

@@ -68,6 +68,20 @@ def bootstrap(values: Sequence[float], statistic: str = "mean", *,
     return Interval(value, float(low), float(high), int(x.size))
 
 
+def bootstrap_difference(a: Sequence[float], b: Sequence[float], *, seed: int = 0,
+                         resamples: int = RESAMPLES) -> Interval:
+    """mean(a) − mean(b) with the 95 % percentile-bootstrap interval of the difference, the
+    runs of `a` and of `b` resampled apart (two configurations' seeds are independent)."""
+    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if x.size == 0 or y.size == 0:
+        raise ValueError("no runs")
+    rng = np.random.default_rng(seed)
+    diffs = (x[rng.integers(0, x.size, (resamples, x.size))].mean(axis=1)
+             - y[rng.integers(0, y.size, (resamples, y.size))].mean(axis=1))
+    low, high = np.percentile(diffs, [2.5, 97.5])
+    return Interval(float(x.mean() - y.mean()), float(low), float(high), int(x.size + y.size))
+
+
 def median_index(values: Sequence[float]) -> int:
     """Index of the median run (the lower of the two middle ones for an even count; ties
     go to the earlier run)."""

@@ -9,7 +9,10 @@ target network (`learner.trainer`) and publishes weights (`learner.publisher`).
 
 Checkpoints (`learner.state`) are written every `checkpoint_every` training flights by the
 ingest thread, at the flight that completes them (so none is skipped however fast flights
-end), and once more by `close`. Stats and curves are `learner.stats`.
+end), and once more by `close`. A finished run's last checkpoint is the one of its `flights`,
+written by `close` only: the state training ended with, named by the flights the run trained
+for even when another actor's flight ended before the learner stopped (the ledger still
+counts that flight's transitions, which no update used). Stats and curves are `learner.stats`.
 
 The learner tracks which actors are alive (their liveliness tokens): every weights version
 carries their ids, which give each actor its rank and the cluster's size, and a join or a
@@ -178,19 +181,19 @@ class Learner:
         self._dir_lock.close()
 
     def _last_checkpoint(self) -> Path:
-        """The run's last checkpoint: written now, by the ingest thread (which owns the
-        replay and the ledger) while it runs; a finished run's, when resumed."""
+        """The run's last checkpoint, of its `flights`: written now, by the ingest thread
+        (which owns the replay and the ledger) while it runs; a finished run's, when
+        resumed."""
         if self.finished_before:
             return ckpt.list_checkpoints(self.run_dir)[-1]
         if not self._ingest_thread.is_alive():
-            return self.save_checkpoint(self.ledger.counters.flights)
+            return self.save_checkpoint(self.cfg.flights)
         saved: Future[Path] = Future()
         self._inbox.put(saved)
         return saved.result()
 
     def _announce_finished(self, last: Path) -> None:
-        c = self.ledger.counters
-        flights = c.flights
+        c, flights = self.ledger.counters, self.cfg.flights
         try:
             routes.FINISHED.publish(self.transport, self.ns, wire.RunFinished(
                 flights=flights, env_steps=c.env_steps, checkpoint=str(last.resolve())))
@@ -214,7 +217,7 @@ class Learner:
                 self._ingest_batch(msg)
             elif isinstance(msg, Future):  # `_last_checkpoint`
                 try:
-                    msg.set_result(self.save_checkpoint(self.ledger.counters.flights))
+                    msg.set_result(self.save_checkpoint(self.cfg.flights))
                 except BaseException as e:
                     msg.set_exception(e)
             else:
@@ -231,7 +234,7 @@ class Learner:
         if verdict.lost:
             self._log.warning(f"gap {actor}", "actor %d: %d transitions lost (got seq %d)",
                               actor, verdict.lost, batch.seq)
-        if verdict.milestone is not None and verdict.milestone <= self.cfg.flights:
+        if verdict.milestone is not None and verdict.milestone < self.cfg.flights:
             self.save_checkpoint(verdict.milestone)  # every checkpoint_every flights
         if not verdict.usable:
             self.replay.discard_episode(actor)

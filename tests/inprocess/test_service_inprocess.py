@@ -111,6 +111,31 @@ def test_learner_counts_gaps_and_rejects_bad_messages(tmp_path):
         sender.close()
 
 
+def test_a_finished_runs_last_checkpoint_is_that_of_its_flights(tmp_path):
+    """A flight that ends after the run's last one (another actor's) is counted, but the
+    run's last checkpoint is still named by its flights, written once, at the end."""
+    cfg = dataclasses.replace(load_config("smoke"), flights=2, checkpoint_every=1)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="f")
+    learner.start()
+    sender = InMemoryTransport(bus)
+    try:
+        for seq, actor in ((0, 1), (0, 2), (1, 1)):  # three one-step flights
+            flight = dataclasses.replace(_batch(n=1, seq=seq, actor=actor), episode=seq,
+                                         terminated=np.ones(1, bool))
+            sender.publish(routes.TRANSITIONS.key("f", actor), wire.encode(flight))
+        wait_for(lambda: learner.stats()["flights"] == 3, 10, "the three flights counted")
+        learner.run(threading.Event())  # done at once: 3 >= 2 flights
+        assert learner.finished
+        learner.close()
+    finally:
+        sender.close()
+    assert [p.name for p in ckpt.list_checkpoints(tmp_path)] == ["flights-000001.pt",
+                                                                 "flights-000002.pt"]
+    last = ckpt.load_checkpoint(ckpt.checkpoint_path(tmp_path, 2))
+    assert last["flights"] == 2 and last["counters"]["flights"] == 3
+
+
 @pytest.mark.parametrize("preset", ["paper", "improved", "quickstart", "smoke"])
 def test_presets_load(preset):
     cfg = load_config(preset)
