@@ -63,3 +63,20 @@ def test_figures_draw_only_the_checkpoints_every_run_has():
                                                           201: [0.1]}
     assert compare.by_flights(runs, "collision_rate", complete=True) == {100: [0.5, 0.3],
                                                                         200: [0.2, 0.1]}
+
+
+def test_a_sweep_directory_is_its_seeds_and_labels_are_compared_with_the_first(tmp_path,
+                                                                               capsys):
+    for seed, rate in ((0, 0.10), (1, 0.20), (10, 0.30)):
+        write_report(tmp_path / "sweep" / f"seed-{seed}" / "eval-test", [evaluation(300, rate)])
+    write_report(tmp_path / "sweep" / "seed-0" / "eval-test-hard", [evaluation(300, 0.9)])
+    assert compare.run_dirs(tmp_path / "sweep") == [
+        tmp_path / "sweep" / f"seed-{s}" / "eval-test" for s in (0, 1, 10)]
+    write_report(tmp_path / "other", [evaluation(300, 0.05)])
+    code = compare.main(["--run", f"sweep={tmp_path / 'sweep'}", "--run",
+                         f"other={tmp_path / 'other'}", "--out", str(tmp_path / "fig")])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "| sweep | 300 | 3 | 20.0 [10.0, 30.0] |" in out
+    # one run against three: the difference's interval is the three's resampled mean's
+    assert "| other − sweep | 300 | -15.0 [-25.0, -5.0] |" in out

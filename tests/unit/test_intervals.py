@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluator.intervals import Interval, bootstrap, iqm, median_index
+from evaluator.intervals import Interval, bootstrap, bootstrap_difference, iqm, median_index
 
 
 def test_iqm_is_the_mean_of_the_middle_half() -> None:
@@ -45,3 +45,12 @@ def test_median_run() -> None:
     assert median_index([0.1, 0.1, 0.1]) == 1  # ties: by order
     with pytest.raises(ValueError):
         median_index([])
+
+
+def test_bootstrap_difference_resamples_each_configuration_apart():
+    same = bootstrap_difference([0.2, 0.2, 0.2], [0.1, 0.1])
+    assert (same.value, same.low, same.high) == pytest.approx((0.1, 0.1, 0.1))
+    spread = bootstrap_difference([0.0, 1.0], [0.5])
+    assert spread.value == pytest.approx(0.0) and spread.low == -0.5 and spread.high == 0.5
+    with pytest.raises(ValueError):
+        bootstrap_difference([], [0.1])
