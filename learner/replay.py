@@ -55,6 +55,9 @@ class Batch(NamedTuple):
     """float32 (B,) importance weights of a prioritized draw (None: uniform, all 1)."""
     indices: np.ndarray | None = None
     """int64 (B,) the transitions' slots, for `ReplayBuffer.update_priorities`."""
+    stamps: np.ndarray | None = None
+    """int64 (B,) what each slot held when drawn (the transition's first frame's sequence
+    number), so `update_priorities` can tell a slot the ring has reused since."""
 
     def to_torch(self, device: torch.device | str = "cpu") -> TorchBatch:
         """The same fields as tensors on `device`; obs stay uint8 (the network scales them).
@@ -78,6 +81,7 @@ class TorchBatch(NamedTuple):
     discounts: torch.Tensor
     weights: torch.Tensor | None = None
     indices: torch.Tensor | None = None
+    stamps: torch.Tensor | None = None
 
 
 class StaleEpisodeError(ValueError):
@@ -275,6 +279,7 @@ class ReplayBuffer:
                 discounts=self._discounts[idx],
                 weights=weights,
                 indices=idx.astype(np.int64),
+                stamps=self._first_seq[idx].astype(np.int64),
             )
 
     def _draw_uniform(self, batch_size: int, live_from: int) -> np.ndarray:
@@ -308,14 +313,22 @@ class ReplayBuffer:
         tree.set(valid, self._max_priority ** self.priority_exponent)
         return tree.sample(batch_size, self._rng)
 
-    def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray) -> None:
+    def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray,
+                          stamps: np.ndarray | None = None) -> None:
         """Set the priorities of sampled transitions from their new TD errors (prioritized
-        replay only). A slot the ring has since reused takes the error of the transition
-        that was drawn there (rare: the ring turns over every `capacity` transitions)."""
+        replay only). With the batch's `stamps`, a slot the ring has reused since the draw
+        (the learner draws a batch one update ahead) keeps its new transition's priority
+        instead of taking the old one's error."""
         if self._priorities is None:
             raise ValueError("update_priorities needs a prioritized buffer (priority_exponent > 0)")
+        indices = np.asarray(indices, np.int64)
         priority = np.abs(np.asarray(td_errors, np.float64)) + EPSILON
         with self._lock:
+            if stamps is not None:
+                same = self._first_seq[indices] == np.asarray(stamps, np.int64)
+                indices, priority = indices[same], priority[same]
+            if indices.size == 0:
+                return
             self._max_priority = max(self._max_priority, float(priority.max()))
             self._priorities.set(indices, priority ** self.priority_exponent)
 

@@ -287,7 +287,7 @@ class Learner:
             self.trainer.set_lr(learning_rate(self.cfg, self.ledger.counters.flights))
         batch, out = self.trainer.step(self._sample)
         if "td_errors" in out:  # prioritized replay: the batch's new priorities
-            self.replay.update_priorities(batch.indices, out["td_errors"])
+            self.replay.update_priorities(batch.indices, out["td_errors"], batch.stamps)
         self._updated_at = time.monotonic()
         self.stats_out.on_update(out, self.epsilon(), self.ledger.counters.env_steps)
         if self.trainer.updates % self.cfg.publish_every == 0:

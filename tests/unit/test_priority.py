@@ -86,6 +86,21 @@ def test_new_transitions_get_the_largest_priority_and_td_errors_set_the_rest() -
     assert np.mean(buf.sample(4000).indices == 20) == pytest.approx(100 / 219, abs=0.03)
 
 
+def test_a_slot_reused_since_the_draw_keeps_its_new_transitions_priority() -> None:
+    buf = filled(8, capacity=8)
+    batch = buf.sample(8)
+    for t in range(4):  # the ring turns: slots 0-3 now hold new transitions
+        buf.add(0, 0, 50.0 + t, frame(50 + t), False, False)
+    td = np.full(8, 9.0)
+    buf.update_priorities(batch.indices, td, batch.stamps)
+    reused = np.isin(batch.indices, [0, 1, 2, 3])
+    assert reused.any() and not reused.all()
+    priorities = buf._priorities.get(np.arange(8))
+    assert np.all(priorities[[0, 1, 2, 3]] == 1.0)  # the new ones' (the largest so far, 1)
+    kept = np.unique(batch.indices[~reused])
+    assert np.allclose(priorities[kept], 9.0 + 1e-6, rtol=1e-5)
+
+
 def test_a_prioritized_draw_never_yields_a_transition_whose_frames_are_gone() -> None:
     buf = ReplayBuffer(40, frame_slack=0, priority_exponent=0.6)  # a ring of 50 frames
     for t in range(100):  # one-step episodes: 2 frames per transition
