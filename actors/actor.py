@@ -72,7 +72,7 @@ class Actor:
         self.ns = routes.check_namespace(namespace)
         self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps,
                               depth_noise=cfg.depth_noise, dropout=cfg.dropout)
-        self.model = QNetwork().eval()
+        self.model = QNetwork(dueling=cfg.dueling).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()
         self.pacer = Pacer()
@@ -82,7 +82,7 @@ class Actor:
         self._learner_steps = 0  # the learner's env steps at the running weights
         self._new_weights = threading.Event()
         self._finished = threading.Event()
-        self._standby = QNetwork().eval()
+        self._standby = QNetwork(dueling=cfg.dueling).eval()
         self._load_lock = threading.Lock()
         self._model_lock = threading.Lock()
         self._weights_at = time.monotonic()

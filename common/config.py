@@ -56,6 +56,9 @@ class TrainConfig:
     per_beta: float = 0.4
     """Prioritized replay's importance-weight exponent beta (Ape-X: 0.4); unused when
     `per_alpha` is 0."""
+    dueling: bool = False
+    """Dueling head (Wang et al. 2016; `common.network.QNetwork`): Q = V + A - mean(A) from
+    the last hidden layer. Off in the paper."""
     augment_shift: int = 0
     """DrQ random shift of the learner's batches, in pixels (`learner.augment`; DrQ: 4 for
     84x84 frames); 0 (the paper) trains on the frames as they are."""

@@ -4,7 +4,9 @@ Input: the 4-frame depth stack (B, 4, 80, 80), float in [0, 1] or the env's raw 
 Three blocks conv (stride 2, TF "same" padding) -> ReLU -> max-pool (kernel 2, "same" padding);
 the paper's printed strides do not give its 1600 flat features, so we pick pool strides
 2, 1, 1: 80 -conv-> 40 -pool-> 20 -conv-> 10 -pool-> 10 -conv-> 5 -pool-> 5; 5 * 5 * 64 = 1600.
-Then FC 512 -> ReLU -> FC 13 (one Q-value per action of `common.spec.ACTIONS`).
+Then FC 512 -> ReLU -> FC 13 (one Q-value per action of `common.spec.ACTIONS`). With
+`dueling`, a dueling head (Wang et al. 2016) on the same 512 features: FC 13 gives the
+advantages A and a second FC 1 the state value V, and Q = V + A - mean(A).
 
 PyTorch's `padding="same"` refuses stride 2, so padding is explicit and TF-style: the output
 size is ceil(n / stride) and an odd total pad puts the extra pixel on the right/bottom.
@@ -17,7 +19,9 @@ import io
 import logging
 import math
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -47,19 +51,21 @@ def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> t
 
 
 class QNetwork(nn.Module):
-    """Depth-stack -> 13 Q-values (paper §III-B). 904,365 parameters."""
+    """Depth-stack -> 13 Q-values (paper §III-B). 904,365 parameters; 904,878 with the
+    dueling head (its `value` layer, 513 more)."""
 
     #: (conv kernel, conv stride, pool stride) per block; pool kernel is always 2.
     BLOCKS = ((8, 2, 2), (4, 2, 1), (3, 2, 1))
     POOL_KERNEL = 2
 
-    def __init__(self, num_actions: int = NUM_ACTIONS) -> None:
+    def __init__(self, num_actions: int = NUM_ACTIONS, dueling: bool = False) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(STACK, 32, kernel_size=8, stride=2)
         self.conv2 = nn.Conv2d(32, 64, kernel_size=4, stride=2)
         self.conv3 = nn.Conv2d(64, 64, kernel_size=3, stride=2)
         self.fc1 = nn.Linear(FLAT_FEATURES, 512)
         self.fc2 = nn.Linear(512, num_actions)
+        self.value = nn.Linear(512, 1) if dueling else None
         # NHWC convolutions and pools are ~1.6x faster on CPU (oneDNN) than NCHW ones here;
         # the flatten below is in NCHW order all the same (`torch.flatten` follows the logical
         # layout), so the 1600 features and the weights mean exactly what the paper's do.
@@ -100,7 +106,21 @@ class QNetwork(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Q(s, .) for a batch of stacks (B, 4, 80, 80), float in [0, 1] or uint8."""
-        return self.fc2(F.relu(self.fc1(self.features(x))))
+        hidden = F.relu(self.fc1(self.features(x)))
+        q = self.fc2(hidden)
+        if self.value is None:
+            return q
+        return self.value(hidden) + q - q.mean(dim=1, keepdim=True)
+
+    @property
+    def dueling(self) -> bool:
+        return self.value is not None
+
+    @classmethod
+    def like(cls, tensors: Mapping[str, Any]) -> QNetwork:
+        """A network of the architecture these named tensors are of (a state dict or wire
+        arrays): with the dueling head if they hold its `value` layer."""
+        return cls(dueling="value.weight" in tensors)
 
 
 def named_arrays(model: nn.Module) -> dict[str, np.ndarray]:

@@ -53,7 +53,7 @@ class Policy:
         """A `QNetwork` in eval mode holding the weights; None without weights."""
         if self.weights is None:
             return None
-        model = QNetwork().eval()
+        model = QNetwork.like(self.weights).eval()
         load_named_arrays(model, self.weights)
         return model
 

@@ -114,7 +114,8 @@ class Trainer:
         self.precision = precision
         torch.manual_seed(seed)
         self._rng = np.random.default_rng([seed, 1])  # the augmentation's draws
-        self.online, self.target = QNetwork().to(self.device), QNetwork().to(self.device)
+        self.online, self.target = (QNetwork(dueling=cfg.dueling).to(self.device)
+                                    for _ in range(2))
         self.target.load_state_dict(self.online.state_dict())
         # fused: one kernel for the whole step; a bf16 update on 2 threads of an Intel Xeon
         # took 20.3-21.8 ms with it against 23.5 ms with the default (foreach)

@@ -154,7 +154,7 @@ class PolicyCheckpoint:
 
     def network(self) -> QNetwork:
         """A `QNetwork` in eval mode holding the weights."""
-        model = QNetwork().eval()
+        model = QNetwork.like(self.weights).eval()
         load_named_arrays(model, self.weights)
         return model
 
@@ -171,11 +171,11 @@ def load_policy(path: str | Path) -> PolicyCheckpoint:
     does not fit `QNetwork`, or holds non-finite weights."""
     path = Path(path)
     state = load_checkpoint(path)
-    model = QNetwork()
     online = state["online"]
     try:
         if not isinstance(online, dict):
             raise TypeError(f"'online' is a {type(online).__name__}, not a state dict")
+        model = QNetwork.like(online)
         model.load_state_dict(online, strict=True)
     except Exception as e:  # RuntimeError for names/shapes, TypeError/AttributeError for junk
         first = str(e).strip().splitlines()

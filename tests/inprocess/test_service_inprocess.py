@@ -64,6 +64,17 @@ def test_in_process_cluster_trains_and_accounts_for_every_transition(tmp_path):
             "actor/steps_per_s", "transport/transitions_lost"} <= tags
 
 
+def test_a_dueling_cluster_trains_and_its_actors_fly_its_weights(tmp_path):
+    cfg = dataclasses.replace(load_config("smoke"), dueling=True)
+    learner, team, _ = run_cluster(tmp_path, cfg)
+    assert learner.finished
+    stats = learner.stats()
+    assert stats["messages_rejected"] == 0 and stats["updates"] > 0
+    assert all(a.stats.weights_version == stats["weights_version"] > 1 for a in team)
+    assert all(a.model.dueling for a in team)
+    assert ckpt.load_policy(ckpt.list_checkpoints(tmp_path)[-1]).network().dueling
+
+
 def tensorboard_tags(log_dir) -> set[str]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 

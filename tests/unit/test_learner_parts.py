@@ -3,6 +3,7 @@ weights publisher and the stats (learner/trainer.py, state.py, publisher.py, sta
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -50,6 +51,21 @@ def test_the_trainer_updates_counts_and_copies_the_target_once_per_period(cfg):
     assert trainer.sync_target(cfg.target_every) is True
     assert trainer.sync_target(cfg.target_every + 1) is False  # once per period
     assert np.array_equal(trainer.target.state_dict()["fc2.bias"].numpy(), after["fc2.bias"])
+
+
+def test_a_dueling_trainers_checkpoint_flies_as_a_dueling_network(cfg, tmp_path):
+    dueling = dataclasses.replace(cfg, dueling=True)
+    trainer, ledger = Trainer(dueling, seed=0), Ledger(dueling.checkpoint_every)
+    trainer.update(a_batch())
+    assert "value.weight" in trainer.weights()
+    saved = state.save(tmp_path, 1, trainer, ledger, weights_version=2, cfg=dueling)
+    policy = ckpt.load_policy(saved.path)
+    network = policy.network()
+    assert network.dueling
+    obs = a_batch().obs
+    with torch.no_grad():
+        assert torch.equal(network(torch.from_numpy(obs)),
+                           trainer.online.eval()(torch.from_numpy(obs)))
 
 
 def test_the_trainer_state_is_a_copy(cfg):

@@ -184,3 +184,25 @@ def test_load_named_arrays_rejects_bad_weights(model: QNetwork, fault: str) -> N
         load_named_arrays(model, arrays)
     after = named_arrays(model)  # nothing was half-loaded
     assert all(np.array_equal(before[k], after[k]) for k in before)
+
+
+def test_the_dueling_head_is_value_plus_centred_advantages() -> None:
+    torch.manual_seed(0)
+    net = QNetwork(dueling=True)
+    assert net.dueling and not QNetwork().dueling
+    assert sum(p.numel() for p in net.parameters()) == 904_365 + 512 + 1
+    x = torch.rand(5, 4, 80, 80)
+    hidden = torch.relu(net.fc1(net.features(x)))
+    advantages, value = net.fc2(hidden), net.value(hidden)
+    q = net(x)
+    assert torch.allclose(q, value + advantages - advantages.mean(dim=1, keepdim=True),
+                          atol=1e-6)
+    assert torch.allclose(q.mean(dim=1, keepdim=True), value, atol=1e-5)  # V: the mean Q
+    # the architecture travels with the tensors, and a mismatch is a clear error
+    arrays = named_arrays(net)
+    assert QNetwork.like(arrays).dueling and not QNetwork.like(named_arrays(QNetwork())).dueling
+    with pytest.raises(ValueError, match="value.weight"):
+        load_named_arrays(QNetwork(), arrays)
+    other = QNetwork.like(arrays)
+    load_named_arrays(other, arrays)
+    assert torch.equal(other(x), q)
