@@ -34,11 +34,12 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 from common.cli import positive_int
-from common.config import load_config, preset_names
+from common.config import TrainConfig, load_config, preset_names
 from common.protocol import checkpoint as ckpt
 from common.sim.scene import SPLITS
 from deploy import cluster
@@ -67,6 +68,11 @@ class SweepSpec:
     """Validation flights per checkpoint to choose each seed's by; 0: test the final one."""
     curves: bool = False
     """Test every periodic checkpoint on the first split too, and draw the curves."""
+
+    @cached_property
+    def cfg(self) -> TrainConfig:
+        """The training configuration (`ValueError` when the preset or config is bad)."""
+        return load_config(self.preset, self.config)
 
 
 VALIDATION_SPLIT = "train"
@@ -156,7 +162,7 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
 
 def trained_with(spec: SweepSpec) -> dict[str, Any]:
     """What a seed's training depends on; a resumed sweep must give the same."""
-    return {"preset": spec.preset, "config_fields": load_config(spec.preset, spec.config).to_dict(),
+    return {"preset": spec.preset, "config_fields": spec.cfg.to_dict(),
             "precision": spec.precision, "actors": spec.actors}
 
 
@@ -191,7 +197,7 @@ def select(spec: SweepSpec, seed: int, record: dict[str, Any]) -> tuple[Path, li
 def curve(spec: SweepSpec, seed: int) -> list[Evaluation]:
     """Seed `seed`'s checkpoints of every `checkpoint_every` flights, tested on the first
     split (in its report, so a tested checkpoint among them is flown once)."""
-    cfg, run, split = load_config(spec.preset, spec.config), seed_dir(spec, seed), spec.splits[0]
+    cfg, run, split = spec.cfg, seed_dir(spec, seed), spec.splits[0]
     paths = [ckpt.checkpoint_path(run, flights)
              for flights in range(cfg.checkpoint_every, cfg.flights + 1, cfg.checkpoint_every)]
     return [_evaluation(spec, seed, path, eval_dir(spec, seed, split), split, spec.flights, 0)
@@ -231,7 +237,7 @@ def summarise(spec: SweepSpec, records: list[dict[str, Any]],
     return {
         "preset": spec.preset, "config": str(spec.config) if spec.config else None,
         "flights": spec.flights, "splits": list(spec.splits), "precision": spec.precision,
-        "config_fields": load_config(spec.preset, spec.config).to_dict(),
+        "config_fields": spec.cfg.to_dict(),
         "seeds": [{**r, **{split: {k: getattr(evaluations[split][i], k)
                                    for k in (*RATES, "reward_per_step_mean")}
                            for split in spec.splits}}
@@ -336,7 +342,7 @@ def main(args: argparse.Namespace) -> int:
                      tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
                      args.precision, args.select or 0, args.curves)
     try:
-        load_config(spec.preset, spec.config)
+        spec.cfg  # noqa: B018  (loads and checks it, once)
     except ValueError as e:
         print(f"quadnav sweep: error: {e}", file=sys.stderr)
         return 2

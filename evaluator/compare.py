@@ -126,19 +126,16 @@ def comparison_table(series: Series, baselines: Series) -> str:
 def difference_table(series: Series) -> str:
     """Each label after the first, minus the first: the difference of the mean collision and
     success rates over runs, at each training-flights point both have every run of."""
+    keys = ("collision_rate", "success_rate")
     (first, reference), *others = series.items()
+    theirs = {k: by_flights(reference, k, complete=True) for k in keys}
     rows = []
     for label, runs in others:
-        for flights in by_flights(runs, "collision_rate", complete=True):
-            cells = []
-            for key in ("collision_rate", "success_rate"):
-                ours, theirs = (by_flights(r, key, complete=True).get(flights)
-                                for r in (runs, reference))
-                if theirs is None:
-                    break
-                cells.append(bootstrap_difference(ours, theirs).format(100.0, "+.1f"))
-            if len(cells) == 2:
-                rows.append((f"{label} − {first}", str(flights), *cells))
+        ours = {k: by_flights(runs, k, complete=True) for k in keys}
+        rows += [(f"{label} − {first}", str(flights),
+                  *(bootstrap_difference(ours[k][flights], theirs[k][flights]).format(
+                      100.0, "+.1f") for k in keys))
+                 for flights in ours[keys[0]] if flights in theirs[keys[0]]]
     return "\n".join(markdown_table(("difference", "flights trained", "collision points",
                                       "success points"), rows))
 
