@@ -38,6 +38,10 @@ class TrainConfig:
     """One mini-batch update per this many env steps, counted over all actors (paper §III-F)."""
     target_every: int = 500
     """Copy the value network into the target network every this many env steps (paper §III-F)."""
+    target_tau: float = 0.0
+    """With > 0, a Polyak-averaged target instead of copies: after every update the target
+    moves this share of the way to the value network (BBF: 0.005), and `target_every` is
+    unused; 0 (the paper) copies. Our choice."""
     replay_capacity: int = 50_000
     """Replay buffer size in transitions; frames are stored once. Our choice."""
     learning_starts: int = 500
@@ -120,6 +124,8 @@ class TrainConfig:
             raise ValueError("augment_shift must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:
             raise ValueError("need per_alpha >= 0 and 0 <= per_beta <= 1")
+        if not 0.0 <= self.target_tau <= 1.0:
+            raise ValueError(f"target_tau must be in [0, 1], got {self.target_tau}")
         if not 0.0 <= self.hard_fraction <= 1.0:
             raise ValueError(f"hard_fraction must be in [0, 1], got {self.hard_fraction}")
         check_camera(self.camera)

@@ -195,6 +195,8 @@ class Trainer:
             out = train_step(self.online, self.target, self.optimizer, ready.tensors, self.cfg,
                              self.scaler, next_q)
             self.updates += 1
+            if self.cfg.target_tau:
+                self._soft_update()
         self.loss, self.q_mean = out["loss"], out["q_mean"]
         return out
 
@@ -211,11 +213,22 @@ class Trainer:
             for group in self.optimizer.param_groups:
                 group["lr"] = lr
 
+    def _soft_update(self) -> None:
+        """Polyak: target <- target + tau * (online - target), in float32 (`target_tau`).
+
+        Each move is a new target version, so the pipeline's Q-values of s' computed ahead
+        are computed again: the updates stay those of the pipeline's absence, bit for bit."""
+        with self._target_lock, torch.no_grad():
+            torch._foreach_lerp_(list(self.target.parameters()),
+                                 list(self.online.parameters()), self.cfg.target_tau)
+            self._target_version += 1
+
     def sync_target(self, env_steps: int) -> bool:
         """Copy the value network into the target once per `target_every` env steps of the
-        cluster (paper §III-F); True when it copied."""
+        cluster (paper §III-F); True when it copied. Never with a Polyak target
+        (`target_tau`), which moves after every update instead."""
         syncs = env_steps // self.cfg.target_every
-        if syncs <= self.target_syncs:
+        if self.cfg.target_tau or syncs <= self.target_syncs:
             return False
         with self.lock, self._target_lock:
             self.target.load_state_dict(self.online.state_dict())

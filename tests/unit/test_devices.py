@@ -91,12 +91,13 @@ def batches_drawn(drawn: list[int]):
     return sample
 
 
-def test_the_pipelined_trainer_makes_the_serial_updates(cfg):
+@pytest.mark.parametrize("target_tau", [0.0, 0.1])
+def test_the_pipelined_trainer_makes_the_serial_updates(cfg, target_tau):
     """The helper thread computes the Q-values of s' alongside the update, and the next batch
     ahead: the weights come out the same, bit for bit, with DrQ's random shift (its draws in
-    the same order) and a target copy in the middle (the Q-values computed ahead from the old
-    target are computed again)."""
-    cfg = dataclasses.replace(cfg, augment_shift=4)
+    the same order) and a target copy in the middle, or a Polyak target that moves after
+    every update (the Q-values computed ahead from the old target are computed again)."""
+    cfg = dataclasses.replace(cfg, augment_shift=4, target_tau=target_tau)
     weights, batches = {}, {}
     for pipeline in (False, True):
         trainer, drawn = Trainer(cfg, seed=3, pipeline=pipeline), []
@@ -106,7 +107,7 @@ def test_the_pipelined_trainer_makes_the_serial_updates(cfg):
             for i in range(6):
                 steps.append(trainer.step(sample))
                 if i == 2:
-                    assert trainer.sync_target(cfg.target_every)
+                    assert trainer.sync_target(cfg.target_every) is not bool(target_tau)
         finally:
             trainer.close()
         assert trainer.updates == 6

@@ -53,6 +53,20 @@ def test_the_trainer_updates_counts_and_copies_the_target_once_per_period(cfg):
     assert np.array_equal(trainer.target.state_dict()["fc2.bias"].numpy(), after["fc2.bias"])
 
 
+def test_a_polyak_target_moves_tau_of_the_way_after_every_update_and_is_never_copied(cfg):
+    trainer = Trainer(dataclasses.replace(cfg, target_tau=0.25), seed=0)
+    before = {k: v.clone() for k, v in trainer.target.state_dict().items()}
+    trainer.update(a_batch())
+    online, target = trainer.online.state_dict(), trainer.target.state_dict()
+    for k, old in before.items():
+        torch.testing.assert_close(target[k], old + 0.25 * (online[k] - old))
+    assert not torch.equal(target["fc2.bias"], online["fc2.bias"])
+    assert trainer.sync_target(10 * cfg.target_every) is False
+    assert torch.equal(trainer.target.state_dict()["fc2.bias"], target["fc2.bias"])
+    with pytest.raises(ValueError, match="target_tau"):
+        dataclasses.replace(cfg, target_tau=1.5)
+
+
 def test_a_dueling_trainers_checkpoint_flies_as_a_dueling_network(cfg, tmp_path):
     dueling = dataclasses.replace(cfg, dueling=True)
     trainer, ledger = Trainer(dueling, seed=0), Ledger(dueling.checkpoint_every)
