@@ -11,15 +11,20 @@ loss.
 - **reward per step**: each flight's total reward divided by its steps, averaged over flights,
   with the standard error of that mean (paper Fig. 4: "the line on point is standard error of
   reward in each flights"): sample std (ddof=1) / sqrt(n), 0 for a single flight;
-- **mean steps** per flight.
+- **mean steps** per flight;
+- **why flights failed** (`failures`): the share of flights that collided with each kind of
+  thing (an obstacle's kind, "house", "ground", "ceiling"), and how high above the goal the
+  timed-out flights ended on average (a policy that flew over the obstacles and circles
+  above the goal, which it cannot see, times out there).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -42,10 +47,17 @@ class FlightResult:
     outcome: Outcome
     steps: int
     total_reward: float
+    hit: str | None = None
+    """What a collision touched (`QuadNavEnv`'s `info["hit"]`); None: other outcomes, or not
+    known."""
+    height_above_goal_m: float = 0.0
+    """Where the flight ended: its height minus the goal's."""
 
     def __post_init__(self) -> None:
         if self.outcome not in OUTCOMES:
             raise ValueError(f"outcome must be one of {OUTCOMES}, not {self.outcome!r}")
+        if self.hit is not None and self.outcome != "collision":
+            raise ValueError(f"only a collision hits something, not a flight to {self.outcome}")
         if self.steps < 1:
             raise ValueError(f"a flight has at least one step, got {self.steps}")
 
@@ -75,6 +87,20 @@ def compute_metrics(flights: Sequence[FlightResult]) -> dict[str, float]:
         "reward_per_step_stderr": stderr,
         "steps_mean": math.fsum(f.steps for f in flights) / n,
     }
+
+
+def failures(flights: Sequence[FlightResult]) -> dict[str, Any]:
+    """Why flights failed: `collision_by_hit` (kind -> share of all flights, largest first)
+    and `timeout_height_m` (mean height above the goal where timed-out flights ended; None
+    without timeouts)."""
+    n = len(flights)
+    if n == 0:
+        raise ValueError("no flights to summarise")
+    hits = Counter(f.hit or "unknown" for f in flights if f.outcome == "collision")
+    heights = [f.height_above_goal_m for f in flights if f.outcome == "timeout"]
+    return {"collision_by_hit": {k: c / n for k, c in hits.most_common()},
+            "timeout_height_m": round(math.fsum(heights) / len(heights), 3) if heights
+            else None}
 
 
 def short_name(checkpoint: str) -> str:
@@ -120,6 +146,11 @@ class Evaluation:
     workers: int = 1
     elapsed_s: float = 0.0
     flights_per_s: float = 0.0
+    collision_by_hit: dict[str, float] = field(default_factory=dict)
+    """`failures`: the share of the flights that collided with each kind of thing (empty in
+    reports before it)."""
+    timeout_height_m: float | None = None
+    """`failures`: the timed-out flights' mean final height above the goal."""
 
     @property
     def label(self) -> str:

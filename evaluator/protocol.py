@@ -97,7 +97,9 @@ def fly(env: QuadNavEnv, pilot: Pilot, settings: FlightSettings, index: int) -> 
         if terminated or truncated:
             break
     outcome = "collision" if info["collided"] else "goal" if info["reached_goal"] else "timeout"
-    return FlightResult(index=index, outcome=outcome, steps=steps, total_reward=total)
+    return FlightResult(index=index, outcome=outcome, steps=steps, total_reward=total,
+                        hit=info["hit"] if outcome == "collision" else None,
+                        height_above_goal_m=float(info["position"][2] - env.scene.goal[2]))
 
 
 class _Worker:

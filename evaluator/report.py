@@ -20,7 +20,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from common.runtime import atomic_write
-from evaluator.metrics import PROTOCOL_KEYS, Evaluation, FlightResult, compute_metrics
+from evaluator.metrics import (
+    PROTOCOL_KEYS,
+    Evaluation,
+    FlightResult,
+    compute_metrics,
+    failures,
+)
 
 if TYPE_CHECKING:  # keep this module light: a supervisor may import it just to read reports
     from evaluator.policy import Policy
@@ -38,8 +44,9 @@ def make_evaluation(policy: Policy, settings: FlightSettings, results: Sequence[
     return Evaluation(
         checkpoint=policy.name, flights_trained=policy.flights_trained, flights=len(results),
         split=settings.split, seed=settings.seed, epsilon=settings.epsilon,
-        **compute_metrics(results), scene=settings.scene, camera=settings.camera,
-        max_steps=settings.max_steps, weights_version=policy.weights_version,
+        **compute_metrics(results), **failures(results), scene=settings.scene,
+        camera=settings.camera, max_steps=settings.max_steps,
+        weights_version=policy.weights_version,
         env_steps=policy.env_steps, workers=workers, elapsed_s=round(elapsed_s, 3),
         flights_per_s=round(len(results) / max(elapsed_s, 1e-9), 3),
         depth_noise=settings.depth_noise, dropout=settings.dropout)
@@ -143,9 +150,22 @@ def markdown(evaluations: Sequence[Evaluation]) -> str:
              "is each flight's total reward over its steps, averaged over flights, ± its "
              "standard error.", "",
              *markdown_table(_COLUMNS, (_row(e) for e in evaluations))]
+    if any(e.collision_by_hit or e.timeout_height_m is not None for e in evaluations):
+        lines += ["", "Why flights failed: the share of the flights that collided with each "
+                  "kind of thing, and how high above the goal the timed-out flights ended "
+                  "(the goal is reached within 2 m).", "",
+                  *markdown_table(("checkpoint", "collisions by what was hit",
+                                   "timeouts: mean height above the goal"),
+                                  (_failure_row(e) for e in evaluations))]
     lines += ["", f"![collision % vs training flights (paper Fig. 3)]({FIG3})", "",
               f"![reward per step ± SE vs training flights (paper Fig. 4)]({FIG4})", ""]
     return "\n".join(lines)
+
+
+def _failure_row(e: Evaluation) -> tuple[str, str, str]:
+    hits = ", ".join(f"{kind} {100 * share:.1f} %" for kind, share in e.collision_by_hit.items())
+    height = "–" if e.timeout_height_m is None else f"{e.timeout_height_m:+.1f} m"
+    return e.label, hits or "–", height
 
 
 # --- figures (matplotlib, Agg: no display needed) ----------------------------------------------

@@ -52,6 +52,8 @@ class FlightState:
     distance: float
     navigator_turn_deg: float = 0.0
     collided: bool = False
+    hit: str | None = None
+    """What the collision touched: an obstacle's kind, "house", "ground" or "ceiling"."""
     steps: int = 0
 
 
@@ -93,6 +95,8 @@ class QuadNavEnv(gym.Env):
         self._built: Scene | None = None
         self._frames: deque[np.ndarray] = deque(maxlen=STACK)
         self._controller: quad.VelocityYawController | None = None
+        self._kinds: dict[int, str] = {}
+        """What each body of the world is (`FlightState.hit`)."""
         self.state: FlightState | None = None
 
     # --- gymnasium API ------------------------------------------------------------------
@@ -173,8 +177,10 @@ class QuadNavEnv(gym.Env):
             p.applyExternalForce(body, -1, thrust, (0, 0, 0), p.LINK_FRAME, physicsClientId=c)
             p.applyExternalTorque(body, -1, torque, p.WORLD_FRAME, physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
-            if p.getContactPoints(bodyA=body, physicsClientId=c):
+            contacts = p.getContactPoints(bodyA=body, physicsClientId=c)
+            if contacts:
                 self.state.collided = True
+                self.state.hit = self._kinds.get(contacts[0][2], "unknown")
                 break
 
     def camera_pose(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
@@ -214,7 +220,7 @@ class QuadNavEnv(gym.Env):
     def _info(self) -> dict[str, Any]:
         s = self.state
         return {"position": np.asarray(s.position), "distance": s.distance,
-                "collided": s.collided, "reached_goal": self._reached_goal(),
+                "collided": s.collided, "hit": s.hit, "reached_goal": self._reached_goal(),
                 "navigator_turn_deg": s.navigator_turn_deg, "yaw_deg": math.degrees(s.yaw),
                 "steps": s.steps, "scene": self.scene.name}
 
@@ -227,12 +233,14 @@ class QuadNavEnv(gym.Env):
         p.setGravity(0, 0, -quad.GRAVITY, physicsClientId=c)
         p.setTimeStep(1.0 / quad.PHYSICS_HZ, physicsClientId=c)
         extent = max(200.0, 4 * abs(scene.goal[0]))
-        _box(c, (0, 0, -0.05), (extent, extent, 0.05))  # ground
-        _box(c, (0, 0, scene.ceiling + 0.05), (extent, extent, 0.05))  # no-fly ceiling
+        kinds = {_box(c, (0, 0, -0.05), (extent, extent, 0.05)): "ground",
+                 _box(c, (0, 0, scene.ceiling + 0.05), (extent, extent, 0.05)): "ceiling"}
         for h in scene.houses:
-            _box(c, (*h.center, h.size[2] / 2), (h.size[0] / 2, h.size[1] / 2, h.size[2] / 2))
+            kinds[_box(c, (*h.center, h.size[2] / 2),
+                       (h.size[0] / 2, h.size[1] / 2, h.size[2] / 2))] = "house"
         for o in scene.obstacles:
-            _obstacle(c, o, scene.ceiling)
+            kinds[_obstacle(c, o, scene.ceiling)] = o.kind
+        self._kinds = kinds
         start = scene.draw_start(np.random.default_rng(0))
         self.drone = quad.create_body(c, start, 0.0)
         inertia = p.getDynamicsInfo(self.drone, -1, physicsClientId=c)[2]

@@ -78,6 +78,8 @@ def test_a_set_stop_event_abandons_the_flights():
 def test_navigator_baseline_collides_on_the_test_split():
     results = run_flights(baseline("navigator"), FAST, 8, progress=False)
     assert sum(r.outcome == "collision" for r in results) >= 6  # README: 100 % on 200 flights
+    # the first obstacle stands on the straight line to the goal: the navigator hits it
+    assert {r.hit for r in results if r.outcome == "collision"} <= {"column", "cube", "wall"}
 
 
 def test_untrained_baseline_is_the_same_network_every_time():
@@ -145,3 +147,5 @@ def test_baseline_report(tmp_path):
     assert data["checkpoint"] == "baseline:navigator" and data["flights_trained"] == 0
     assert REPORT_KEYS <= set(data) and len(data["evaluations"]) == 1
     assert data["max_steps"] == 150 and data["camera"] == "fast"
+    assert sum(data["collision_by_hit"].values()) == pytest.approx(data["collision_rate"])
+    assert "Why flights failed" in (tmp_path / "report.md").read_text()

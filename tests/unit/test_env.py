@@ -88,6 +88,7 @@ def test_flying_into_an_obstacle_collides_and_terminates(make_env, obstacle):
     rewards, infos, terminated, truncated = fly(env)
     assert terminated and not truncated
     assert infos[-1]["collided"] and not infos[-1]["reached_goal"]
+    assert infos[-1]["hit"] == obstacle.kind and all(i["hit"] is None for i in infos[:-1])
     # stopped at the obstacle, not beyond it
     assert infos[-1]["position"][0] < obstacle.center[0]
     # last reward = progress during that step - 50
@@ -96,6 +97,16 @@ def test_flying_into_an_obstacle_collides_and_terminates(make_env, obstacle):
     assert -0.5 < progress < 1.5
     assert sum(rewards) == pytest.approx(info0["distance"] - infos[-1]["distance"]
                                          - COLLISION_PENALTY, abs=1e-6)
+
+
+@pytest.mark.parametrize(("altitude", "hit"), [(Altitude.DOWN, "ground"),
+                                               (Altitude.UP, "ceiling")])
+def test_a_collision_says_what_it_hit(make_env, altitude, hit):
+    env = make_env(scene=open_street(goal=(200.0, 0.0, 2.0)))
+    env.reset(seed=0)
+    action = ACTIONS.index(next(a for a in ACTIONS if a.altitude is altitude))
+    _, infos, terminated, _ = fly(env, action)
+    assert terminated and infos[-1]["collided"] and infos[-1]["hit"] == hit
 
 
 def test_navigator_alone_reaches_an_unobstructed_goal(make_env):

@@ -10,7 +10,7 @@ from support.evaluations import REPORT_KEYS, an_evaluation
 
 from evaluator import main as cli_main
 from evaluator import report
-from evaluator.metrics import Evaluation, FlightResult, compute_metrics
+from evaluator.metrics import Evaluation, FlightResult, compute_metrics, failures
 from evaluator.protocol import chunks, flight_seeds
 
 
@@ -26,6 +26,25 @@ def test_metrics_of_hand_made_flights():
     assert m["reward_per_step_stderr"] == pytest.approx(math.sqrt(482 / 3) / 2)
     assert m["reward_per_step_stderr"] == pytest.approx(6.337717, abs=1e-6)
     assert m["steps_mean"] == 5.25
+
+
+def test_why_flights_failed_counts_what_collisions_hit_and_where_timeouts_ended():
+    flights = [FlightResult(0, "collision", 2, -48.0, hit="column"),
+               FlightResult(1, "collision", 3, -47.0, hit="cube"),
+               FlightResult(2, "collision", 3, -47.0, hit="column"),
+               FlightResult(3, "timeout", 150, 5.0, height_above_goal_m=4.0),
+               FlightResult(4, "timeout", 150, 5.0, height_above_goal_m=3.0),
+               FlightResult(5, "goal", 10, 10.0, height_above_goal_m=1.0),
+               FlightResult(6, "collision", 3, -47.0),  # what it hit is not known
+               FlightResult(7, "goal", 10, 10.0)]
+    f = failures(flights)
+    assert f["collision_by_hit"] == {"column": 0.25, "cube": 0.125, "unknown": 0.125}
+    assert list(f["collision_by_hit"]) == ["column", "cube", "unknown"]  # largest first
+    assert f["timeout_height_m"] == 3.5
+    assert failures([FlightResult(0, "goal", 4, 6.0)]) == {"collision_by_hit": {},
+                                                           "timeout_height_m": None}
+    with pytest.raises(ValueError, match="only a collision"):
+        FlightResult(0, "goal", 4, 6.0, hit="cube")
 
 
 def test_metrics_of_one_flight_and_bad_input():
