@@ -71,7 +71,8 @@ class Actor:
         """Stop after this many flights (None: fly until stopped)."""
         self.ns = routes.check_namespace(namespace)
         self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps,
-                              depth_noise=cfg.depth_noise, dropout=cfg.dropout)
+                              depth_noise=cfg.depth_noise, dropout=cfg.dropout,
+                              navigator_climb=cfg.navigator_climb)
         self.model = QNetwork(dueling=cfg.dueling).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()

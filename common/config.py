@@ -15,7 +15,13 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera, check_sensor
+from common.spec import (
+    DEFAULT_CAMERA,
+    MAX_STEPS,
+    check_camera,
+    check_navigator_climb,
+    check_sensor,
+)
 
 PRESET_DIR = Path(__file__).with_name("presets")
 
@@ -106,6 +112,10 @@ class TrainConfig:
     dropout: float = 0.0
     """Chance that a pixel of the actors' camera has no return (reads 255, far); 0 disables.
     Our choice."""
+    navigator_climb: float = 0.0
+    """With > 0, the navigator also climbs towards the goal's altitude, at most this many m/s
+    (`common.sim.navigator.navigator_climb_m_s`), on top of the action's climb; 0 (the paper)
+    leaves the altitude to the DQN alone. Our choice."""
     hard_fraction: float = 0.0
     """Share of the training flights flown on the `train-hard` layouts instead of `train`
     (each flight drawn by its actor); 0 (the paper) flies `train` only. Our choice."""
@@ -130,6 +140,7 @@ class TrainConfig:
             raise ValueError(f"hard_fraction must be in [0, 1], got {self.hard_fraction}")
         check_camera(self.camera)
         check_sensor(self.depth_noise, self.dropout)
+        check_navigator_climb(self.navigator_climb)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:

@@ -98,13 +98,24 @@ class Command:
     forward_m_s: float
 
 
-def command(action: int, navigator_turn_deg: float) -> Command:
+def command(action: int, navigator_turn_deg: float, navigator_climb_m_s: float = 0.0) -> Command:
     """The final turn is the navigator's turn plus the DQN's; the altitude is the DQN's alone
-    (paper §III-D)."""
+    (paper §III-D), plus the navigator's climb when it has one."""
     a = ACTIONS[action]
     turn = navigator_turn_deg + a.turn_deg
     return Command(turn_deg=turn, yaw_rate_deg_s=turn / DECISION_PERIOD,
-                   climb_m_s=VERTICAL_SPEED * int(a.altitude), forward_m_s=FORWARD_SPEED)
+                   climb_m_s=VERTICAL_SPEED * int(a.altitude) + navigator_climb_m_s,
+                   forward_m_s=FORWARD_SPEED)
+
+
+def check_navigator_climb(cap_m_s: object) -> float:
+    """`cap_m_s` if it is a number in [0, `VERTICAL_SPEED`], else `ValueError`: the navigator
+    climb's largest rate (0: none)."""
+    if (isinstance(cap_m_s, bool) or not isinstance(cap_m_s, (int, float))
+            or not 0.0 <= cap_m_s <= VERTICAL_SPEED):
+        raise ValueError(f"navigator_climb must be a number in [0, {VERTICAL_SPEED:g}] m/s, "
+                         f"not {cap_m_s!r}")
+    return float(cap_m_s)
 
 
 # --- episodes and camera
@@ -141,8 +152,9 @@ def check_sensor(depth_noise: object, dropout: object) -> None:
             raise ValueError(f"{name} must be a number in [0, {top:g}), not {value!r}")
 
 
-def policy_card(camera: str, max_steps: int) -> dict[str, Any]:
-    """How to fly a policy trained with `camera` and `max_steps` outside this code base: what
+def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0) -> dict[str, Any]:
+    """How to fly a policy trained with `camera`, `max_steps` and `navigator_climb` outside
+    this code base: what
     its network takes and gives, what each action commands, how the navigator's turn joins in.
     The JSON sidecar of an exported network, and what `quadnav serve` tells its clients."""
     width, height = CAMERA_SIZE if check_camera(camera) == "default" else FRAME_SHAPE
@@ -166,7 +178,11 @@ def policy_card(camera: str, max_steps: int) -> dict[str, Any]:
         "decision_period_s": DECISION_PERIOD,
         "navigator": "each step turns by navigator_turn_deg + the action's turn_deg, where "
                      "navigator_turn_deg (left positive) would face the goal in the horizontal "
-                     "plane; the altitude follows the action alone",
+                     "plane; " + ("the altitude follows the action alone" if not navigator_climb
+                                  else "each step climbs at the action's climb_m_s + "
+                                  "clip(goal_z - z, -navigator_climb_m_s, "
+                                  "navigator_climb_m_s) m/s"),
+        "navigator_climb_m_s": navigator_climb,
         "max_steps": max_steps,
         "goal_radius_m": GOAL_RADIUS,
     }

@@ -56,7 +56,8 @@ class EvalOptions:
                               camera=self.camera or policy.camera,
                               max_steps=self.max_steps or policy.max_steps,
                               epsilon=epsilon, seed=self.seed, device=self.device,
-                              depth_noise=self.depth_noise, dropout=self.dropout)
+                              depth_noise=self.depth_noise, dropout=self.dropout,
+                              navigator_climb=policy.navigator_climb)
 
 
 def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,

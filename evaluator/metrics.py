@@ -112,7 +112,7 @@ def short_name(checkpoint: str) -> str:
 
 #: Evaluations are comparable (one curve) only when these agree.
 PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", "camera", "max_steps",
-                 "depth_noise", "dropout")
+                 "depth_noise", "dropout", "navigator_climb")
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,9 @@ class Evaluation:
     """The camera's depth noise during the flights (relative; 0 in reports before it)."""
     dropout: float = 0.0
     """The camera's pixel dropout during the flights (0 in reports before it)."""
+    navigator_climb: float = 0.0
+    """The navigator's climb during the flights, m/s at most (the policy's training one; 0 in
+    reports before it)."""
     weights_version: int = -1
     env_steps: int = 0
     workers: int = 1

@@ -44,6 +44,9 @@ class Policy:
     """The step limit it was trained with (the evaluation's default)."""
     weights_version: int = -1
     env_steps: int = 0
+    navigator_climb: float = 0.0
+    """The navigator climb it was trained with, m/s (0: the altitude is the DQN's alone); its
+    flights fly with it, as the network expects."""
     service: str | None = None
     """The Zenoh endpoint of a policy service (`quadnav serve`) that chooses the actions."""
     namespace: str = routes.DEFAULT_NAMESPACE
@@ -119,7 +122,8 @@ def from_checkpoint(path: str | Path) -> Policy:
     c = load_policy(path)
     return Policy(name=str(c.path.resolve()), weights=c.weights,
                   flights_trained=c.flights_trained, camera=c.camera, max_steps=c.max_steps,
-                  weights_version=c.weights_version, env_steps=c.env_steps)
+                  weights_version=c.weights_version, env_steps=c.env_steps,
+                  navigator_climb=c.navigator_climb)
 
 
 def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Policy:
@@ -134,4 +138,5 @@ def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Po
     return Policy(name=f"service:{endpoint}", weights=None,
                   flights_trained=card["flights_trained"], camera=card["camera"]["mode"],
                   max_steps=card["max_steps"], weights_version=card["weights_version"],
+                  navigator_climb=float(card.get("navigator_climb_m_s", 0.0)),
                   service=endpoint, namespace=namespace)

@@ -73,6 +73,9 @@ class FlightSettings:
     """Depth noise of the camera, relative (`QuadNavEnv`'s `depth_noise`); 0: clean frames."""
     dropout: float = 0.0
     """Chance a pixel has no return (`QuadNavEnv`'s `dropout`); 0: none."""
+    navigator_climb: float = 0.0
+    """The navigator's climb towards the goal's altitude, m/s at most (`QuadNavEnv`'s); the
+    evaluator takes the policy's training one."""
 
 
 def flight_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
@@ -111,7 +114,8 @@ class _Worker:
         self.settings = settings
         self.env = QuadNavEnv(split=settings.split, scene=settings.scene,
                               camera=settings.camera, max_steps=settings.max_steps,
-                              depth_noise=settings.depth_noise, dropout=settings.dropout)
+                              depth_noise=settings.depth_noise, dropout=settings.dropout,
+                              navigator_climb=settings.navigator_climb)
         self.pilot = policy.pilot(settings.device)
 
     def run(self, indices: range) -> list[FlightResult]:

@@ -49,7 +49,8 @@ def make_evaluation(policy: Policy, settings: FlightSettings, results: Sequence[
         weights_version=policy.weights_version,
         env_steps=policy.env_steps, workers=workers, elapsed_s=round(elapsed_s, 3),
         flights_per_s=round(len(results) / max(elapsed_s, 1e-9), 3),
-        depth_noise=settings.depth_noise, dropout=settings.dropout)
+        depth_noise=settings.depth_noise, dropout=settings.dropout,
+        navigator_climb=settings.navigator_climb)
 
 
 def load_evaluations(out_dir: str | Path) -> list[Evaluation]:
@@ -138,8 +139,9 @@ def _protocol_line(e: Evaluation) -> str:
     where = f"scene {e.scene}" if e.scene else f"the {e.split} split"
     sensor = (f", depth noise {e.depth_noise:g}, dropout {e.dropout:g}"
               if e.depth_noise or e.dropout else "")
+    climb = f", navigator climb {e.navigator_climb:g} m/s" if e.navigator_climb else ""
     return (f"{e.flights} flights per checkpoint on {where}, ε = {e.epsilon:g}, "
-            f"seed {e.seed}, camera {e.camera}{sensor}, step limit {e.max_steps}")
+            f"seed {e.seed}, camera {e.camera}{sensor}, step limit {e.max_steps}{climb}")
 
 
 def markdown(evaluations: Sequence[Evaluation]) -> str:

@@ -39,7 +39,13 @@ import torch
 
 from common.network import QNetwork, load_named_arrays, named_arrays
 from common.runtime import atomic_file, atomic_write
-from common.spec import DEFAULT_CAMERA, MAX_STEPS, check_camera, policy_card
+from common.spec import (
+    DEFAULT_CAMERA,
+    MAX_STEPS,
+    check_camera,
+    check_navigator_climb,
+    policy_card,
+)
 
 FORMAT = 1
 POLICY_KEYS = frozenset({"online", "config", "flights"})
@@ -151,6 +157,8 @@ class PolicyCheckpoint:
     flights_trained: int
     weights_version: int
     env_steps: int
+    navigator_climb: float = 0.0
+    """The navigator climb it was trained with (m/s; 0: the altitude is the DQN's alone)."""
 
     def network(self) -> QNetwork:
         """A `QNetwork` in eval mode holding the weights."""
@@ -160,15 +168,16 @@ class PolicyCheckpoint:
 
     def card(self) -> dict[str, Any]:
         """How to fly it elsewhere (`common.spec.policy_card`) and where it came from."""
-        return {**policy_card(self.camera, self.max_steps), "checkpoint": self.path.name,
+        return {**policy_card(self.camera, self.max_steps, self.navigator_climb),
+                "checkpoint": self.path.name,
                 "flights_trained": self.flights_trained,
                 "weights_version": self.weights_version}
 
 
 def load_policy(path: str | Path) -> PolicyCheckpoint:
-    """The value network (`online`) of a checkpoint or policy file, and its training camera
-    and step limit; `CheckpointError` naming the file when it is missing, truncated, corrupt,
-    does not fit `QNetwork`, or holds non-finite weights."""
+    """The value network (`online`) of a checkpoint or policy file, and its training camera,
+    step limit and navigator climb; `CheckpointError` naming the file when it is missing,
+    truncated, corrupt, does not fit `QNetwork`, or holds non-finite weights."""
     path = Path(path)
     state = load_checkpoint(path)
     online = state["online"]
@@ -185,8 +194,9 @@ def load_policy(path: str | Path) -> PolicyCheckpoint:
     bad = [name for name, a in weights.items() if not np.isfinite(a).all()]
     if bad:
         raise CheckpointError(f"{path}: non-finite weights in {', '.join(bad)}")
-    camera, max_steps = _trained_env(path, state.get("config"))
+    camera, max_steps, navigator_climb = _trained_env(path, state.get("config"))
     return PolicyCheckpoint(path=path, weights=weights, camera=camera, max_steps=max_steps,
+                            navigator_climb=navigator_climb,
                             flights_trained=_count(path, state, "flights"),
                             weights_version=_count(path, state, "weights_version"),
                             env_steps=_count(path, state, "env_steps"))
@@ -201,16 +211,17 @@ def _count(path: Path, state: dict[str, Any], key: str) -> int:
     return value
 
 
-def _trained_env(path: Path, config: Any) -> tuple[str, int]:
-    """(camera, max_steps) of the checkpoint's `TrainConfig` dict; the defaults where absent
-    (those of baselines, too)."""
+def _trained_env(path: Path, config: Any) -> tuple[str, int, float]:
+    """(camera, max_steps, navigator_climb) of the checkpoint's `TrainConfig` dict; the
+    defaults where absent (those of baselines, too)."""
     config = config if isinstance(config, dict) else {}
     camera = config.get("camera", DEFAULT_CAMERA)
     max_steps = config.get("max_steps", MAX_STEPS)
     try:
         check_camera(camera)
+        navigator_climb = check_navigator_climb(config.get("navigator_climb", 0.0))
     except ValueError as e:
         raise CheckpointError(f"{path}: config {e}") from None
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise CheckpointError(f"{path}: config max_steps must be an int >= 1, got {max_steps!r}")
-    return camera, max_steps
+    return camera, max_steps, navigator_climb

@@ -323,6 +323,7 @@ class PolicyReply:
     turn_deg: float
     yaw_rate_deg_s: float
     climb_m_s: float
+    """The action's climb; a policy whose card has a navigator climb adds it (docs/policy.md)."""
     forward_m_s: float
     policy_version: int
     """The weights version of the checkpoint the service flies (0: an untrained network)."""

@@ -21,7 +21,7 @@ import pybullet as p
 from common.sim import quadcopter as quad
 from common.sim.camera import DepthCamera, corrupt, quantise
 from common.sim.layouts import generate
-from common.sim.navigator import navigator_turn_deg
+from common.sim.navigator import navigator_climb_m_s, navigator_turn_deg
 from common.sim.scene import Obstacle, Scene, check_split, load_scene
 from common.spec import (
     DECISION_PERIOD,
@@ -31,6 +31,7 @@ from common.spec import (
     NUM_ACTIONS,
     OBS_SHAPE,
     STACK,
+    check_navigator_climb,
     check_sensor,
     command,
 )
@@ -67,6 +68,8 @@ class QuadNavEnv(gym.Env):
     reads 255, far) make the frames a real depth camera's (`camera.corrupt`); both are off by
     default, and their draws come from a generator spawned from the env's RNG at a seeded
     reset, so a seeded run is reproducible and the layouts and starts stay those without them.
+    `navigator_climb` (m/s, 0: off, the paper) adds the navigator's climb towards the goal's
+    altitude, at most that fast, to the action's (`navigator.navigator_climb_m_s`).
     `reset(options={"split": NAME})` changes the split from that flight on.
     """
 
@@ -75,9 +78,10 @@ class QuadNavEnv(gym.Env):
     def __init__(self, split: str = "train", scene: str | Path | Scene | None = None,
                  camera: str = DEFAULT_CAMERA, max_steps: int = MAX_STEPS,
                  render_mode: str | None = None, depth_noise: float = 0.0,
-                 dropout: float = 0.0) -> None:
+                 dropout: float = 0.0, navigator_climb: float = 0.0) -> None:
         check_split(split)
         check_sensor(depth_noise, dropout)
+        self.navigator_climb = check_navigator_climb(navigator_climb)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
         self.split = split
@@ -154,10 +158,12 @@ class QuadNavEnv(gym.Env):
     # --- the step's hooks ---------------------------------------------------------------
 
     def _command(self, action: int) -> tuple[tuple[float, float, float], float]:
-        """Final turn = navigator turn + DQN turn; altitude from the DQN alone (§III-D)."""
+        """Final turn = navigator turn + DQN turn; altitude from the DQN alone (§III-D), plus
+        the navigator's climb when it has one."""
         s = self.state
         s.navigator_turn_deg = navigator_turn_deg(s.position, s.yaw, self.scene.goal)
-        c = command(action, s.navigator_turn_deg)
+        climb = navigator_climb_m_s(s.position[2], self.scene.goal[2], self.navigator_climb)
+        c = command(action, s.navigator_turn_deg, climb)
         yaw_des = s.yaw + math.radians(c.turn_deg)
         v_des = (c.forward_m_s * math.cos(yaw_des), c.forward_m_s * math.sin(yaw_des),
                  c.climb_m_s)

@@ -1,7 +1,9 @@
-"""The navigator: the turn that faces the goal (paper §III-A, §III-D).
+"""The navigator: the turn that faces the goal (paper §III-A, §III-D), and optionally the
+climb towards the goal's altitude.
 
 The turn a step flies is the navigator's turn plus the DQN's turn (the action table is in
-`common.spec`); the altitude is the DQN's alone.
+`common.spec`); the altitude is the DQN's alone (the paper), or, with a navigator climb, the
+DQN's climb plus the navigator's (`navigator_climb_m_s`).
 """
 
 from __future__ import annotations
@@ -12,6 +14,12 @@ import math
 def wrap_deg(angle: float) -> float:
     """Wrap an angle to [-180, 180) degrees."""
     return (angle + 180.0) % 360.0 - 180.0
+
+
+def navigator_climb_m_s(z: float, goal_z: float, cap_m_s: float) -> float:
+    """The climb (m/s, up positive) towards the goal's altitude: the height still to go per
+    second, at most `cap_m_s` either way (0: none, the paper)."""
+    return max(-cap_m_s, min(cap_m_s, goal_z - z))
 
 
 def navigator_turn_deg(position: tuple[float, float, float], yaw: float,

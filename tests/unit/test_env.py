@@ -12,8 +12,9 @@ from gymnasium.utils.env_checker import check_env
 import common.sim
 from common.sim.camera import FAR, to_metres
 from common.sim.env import CAMERA_OFFSET, COLLISION_PENALTY, QuadNavEnv
+from common.sim.navigator import navigator_climb_m_s
 from common.sim.scene import Obstacle, Scene, Start
-from common.spec import ACTIONS, FORWARD, NUM_ACTIONS, Altitude
+from common.spec import ACTIONS, FORWARD, NUM_ACTIONS, Altitude, command
 
 
 def open_street(goal=(30.0, 0.0, 2.0), obstacles=()) -> Scene:
@@ -70,6 +71,15 @@ def test_spaces_and_registration():
             env.close()
 
 
+def test_the_navigator_climb_joins_the_actions_climb_up_to_its_cap():
+    assert navigator_climb_m_s(2.0, 5.0, 0.5) == 0.5 and navigator_climb_m_s(6.0, 2.0, 0.5) == -0.5
+    assert navigator_climb_m_s(2.2, 2.0, 0.5) == pytest.approx(-0.2)
+    assert navigator_climb_m_s(6.0, 2.0, 0.0) == 0.0  # the paper: none
+    up = next(i for i, a in enumerate(ACTIONS) if a.altitude is Altitude.UP)
+    assert command(up, 10.0, -0.5).climb_m_s == 0.5 and command(up, 10.0).climb_m_s == 1.0
+    assert command(FORWARD, 0.0, 0.3).climb_m_s == 0.3
+
+
 def test_action_table():
     assert NUM_ACTIONS == len(ACTIONS) == 13
     assert ACTIONS[FORWARD].turn_deg == 0 and ACTIONS[FORWARD].altitude is Altitude.LEVEL
@@ -107,6 +117,27 @@ def test_a_collision_says_what_it_hit(make_env, altitude, hit):
     action = ACTIONS.index(next(a for a in ACTIONS if a.altitude is altitude))
     _, infos, terminated, _ = fly(env, action)
     assert terminated and infos[-1]["collided"] and infos[-1]["hit"] == hit
+
+
+def test_the_navigator_climb_takes_the_drone_to_a_goal_above_it(make_env):
+    """The goal is 3 m above the start: the paper's navigator passes it by 3 m (the altitude is
+    the DQN's alone), the navigator climb reaches it with the forward action alone."""
+    goal = (30.0, 0.0, 5.0)
+    paper = make_env(scene=open_street(goal=goal), max_steps=30)
+    paper.reset(seed=0)
+    _, infos, terminated, truncated = fly(paper)
+    assert truncated and not infos[-1]["reached_goal"]
+    assert abs(infos[-1]["position"][2] - 2.0) < 0.3  # level flight
+    climbing = make_env(scene=open_street(goal=goal), max_steps=30, navigator_climb=0.5)
+    climbing.reset(seed=0)
+    _, infos, terminated, _ = fly(climbing)
+    assert terminated and infos[-1]["reached_goal"] and not infos[-1]["collided"]
+    zs = [i["position"][2] for i in infos]
+    assert all(b >= a - 0.05 for a, b in zip(zs, zs[1:], strict=False))  # it only climbs
+    rises = [b - a for a, b in zip(zs[2:8], zs[3:9], strict=True)]  # well below the goal
+    assert all(r == pytest.approx(0.25, abs=0.1) for r in rises)  # 0.5 m/s for 0.5 s
+    with pytest.raises(ValueError, match="navigator_climb"):
+        QuadNavEnv(navigator_climb=1.5)
 
 
 def test_navigator_alone_reaches_an_unobstructed_goal(make_env):

@@ -67,6 +67,23 @@ def test_a_polyak_target_moves_tau_of_the_way_after_every_update_and_is_never_co
         dataclasses.replace(cfg, target_tau=1.5)
 
 
+def test_a_checkpoint_trained_with_a_navigator_climb_flies_with_it(cfg, tmp_path):
+    from evaluator.evaluate import EvalOptions
+    from evaluator.policy import from_checkpoint
+
+    climbing = dataclasses.replace(cfg, navigator_climb=0.5)
+    trainer, ledger = Trainer(climbing, seed=0), Ledger(climbing.checkpoint_every)
+    saved = state.save(tmp_path, 1, trainer, ledger, weights_version=2, cfg=climbing)
+    assert ckpt.load_policy(saved.path).card()["navigator_climb_m_s"] == 0.5
+    policy = from_checkpoint(saved.path)
+    assert policy.navigator_climb == 0.5
+    assert EvalOptions().settings_for(policy).navigator_climb == 0.5
+    paper = state.save(tmp_path / "paper", 1, trainer, ledger, weights_version=2, cfg=cfg)
+    assert EvalOptions().settings_for(from_checkpoint(paper.path)).navigator_climb == 0.0
+    with pytest.raises(ValueError, match="navigator_climb"):
+        dataclasses.replace(cfg, navigator_climb=-0.1)
+
+
 def test_a_dueling_trainers_checkpoint_flies_as_a_dueling_network(cfg, tmp_path):
     dueling = dataclasses.replace(cfg, dueling=True)
     trainer, ledger = Trainer(dueling, seed=0), Ledger(dueling.checkpoint_every)

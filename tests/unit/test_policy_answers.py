@@ -139,6 +139,7 @@ def test_the_info_is_the_policy_card():
     s = server()
     card = json.loads(wire.decode_policy_info(s.info).card)
     assert card["camera"]["mode"] == "fast" and card["max_steps"] == 40
+    assert card["navigator_climb_m_s"] == 0.0  # the altitude is the action's alone
     assert card["flights_trained"] == 300 and card["weights_version"] == 7
     assert len(card["actions"]) == 13 and card["actions"][FORWARD]["name"] == "forward"
     assert card["backend"] == "torch"
