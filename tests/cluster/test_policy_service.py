@@ -25,7 +25,7 @@ from evaluator.metrics import METRIC_KEYS
 
 pytestmark = pytest.mark.slow
 
-SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-500.pt"
+SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-300.pt"
 
 
 class Service:
@@ -55,7 +55,7 @@ def test_the_test_protocol_through_the_service_gives_the_in_process_report(proce
                                                                           tmp_path):
     service = Service(processes, SHIPPED)
     try:
-        assert service.card["flights_trained"] == 500 and service.card["backend"] == "torch"
+        assert service.card["flights_trained"] == 300 and service.card["backend"] == "torch"
         common = ["--flights", "8", "--no-progress", "--seed", "3"]
         remote = subprocess.run(
             [str(BIN / "evaluator"), "--policy-service", service.endpoint, "--namespace",

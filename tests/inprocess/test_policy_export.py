@@ -15,7 +15,7 @@ from common.protocol.checkpoint import load_policy
 from common.spec import ACTIONS, NUM_ACTIONS
 from learner.checkpoint import main as checkpoint_tool
 
-SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-500.pt"
+SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-300.pt"
 """A trained network: its greedy actions differ from one observation to the next."""
 TOLERANCE = {"rtol": 1e-4, "atol": 1e-5}
 """How close ONNX Runtime's Q-values are to PyTorch's (float32, different kernels)."""
@@ -41,7 +41,7 @@ def test_the_exported_network_acts_as_the_checkpoint(tmp_path):
     assert len({int(a) for a in want.argmax(1)}) > 1, "the observations all want one action"
     card = json.loads(out.with_suffix(".json").read_text())
     assert card["camera"]["mode"] == policy.camera == "fast" and card["max_steps"] == 150
-    assert card["flights_trained"] == 500 and card["weights_version"] == policy.weights_version
+    assert card["flights_trained"] == 300 and card["weights_version"] == policy.weights_version
     assert [(a["turn_deg"], a["climb_m_s"]) for a in card["actions"]] == [
         (a.turn_deg, float(int(a.altitude))) for a in ACTIONS]
     assert card["input"]["name"] == inp.name and card["output"]["name"] == outp.name

@@ -1,6 +1,7 @@
 """The shipped checkpoint: it loads, keeps its training settings, and still flies.
 
-docs/results.md has its full 1,000-flight evaluation (1.1 % collisions, 98.7 % successes);
+It is `improved`'s median seed of five at 300 flights, chosen by the rule of docs/results.md.
+docs/results.md has its full 1,000-flight evaluation (4.6 % collisions, 95.4 % successes);
 here its first 100 test flights, the same flights, as a regression guard with room for the
 sampling error of 100 flights.
 """
@@ -15,12 +16,12 @@ from evaluator.metrics import compute_metrics
 from evaluator.policy import from_checkpoint
 from evaluator.protocol import FlightSettings, run_flights
 
-SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-500.pt"
+SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-300.pt"
 
 
-def test_the_shipped_checkpoint_is_the_improved_preset_at_500_flights():
+def test_the_shipped_checkpoint_is_the_improved_preset_at_300_flights():
     policy = from_checkpoint(SHIPPED)
-    assert policy.flights_trained == 500
+    assert policy.flights_trained == 300 and policy.navigator_climb == 0.0
     assert (policy.camera, policy.max_steps) == ("fast", 150)
     assert SHIPPED.stat().st_size < 5_000_000
 
