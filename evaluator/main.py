@@ -7,8 +7,9 @@
     evaluator --policy-service tcp/127.0.0.1:7447            # actions from quadnav serve
 
 Each checkpoint flies --flights test flights (paper §IV-A: 1000) on places never used in
-training, greedy (ε = 0), with the camera and step limit it was trained with. Writes
-report.json, report.md, fig3_collision.png and fig4_reward_per_step.png to --out (default
+training, greedy (ε = 0), with the camera, step limit and navigator climb it was trained
+with. Writes report.json (with why flights failed: what collisions hit, where timeouts
+ended), report.md, fig3_collision.png and fig4_reward_per_step.png to --out (default
 RUN_DIR/eval; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
 baseline; ./eval/policy-service for a service) and prints a table. A missing, corrupt or
 mismatched checkpoint exits 2 with one line.
