@@ -8,9 +8,8 @@ Each `--run LABEL=DIR` is an evaluator output directory (its `report.json`), or 
 sweep` directory, whose seeds' evaluations on `--split` (OUT/seed-N/eval-SPLIT) are its runs;
 several `--run` with the same label are training runs of one configuration (seeds): the
 table and the figures then show their mean and its 95 % bootstrap interval over the runs, as
-a band
-(`evaluator.intervals`); a figure draws only the checkpoints every run of a label has (a
-run's extra final checkpoint, a flight past the others', is in the table alone).
+a band (`evaluator.intervals`); a figure draws only the checkpoints every run of a label has
+(a run's extra final checkpoint, a flight past the others', is in the table alone).
 `--baseline LABEL=DIR` adds a horizontal line. With several labels, a second table gives
 each label's mean collision and success rates minus the first label's, with the 95 %
 bootstrap interval of the difference (each label's runs resampled apart).
