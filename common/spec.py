@@ -154,9 +154,9 @@ def check_sensor(depth_noise: object, dropout: object) -> None:
 
 def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0) -> dict[str, Any]:
     """How to fly a policy trained with `camera`, `max_steps` and `navigator_climb` outside
-    this code base: what
-    its network takes and gives, what each action commands, how the navigator's turn joins in.
-    The JSON sidecar of an exported network, and what `quadnav serve` tells its clients."""
+    this code base: what its network takes and gives, what each action commands, how the
+    navigator's turn (and climb) joins in. The JSON sidecar of an exported network, and what
+    `quadnav serve` tells its clients."""
     width, height = CAMERA_SIZE if check_camera(camera) == "default" else FRAME_SHAPE
     return {
         "format": 1,

@@ -101,7 +101,7 @@ def fly(env: QuadNavEnv, pilot: Pilot, settings: FlightSettings, index: int) -> 
             break
     outcome = "collision" if info["collided"] else "goal" if info["reached_goal"] else "timeout"
     return FlightResult(index=index, outcome=outcome, steps=steps, total_reward=total,
-                        hit=info["hit"] if outcome == "collision" else None,
+                        hit=info["hit"],
                         height_above_goal_m=float(info["position"][2] - env.scene.goal[2]))
 
 

@@ -180,7 +180,9 @@ class Trainer:
                 obs=random_shift(batch.obs, self.cfg.augment_shift, self._rng),
                 next_obs=random_shift(batch.next_obs, self.cfg.augment_shift, self._rng))
         tensors = batch.to_torch(self.device)
-        if not (ahead and self._forwards_alongside):
+        if not (ahead and self._forwards_alongside) or self.cfg.target_tau:
+            # a Polyak target moves after every update: Q-values computed ahead from it would
+            # always be one move old and computed again
             return _Ready(drawn, tensors, None, -1)
         with self._target_lock:
             return _Ready(drawn, tensors, self._forward(self.target, tensors.next_obs),
@@ -216,8 +218,9 @@ class Trainer:
     def _soft_update(self) -> None:
         """Polyak: target <- target + tau * (online - target), in float32 (`target_tau`).
 
-        Each move is a new target version, so the pipeline's Q-values of s' computed ahead
-        are computed again: the updates stay those of the pipeline's absence, bit for bit."""
+        Each move is a new target version, so the pipeline does not compute the target's
+        Q-values of s' ahead (`_prepare`) and the updates stay those of the pipeline's
+        absence, bit for bit."""
         with self._target_lock, torch.no_grad():
             torch._foreach_lerp_(list(self.target.parameters()),
                                  list(self.online.parameters()), self.cfg.target_tau)
