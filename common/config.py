@@ -89,6 +89,9 @@ class TrainConfig:
     """Stop training after this many training flights (paper §IV-C: 500)."""
     checkpoint_every: int = 100
     """Write a checkpoint every this many training flights (paper §IV-A)."""
+    keep_checkpoints: int = 0
+    """Keep only the latest this many checkpoints, deleting older ones as new ones are
+    written; 0 keeps every one (the learning curves test them all). Our choice."""
     publish_every: int = 10
     """Publish the weights every this many updates. Our choice."""
     transition_batch: int = 16
@@ -130,8 +133,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.lr <= 0 or self.lr_end < 0:
             raise ValueError("need lr > 0 and lr_end >= 0")
-        if self.augment_shift < 0:
-            raise ValueError("augment_shift must be >= 0")
+        if self.augment_shift < 0 or self.keep_checkpoints < 0:
+            raise ValueError("augment_shift and keep_checkpoints must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:
             raise ValueError("need per_alpha >= 0 and 0 <= per_beta <= 1")
         if not 0.0 <= self.target_tau <= 1.0:

@@ -6,7 +6,8 @@ actor's sequence), plus the weights version and the config. The file keeps the l
 format 1: the networks and the optimizer at top level, every count in `counters`.
 
 With a `ReplayBuffer`, the buffer goes into its own file next to it (`replay/`), written
-first, and the checkpoint names it; the previous checkpoint's replay is then deleted. `save`
+first, and the checkpoint names it; the previous checkpoint's replay is then deleted. With
+`keep_checkpoints`, checkpoints older than the latest that many are deleted too. `save`
 must run on the thread that writes the buffer (the learner's ingest thread): its arrays are
 written as they are, not copied, so training (which only samples) never waits for the file.
 """
@@ -69,6 +70,10 @@ def save(run_dir: Path, flights: int, trainer: Trainer, ledger: Ledger,
     if replay is not None:
         for old in (Path(run_dir) / "replay").glob("*.pt"):
             if old.name != path.name:
+                old.unlink(missing_ok=True)
+    if cfg.keep_checkpoints:
+        for old in ckpt.list_checkpoints(run_dir)[:-cfg.keep_checkpoints]:
+            if old != path:
                 old.unlink(missing_ok=True)
     return Saved(path, flights, counters["env_steps"], weights_version, replay_size,
                  time.monotonic() - began)

@@ -38,8 +38,9 @@ def stats_of(run_dir: Path) -> dict | None:
 
 
 def long_run_config(tmp_path: Path, **overrides: object) -> Path:
-    """A TOML config over the smoke preset that trains until the test stops it."""
-    fields = {"flights": 1_000_000, **overrides}
+    """A TOML config over the smoke preset that trains until the test stops it, keeping its
+    latest two checkpoints only (a test's disk stays small however long it runs)."""
+    fields = {"flights": 1_000_000, "keep_checkpoints": 2, **overrides}
     path = tmp_path / "long.toml"
     path.write_text("".join(f"{k} = {json.dumps(v)}\n" for k, v in fields.items()))
     return path

@@ -129,6 +129,23 @@ def test_a_checkpoint_restores_trainer_ledger_and_weights_version(cfg, tmp_path)
     assert state.restore(tmp_path / "empty", trainer2, ledger2) is None
 
 
+def test_keep_checkpoints_deletes_all_but_the_latest(cfg, tmp_path):
+    trainer, ledger = Trainer(cfg, seed=0), Ledger(cfg.checkpoint_every)
+    for flights in (3, 6, 9):
+        state.save(tmp_path, flights, trainer, ledger, flights, cfg)
+    assert [p.name for p in ckpt.list_checkpoints(tmp_path)] == [
+        "flights-000003.pt", "flights-000006.pt", "flights-000009.pt"]  # 0: keep every one
+    two = dataclasses.replace(cfg, keep_checkpoints=2)
+    for flights in (12, 9):  # the last save may reuse a kept name (the learner's close)
+        state.save(tmp_path, flights, trainer, ledger, flights, two)
+    assert [p.name for p in ckpt.list_checkpoints(tmp_path)] == [
+        "flights-000009.pt", "flights-000012.pt"]
+    path, version = state.restore(tmp_path, Trainer(two), Ledger(two.checkpoint_every))
+    assert (path.name, version) == ("flights-000012.pt", 12)
+    with pytest.raises(ValueError, match="keep_checkpoints"):
+        dataclasses.replace(cfg, keep_checkpoints=-1)
+
+
 def filled_replay(cfg, n: int, seed: int = 0) -> ReplayBuffer:
     replay = ReplayBuffer(cfg.replay_capacity, n_step=cfg.n_step, gamma=cfg.gamma, seed=seed)
     rng = np.random.default_rng(seed)
