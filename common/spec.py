@@ -180,8 +180,10 @@ def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0) -> di
                      "navigator_turn_deg (left positive) would face the goal in the horizontal "
                      "plane; " + ("the altitude follows the action alone" if not navigator_climb
                                   else "each step climbs at the action's climb_m_s + "
-                                  "clip(goal_z - z, -navigator_climb_m_s, "
-                                  "navigator_climb_m_s) m/s"),
+                                  "clip((goal_z - z) / max(d / forward_m_s, "
+                                  "decision_period_s), -navigator_climb_m_s, "
+                                  "navigator_climb_m_s) m/s, d being the horizontal "
+                                  "distance to the goal"),
         "navigator_climb_m_s": navigator_climb,
         "max_steps": max_steps,
         "goal_radius_m": GOAL_RADIUS,

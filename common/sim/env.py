@@ -68,8 +68,8 @@ class QuadNavEnv(gym.Env):
     reads 255, far) make the frames a real depth camera's (`camera.corrupt`); both are off by
     default, and their draws come from a generator spawned from the env's RNG at a seeded
     reset, so a seeded run is reproducible and the layouts and starts stay those without them.
-    `navigator_climb` (m/s, 0: off, the paper) adds the navigator's climb towards the goal's
-    altitude, at most that fast, to the action's (`navigator.navigator_climb_m_s`).
+    `navigator_climb` (m/s, 0: off, the paper) adds the navigator's glide to the goal's
+    altitude, at most that fast, to the action's climb (`navigator.navigator_climb_m_s`).
     `reset(options={"split": NAME})` changes the split from that flight on.
     """
 
@@ -162,7 +162,7 @@ class QuadNavEnv(gym.Env):
         the navigator's climb when it has one."""
         s = self.state
         s.navigator_turn_deg = navigator_turn_deg(s.position, s.yaw, self.scene.goal)
-        climb = navigator_climb_m_s(s.position[2], self.scene.goal[2], self.navigator_climb)
+        climb = navigator_climb_m_s(s.position, self.scene.goal, self.navigator_climb)
         c = command(action, s.navigator_turn_deg, climb)
         yaw_des = s.yaw + math.radians(c.turn_deg)
         v_des = (c.forward_m_s * math.cos(yaw_des), c.forward_m_s * math.sin(yaw_des),

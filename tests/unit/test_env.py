@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -14,7 +15,7 @@ from common.sim.camera import FAR, to_metres
 from common.sim.env import CAMERA_OFFSET, COLLISION_PENALTY, QuadNavEnv
 from common.sim.navigator import navigator_climb_m_s
 from common.sim.scene import Obstacle, Scene, Start
-from common.spec import ACTIONS, FORWARD, NUM_ACTIONS, Altitude, command
+from common.spec import ACTIONS, FORWARD, NUM_ACTIONS, Altitude, command, policy_card
 
 
 def open_street(goal=(30.0, 0.0, 2.0), obstacles=()) -> Scene:
@@ -71,13 +72,30 @@ def test_spaces_and_registration():
             env.close()
 
 
-def test_the_navigator_climb_joins_the_actions_climb_up_to_its_cap():
-    assert navigator_climb_m_s(2.0, 5.0, 0.5) == 0.5 and navigator_climb_m_s(6.0, 2.0, 0.5) == -0.5
-    assert navigator_climb_m_s(2.2, 2.0, 0.5) == pytest.approx(-0.2)
-    assert navigator_climb_m_s(6.0, 2.0, 0.0) == 0.0  # the paper: none
+def test_the_navigator_glides_to_the_goal_and_joins_the_actions_climb_up_to_its_cap():
+    goal = (30.0, 0.0, 2.0)
+    # 3 m to go down over 30 m at 2 m/s: 15 s, 0.2 m/s; it does not depend on the heading
+    assert navigator_climb_m_s((0.0, 0.0, 5.0), goal, 0.5) == pytest.approx(-0.2)
+    assert navigator_climb_m_s((30.0, 30.0, -1.0), goal, 0.5) == pytest.approx(0.2)
+    # close to the goal, or over it, the cap; within a step, at least one decision period
+    assert navigator_climb_m_s((28.0, 0.0, 5.0), goal, 0.5) == -0.5
+    assert navigator_climb_m_s((30.0, 0.0, 2.1), goal, 0.5) == pytest.approx(-0.2)
+    assert navigator_climb_m_s((30.0, 0.0, 6.0), goal, 0.0) == 0.0  # the paper: none
     up = next(i for i, a in enumerate(ACTIONS) if a.altitude is Altitude.UP)
     assert command(up, 10.0, -0.5).climb_m_s == 0.5 and command(up, 10.0).climb_m_s == 1.0
     assert command(FORWARD, 0.0, 0.3).climb_m_s == 0.3
+
+
+def test_the_policy_cards_glide_is_the_navigators():
+    """docs/policy.md's client formula, from the card's fields alone, is the env's glide."""
+    card = policy_card("fast", 150, navigator_climb=0.5)
+    assert "navigator_climb_m_s" in card["navigator"]
+    cap, goal = card["navigator_climb_m_s"], (30.0, 4.0, 2.0)
+    for x, y, z in [(0.0, 0.0, 6.0), (25.0, 3.0, 1.0), (30.0, 4.0, 3.5), (29.9, 4.0, 2.05)]:
+        d = math.hypot(goal[0] - x, goal[1] - y)
+        glide = (goal[2] - z) / max(d / card["forward_m_s"], card["decision_period_s"])
+        assert max(-cap, min(cap, glide)) == pytest.approx(
+            navigator_climb_m_s((x, y, z), goal, 0.5))
 
 
 def test_action_table():
@@ -121,7 +139,7 @@ def test_a_collision_says_what_it_hit(make_env, altitude, hit):
 
 def test_the_navigator_climb_takes_the_drone_to_a_goal_above_it(make_env):
     """The goal is 3 m above the start: the paper's navigator passes it by 3 m (the altitude is
-    the DQN's alone), the navigator climb reaches it with the forward action alone."""
+    the DQN's alone), the navigator's glide reaches it with the forward action alone."""
     goal = (30.0, 0.0, 5.0)
     paper = make_env(scene=open_street(goal=goal), max_steps=30)
     paper.reset(seed=0)
@@ -134,8 +152,9 @@ def test_the_navigator_climb_takes_the_drone_to_a_goal_above_it(make_env):
     assert terminated and infos[-1]["reached_goal"] and not infos[-1]["collided"]
     zs = [i["position"][2] for i in infos]
     assert all(b >= a - 0.05 for a, b in zip(zs, zs[1:], strict=False))  # it only climbs
-    rises = [b - a for a, b in zip(zs[2:8], zs[3:9], strict=True)]  # well below the goal
-    assert all(r == pytest.approx(0.25, abs=0.1) for r in rises)  # 0.5 m/s for 0.5 s
+    # a glide: 3 m over 30 m at 2 m/s is 0.2 m/s, 0.1 m a step, steeper as the goal nears
+    rises = [b - a for a, b in zip(zs[2:8], zs[3:9], strict=True)]
+    assert all(r == pytest.approx(0.1, abs=0.04) for r in rises)
     with pytest.raises(ValueError, match="navigator_climb"):
         QuadNavEnv(navigator_climb=1.5)
 
