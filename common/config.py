@@ -116,7 +116,7 @@ class TrainConfig:
     """Chance that a pixel of the actors' camera has no return (reads 255, far); 0 disables.
     Our choice."""
     navigator_climb: float = 0.0
-    """With > 0, the navigator also climbs towards the goal's altitude, at most this many m/s
+    """With > 0, the navigator also glides to the goal's altitude, at most this many m/s
     (`common.sim.navigator.navigator_climb_m_s`), on top of the action's climb; 0 (the paper)
     leaves the altitude to the DQN alone. Our choice."""
     hard_fraction: float = 0.0

@@ -86,6 +86,12 @@ class ReplayRatio:
         """Updates the clock allows now, less those made (negative: ahead, never happens)."""
         return trainable_steps // self.update_every - updates
 
+    def usual_lag(self, actors: int, transition_batch: int) -> int:
+        """Updates training is behind the clock in a healthy run: `lag` when paced, plus
+        those of one transition batch from every actor arriving at once."""
+        in_flight = -(-actors * transition_batch // self.update_every)
+        return (self.lag if self.pace else 0) + in_flight
+
     def env_steps_allowed(self, env_steps: int, trainable_steps: int, updates: int,
                           replay_size: int) -> int:
         """The cluster's env-step count beyond which training would be more than `lag`

@@ -53,7 +53,8 @@ log = logging.getLogger("quadnav.learner")
 INBOX_SIZE = 512
 """Messages waiting for the ingest thread (~100 KB each) before transport threads block."""
 BEHIND_WARNING = 20
-"""Updates the training thread may lag behind the replay ratio before it says so."""
+"""Updates the training thread may lag behind the replay ratio, beyond its usual lag
+(`ReplayRatio.usual_lag`), before it says so."""
 FINISH_GRACE_S = 10.0
 """After announcing the end, how long the learner waits for its actors to leave."""
 FINISH_MIN_S = 0.5
@@ -280,7 +281,8 @@ class Learner:
         due = self.updates_due()
         if due <= 0 or len(self.replay) < self.cfg.learning_starts:
             return False
-        if due > BEHIND_WARNING:
+        if due > BEHIND_WARNING + self.ratio.usual_lag(len(self.ledger.alive),
+                                                       self.cfg.transition_batch):
             self._log.warning("behind", "training is %d updates behind the replay ratio "
                               "(1 per %d env steps)", due, self.cfg.update_every)
         if self.cfg.lr_end > 0:

@@ -17,6 +17,7 @@ from common.config import load_config
 from common.network import QNetwork, named_arrays
 from common.protocol import checkpoint as ckpt
 from common.protocol import routes, wire
+from common.schedule import ReplayRatio
 from common.transport.memory import InMemoryBus, InMemoryTransport
 from deploy.inprocess import run_in_process
 from learner.service import Learner
@@ -344,19 +345,23 @@ def test_paced_actor_flies_on_when_the_learner_goes_silent(tmp_path):
         actor.close()
 
 
-def test_paced_cluster_holds_the_replay_ratio(tmp_path):
+def test_paced_cluster_holds_the_replay_ratio(tmp_path, caplog):
     # Unpaced, this cluster ends ~90 % behind its ratio (the actors outrun the updates).
+    # The improved preset's pacing: a lag of 20 updates, 16 transitions a batch, 1 update
+    # per 2 env steps.
     cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, flights=20,
-                              transition_batch=4)
+                              publish_every=10, transition_batch=16, update_every=2)
     learner, team, alive = run_cluster(tmp_path, cfg)
     assert learner.finished
     stats = learner.stats()
     due = stats["trainable_steps"] // cfg.update_every
     # Behind by at most the pacing lag (2 * publish_every updates) plus what the other actor
     # had not flushed yet when the weights were made; never ahead of the ratio.
-    slack = 2 * cfg.publish_every + len(team) * cfg.transition_batch // cfg.update_every + 1
+    slack = ReplayRatio.of(cfg).usual_lag(len(team), cfg.transition_batch)
+    assert slack == 2 * cfg.publish_every + len(team) * cfg.transition_batch // cfg.update_every
     assert due >= 3 * slack
-    assert due - slack <= stats["updates"] <= due
+    assert due - slack - 1 <= stats["updates"] <= due
+    assert "updates behind" not in caplog.text  # a healthy paced run is not a warning
     assert stats["transitions_received"] == sum(a.stats.transitions_sent for a in team)
     assert any(a.stats.paused_s > 0 for a in team)
 

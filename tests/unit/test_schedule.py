@@ -69,6 +69,14 @@ def test_pacing_allows_the_lag_and_the_warm_up():
     assert ratio.env_steps_allowed(70, 0, 0, 70) == 70 + 30 + 40
 
 
+def test_the_usual_lag_is_pacings_plus_one_batch_from_every_actor():
+    paced = ReplayRatio(update_every=2, learning_starts=100, lag=20, pace=True)
+    assert paced.usual_lag(actors=2, transition_batch=16) == 20 + 16
+    unpaced = ReplayRatio(update_every=50, learning_starts=100, lag=20, pace=False)
+    assert unpaced.usual_lag(actors=3, transition_batch=16) == 1  # 48 steps: a part-update
+    assert unpaced.usual_lag(actors=0, transition_batch=16) == 0
+
+
 def test_a_pacer_estimates_the_cluster_and_waits_at_the_limit():
     pacer = Pacer()
     assert pacer.may_step(own_steps=10**9, cluster_size=8)  # no weights yet: no limit
