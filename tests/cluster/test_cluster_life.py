@@ -121,8 +121,8 @@ def test_an_unreachable_endpoint_is_named_while_the_actor_retries(processes):
 def test_a_learner_killed_with_9_resumes_with_its_replay(processes, tmp_path):
     run_dir, ns = tmp_path / "run", unique_namespace()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--preset", "smoke", "--config", str(long_run_config(tmp_path)), "--namespace",
-              ns]
+    common = ["--preset", "smoke", "--config",
+              str(long_run_config(tmp_path, checkpoint_every=3)), "--namespace", ns]
     learner = processes.start("learner", "learner", "--run-dir", str(run_dir), "--listen",
                               endpoint, *common)
     actor = processes.start("actor", "actor", "--episodes", "9", "--connect", endpoint,

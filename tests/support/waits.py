@@ -38,9 +38,13 @@ def stats_of(run_dir: Path) -> dict | None:
 
 
 def long_run_config(tmp_path: Path, **overrides: object) -> Path:
-    """A TOML config over the smoke preset that trains until the test stops it, keeping its
-    latest two checkpoints only (a test's disk stays small however long it runs)."""
-    fields = {"flights": 1_000_000, "keep_checkpoints": 2, **overrides}
+    """A TOML config over the smoke preset that trains until the test stops it. It
+    checkpoints every 30 flights, not the preset's 3: each save writes the replay (16 MB),
+    and one every 3 short flights kept a 2-core machine's learner too busy saving to take in
+    what the actors sent. It keeps the latest two checkpoints only, so a test's disk stays
+    small however long it runs."""
+    fields = {"flights": 1_000_000, "checkpoint_every": 30, "keep_checkpoints": 2,
+              **overrides}
     path = tmp_path / "long.toml"
     path.write_text("".join(f"{k} = {json.dumps(v)}\n" for k, v in fields.items()))
     return path
