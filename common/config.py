@@ -133,8 +133,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.lr <= 0 or self.lr_end < 0:
             raise ValueError("need lr > 0 and lr_end >= 0")
-        if self.augment_shift < 0 or self.keep_checkpoints < 0:
-            raise ValueError("augment_shift and keep_checkpoints must be >= 0")
+        for name in ("augment_shift", "keep_checkpoints"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:
             raise ValueError("need per_alpha >= 0 and 0 <= per_beta <= 1")
         if not 0.0 <= self.target_tau <= 1.0:
