@@ -40,9 +40,9 @@ def stats_of(run_dir: Path) -> dict | None:
 def long_run_config(tmp_path: Path, **overrides: object) -> Path:
     """A TOML config over the smoke preset that trains until the test stops it. It
     checkpoints every 30 flights, not the preset's 3: each save writes the replay (16 MB),
-    and one every 3 short flights kept a 2-core machine's learner too busy saving to take in
-    what the actors sent. It keeps the latest two checkpoints only, so a test's disk stays
-    small however long it runs."""
+    and with one every 3 short flights a 2-core machine's learner spent its ingest thread
+    saving, fell behind, and once lost an actor's batch. It keeps the latest two checkpoints
+    only, so a test's disk stays small however long it runs."""
     fields = {"flights": 1_000_000, "checkpoint_every": 30, "keep_checkpoints": 2,
               **overrides}
     path = tmp_path / "long.toml"
