@@ -52,6 +52,9 @@ log = logging.getLogger("quadnav.learner")
 
 INBOX_SIZE = 512
 """Messages waiting for the ingest thread (~100 KB each) before transport threads block."""
+INGEST_STOP_S = 60.0
+"""How long `close` waits for the ingest thread to finish the message in hand (a checkpoint
+at worst) and what is still queued (without saving: the final checkpoint covers it)."""
 BEHIND_WARNING = 20
 """Updates the training thread may lag behind the replay ratio, beyond its usual lag
 (`ReplayRatio.usual_lag`), before it says so."""
@@ -90,6 +93,7 @@ class Learner:
         self._inbox: queue.Queue[wire.TransitionBatch | wire.EpisodeSummary | Future[Path]
                                  | None] = queue.Queue(INBOX_SIZE)
         self._work = threading.Event()  # set by ingest when there may be something to do
+        self._closing = threading.Event()  # ingest: no more milestone checkpoints
         self._ingest_thread = threading.Thread(target=self._ingest_loop, name="ingest",
                                                daemon=True)
         self._handles: list[Closeable] = []
@@ -170,9 +174,15 @@ class Learner:
         self.weights.close()
         self.trainer.close()
         if self._ingest_thread.is_alive():
+            # What is still queued is ingested but not checkpointed flight by flight: a
+            # backlog of saves could outlast any wait, and a save must never race the last.
+            self._closing.set()
             self._inbox.put(None)
-            self._ingest_thread.join(timeout=10)
-        if last is None:
+            self._ingest_thread.join(timeout=INGEST_STOP_S)
+        if self._ingest_thread.is_alive():
+            log.error("the ingest thread is still busy after %.0f s: no final checkpoint "
+                      "(--resume goes on from the last one written)", INGEST_STOP_S)
+        elif last is None:
             self.save_checkpoint(self.ledger.counters.flights)
         self.write_stats()
         self.stats_out.close()
@@ -235,7 +245,8 @@ class Learner:
         if verdict.lost:
             self._log.warning(f"gap {actor}", "actor %d: %d transitions lost (got seq %d)",
                               actor, verdict.lost, batch.seq)
-        if verdict.milestone is not None and verdict.milestone < self.cfg.flights:
+        if (verdict.milestone is not None and verdict.milestone < self.cfg.flights
+                and not self._closing.is_set()):
             self.save_checkpoint(verdict.milestone)  # every checkpoint_every flights
         if not verdict.usable:
             self.replay.discard_episode(actor)

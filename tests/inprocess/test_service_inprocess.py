@@ -160,6 +160,54 @@ def test_presets_load(preset):
         assert (cfg.update_every, cfg.n_step, cfg.pace_actors) == (2, 3, True)
 
 
+def test_stopping_behind_a_backlog_ingests_it_and_saves_once(tmp_path, monkeypatch):
+    """Stopped while 40 flights wait behind a checkpoint in progress (every flight is a
+    milestone), the learner ingests them all, saves no checkpoint per flight, and writes one
+    final checkpoint, never two saves at once."""
+    from learner import service
+
+    cfg = dataclasses.replace(load_config("smoke"), flights=10**6, checkpoint_every=1)
+    gate, saving, overlaps, real_save = threading.Event(), threading.Semaphore(1), [], \
+        service.state.save
+
+    def slow_save(*args, **kwargs):
+        if not saving.acquire(blocking=False):
+            overlaps.append(args[1])
+            saving.acquire()
+        try:
+            gate.wait(30)  # the first save stays in progress until the backlog is queued
+            return real_save(*args, **kwargs)
+        finally:
+            saving.release()
+
+    monkeypatch.setattr(service.state, "save", slow_save)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="b")
+    learner.start()
+    sender = InMemoryTransport(bus)
+    try:
+        for seq in range(40):  # forty one-step flights of actor 1
+            flight = dataclasses.replace(_batch(n=1, seq=seq), episode=seq,
+                                         first_frame=np.zeros((80, 80), np.uint8),
+                                         terminated=np.ones(1, bool))
+            sender.publish(routes.TRANSITIONS.key("b", 1), wire.encode(flight))
+        closing = threading.Thread(target=learner.close)
+        closing.start()
+        wait_for(learner._closing.is_set, 10, "close to tell the ingest thread")
+        gate.set()
+        closing.join(30)
+        assert not closing.is_alive()
+    finally:
+        gate.set()
+        sender.close()
+    assert [p.name for p in ckpt.list_checkpoints(tmp_path)] == ["flights-000001.pt",
+                                                                 "flights-000040.pt"]
+    assert overlaps == []
+    s = learner.stats()
+    assert s["flights"] == 40 and s["transitions_received"] == 40
+    assert ckpt.load_checkpoint(ckpt.checkpoint_path(tmp_path, 40))["counters"]["flights"] == 40
+
+
 def _batch(n=3, seq=0, actor=1) -> wire.TransitionBatch:
     return wire.TransitionBatch(
         actor=actor, seq=seq, episode=0, first_frame=np.zeros((80, 80), np.uint8),
