@@ -37,6 +37,10 @@ class TrainConfig:
     """Mini-batch size. Our choice."""
     lr: float = 1e-4
     """Adam learning rate. Our choice."""
+    adam_eps: float = 1e-8
+    """Adam's epsilon, added to the root of its second moment: PyTorch's default 1e-8 (here
+    the paper's); Rainbow and data-efficient Rainbow use 1.5e-4, which damps the steps of
+    weights whose gradients are small and noisy. Our choice."""
     lr_end: float = 0.0
     """With > 0, the learning rate falls linearly from `lr` to this over the run's flights
     (`common.schedule.learning_rate`); 0 (the paper) keeps `lr`. Our choice."""
@@ -131,8 +135,8 @@ class TrainConfig:
                      "transition_batch", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
-        if self.lr <= 0 or self.lr_end < 0:
-            raise ValueError("need lr > 0 and lr_end >= 0")
+        if self.lr <= 0 or self.lr_end < 0 or self.adam_eps <= 0:
+            raise ValueError("need lr > 0, lr_end >= 0 and adam_eps > 0")
         for name in ("augment_shift", "keep_checkpoints"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")

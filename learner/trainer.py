@@ -119,7 +119,8 @@ class Trainer:
         self.target.load_state_dict(self.online.state_dict())
         # fused: one kernel for the whole step; a bf16 update on 2 threads of an Intel Xeon
         # took 20.3-21.8 ms with it against 23.5 ms with the default (foreach)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr, fused=True)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr,
+                                          eps=cfg.adam_eps, fused=True)
         self._autocast_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision == "fp16")
         self.updates = 0
