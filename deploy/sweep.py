@@ -15,6 +15,10 @@ of the run flies N validation flights on the training split (OUT/seed-N/eval-val
 flights seeded apart from the tests'), and the one with the most successes is tested (ties:
 fewer collisions, then the later one). Without it, the final checkpoint is tested.
 
+A seed's replay buffer (about 390 MB for `improved`) is deleted once its training is
+recorded: the sweep never trains a finished seed again. `--keep-replay` keeps it, to train
+that run further with `quadnav up --resume`.
+
 With `--curves`, every checkpoint written each `checkpoint_every` flights is tested too, on
 the first split (the paper's protocol: Fig. 3 and Fig. 4 over training), and the sweep draws
 them with their mean and 95 % bootstrap band over the seeds (`evaluator.compare`):
@@ -30,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -68,6 +73,8 @@ class SweepSpec:
     """Validation flights per checkpoint to choose each seed's by; 0: test the final one."""
     curves: bool = False
     """Test every periodic checkpoint on the first split too, and draw the curves."""
+    keep_replay: bool = False
+    """Keep each seed's replay buffer after its training (by default it is deleted)."""
 
     @cached_property
     def cfg(self) -> TrainConfig:
@@ -105,6 +112,10 @@ def add_sweep_args(parser: argparse.ArgumentParser) -> None:
                         help="also test every checkpoint written each checkpoint_every "
                              "flights on the first split, and draw the curves over training "
                              "with a band over the seeds")
+    parser.add_argument("--keep-replay", action="store_true",
+                        help="keep each seed's replay buffer once trained (about 390 MB a "
+                             "seed with improved), to train it further with quadnav up "
+                             "--resume; by default it is deleted")
 
 
 def _seeds(text: str) -> list[int]:
@@ -157,6 +168,8 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
               "env_steps": int(counters["env_steps"]), "updates": int(counters["updates"]),
               "trained_with": inputs}
     record_file.write_text(json.dumps(record, indent=1) + "\n")
+    if not spec.keep_replay:
+        shutil.rmtree(ckpt.replay_path(run, 0).parent, ignore_errors=True)
     return record
 
 
@@ -340,7 +353,7 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
 def main(args: argparse.Namespace) -> int:
     spec = SweepSpec(args.preset, args.seeds, args.out, args.config, args.flights,
                      tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
-                     args.precision, args.select or 0, args.curves)
+                     args.precision, args.select or 0, args.curves, args.keep_replay)
     try:
         spec.cfg  # noqa: B018  (loads and checks it, once)
     except ValueError as e:

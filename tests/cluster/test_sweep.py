@@ -46,6 +46,7 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
         assert seed["flights"] >= 6 and seed["env_steps"] > 0 and seed["train_s"] > 0
         assert isinstance(seed["updates"], int)
         assert Path(seed["checkpoint"]).parent == out / f"seed-{seed['seed']}" / "checkpoints"
+        assert not (out / f"seed-{seed['seed']}" / "replay").exists()  # deleted once trained
         for split in ("test", "test-hard"):
             report = json.loads((out / f"seed-{seed['seed']}" / f"eval-{split}" /
                                  "report.json").read_text())
@@ -79,13 +80,14 @@ def test_sweep_select_tests_the_checkpoint_with_the_most_validation_successes(tm
     """... and `--curves` tests every periodic checkpoint too, and draws them."""
     out = tmp_path / "sweep"
     done = sweep(out, "--seeds", "1", "--split", "test", "--select", "4", "--curves",
-                 fields="checkpoint_every = 3\n")
+                 "--keep-replay", fields="checkpoint_every = 3\n")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     (record,) = json.loads((out / "sweep.json").read_text())["seeds"]
     saved = sorted(str(p.resolve()) for p in (out / "seed-0" / "checkpoints").glob("*.pt"))
     validation = json.loads((out / "seed-0" / "eval-validation" / "report.json").read_text())
     flown = validation["evaluations"]
     assert sorted(e["checkpoint"] for e in flown) == saved and len(saved) >= 2
+    assert [p.name for p in (out / "seed-0" / "replay").iterdir()] == ["flights-000006.pt"]
     assert {(e["split"], e["seed"], e["flights"]) for e in flown} == {("train", 1, 4)}
     best = max(flown, key=lambda e: (e["success_rate"], -e["collision_rate"],
                                      e["flights_trained"]))
