@@ -1,9 +1,9 @@
 """The shipped checkpoint: it loads, keeps its training settings, and still flies.
 
-It is `improved`'s median seed of five at 300 flights, chosen by the rule of docs/results.md.
-docs/results.md has its full 1,000-flight evaluation (4.6 % collisions, 95.4 % successes);
-here its first 100 test flights, the same flights, as a regression guard with room for the
-sampling error of 100 flights.
+It is `improved`'s median seed of ten at 300 flights, chosen by the rule of docs/results.md.
+docs/results.md has its full 1,000-flight evaluation (7.7 % collisions, 92.3 % successes);
+here its first 100 test flights, the same flights (4 % and 96 % when it was shipped), as a
+regression guard with room for the sampling error of 100 flights.
 """
 
 from __future__ import annotations
