@@ -38,9 +38,9 @@ class TrainConfig:
     lr: float = 1e-4
     """Adam learning rate. Our choice."""
     adam_eps: float = 1e-8
-    """Adam's epsilon, added to the root of its second moment: PyTorch's default 1e-8 (here
-    the paper's); Rainbow and data-efficient Rainbow use 1.5e-4, which damps the steps of
-    weights whose gradients are small and noisy. Our choice."""
+    """Adam's epsilon, added to the root of its second moment: PyTorch's default 1e-8, which
+    every preset keeps; Rainbow and data-efficient Rainbow use 1.5e-4, which damps the steps
+    of weights whose gradients are small and noisy. Our choice."""
     lr_end: float = 0.0
     """With > 0, the learning rate falls linearly from `lr` to this over the run's flights
     (`common.schedule.learning_rate`); 0 (the paper) keeps `lr`. Our choice."""
