@@ -40,18 +40,18 @@ def test_learning_rate_constant_or_linear_over_the_flights():
         dataclasses.replace(cfg, lr_end=-1.0)
 
 
-
 def test_adams_epsilon_is_the_configs_and_kept_on_resume():
     cfg = dataclasses.replace(load_config("improved"), adam_eps=1.5e-4)
     trainer = Trainer(cfg)
     assert [g["eps"] for g in trainer.optimizer.param_groups] == [1.5e-4]
-    assert [g["eps"] for g in Trainer(load_config("improved")).optimizer.param_groups] == [1e-8]
-    resumed = Trainer(cfg)
+    resumed = Trainer(load_config("improved"))  # built with the default, then resumed
+    assert [g["eps"] for g in resumed.optimizer.param_groups] == [1e-8]
     resumed.load_state_dict(trainer.state_dict())
     assert [g["eps"] for g in resumed.optimizer.param_groups] == [1.5e-4]
     for bad in (0.0, -1e-8):
         with pytest.raises(ValueError, match="adam_eps"):
             dataclasses.replace(cfg, adam_eps=bad)
+
 
 def test_ape_x_epsilon_per_rank():
     eps = 0.4
