@@ -169,7 +169,7 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
               "trained_with": inputs}
     record_file.write_text(json.dumps(record, indent=1) + "\n")
     if not spec.keep_replay:
-        shutil.rmtree(ckpt.replay_path(run, 0).parent, ignore_errors=True)
+        shutil.rmtree(ckpt.replay_dir(run), ignore_errors=True)
     return record
 
 

@@ -68,7 +68,7 @@ def save(run_dir: Path, flights: int, trainer: Trainer, ledger: Ledger,
         "weights_version": weights_version, **model, "counters": counters,
         "actor_seq": books["actor_seq"], "config": cfg.to_dict(), **extra})
     if replay is not None:
-        for old in (Path(run_dir) / "replay").glob("*.pt"):
+        for old in ckpt.replay_dir(run_dir).glob("*.pt"):
             if old.name != path.name:
                 old.unlink(missing_ok=True)
     if cfg.keep_checkpoints:

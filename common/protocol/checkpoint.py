@@ -74,9 +74,14 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def replay_dir(run_dir: str | Path) -> Path:
+    """Where a run's replay files go (the newest only is kept)."""
+    return Path(run_dir) / "replay"
+
+
 def replay_path(run_dir: str | Path, flights: int) -> Path:
     """Where the replay saved with `checkpoint_path(run_dir, flights)` goes."""
-    return Path(run_dir) / "replay" / f"flights-{flights:06d}.pt"
+    return replay_dir(run_dir) / f"flights-{flights:06d}.pt"
 
 
 def save_replay(path: str | Path, state: dict[str, Any], replay_id: str) -> Path:
