@@ -124,15 +124,40 @@ MAX_STEPS = 150
 """Episode step limit: a flight that has not ended by then is truncated. Our choice."""
 GOAL_RADIUS = 2.0
 """Reaching within this 3-D distance of the goal ends the flight. Our choice."""
-CAMERA_MODES = ("default", "fast")
-""""default" renders 256x144 like AirSim and resizes to 80x80 (the paper); "fast" renders
-80x80 directly with the same projection (our choice, about 4x cheaper)."""
-DEFAULT_CAMERA = "default"
 CAMERA_SIZE = (256, 144)
 """Width and height of the "default" camera's image: AirSim's depth image (paper §III-B)."""
 HFOV_DEG = 90.0
-"""The camera's horizontal field of view; the vertical one follows from the 16:9 image. Our
-choice, as is the near plane."""
+"""The horizontal field of view of the "default" and "fast" cameras; the vertical one follows
+from the 16:9 image. Our choice, as is the near plane."""
+WIDE_HFOV_DEG = 120.0
+"""The "wide" camera's horizontal field of view (88° vertical): a column 35-66° off the
+heading, or a cube's back edge below the drone, stays in view. Our choice."""
+
+
+@dataclass(frozen=True)
+class CameraMode:
+    """How a camera mode renders: its image in pixels (resized to 80x80 when it differs)
+    and its horizontal field of view; every mode has the 16:9 projection of `CAMERA_SIZE`."""
+
+    image_px: tuple[int, int]
+    hfov_deg: float
+
+    @property
+    def vfov_deg(self) -> float:
+        aspect = CAMERA_SIZE[0] / CAMERA_SIZE[1]
+        return math.degrees(2 * math.atan(math.tan(math.radians(self.hfov_deg) / 2) / aspect))
+
+
+CAMERAS: dict[str, CameraMode] = {
+    "default": CameraMode(CAMERA_SIZE, HFOV_DEG),
+    "fast": CameraMode(FRAME_SHAPE, HFOV_DEG),
+    "wide": CameraMode(FRAME_SHAPE, WIDE_HFOV_DEG),
+}
+""""default" renders 256x144 like AirSim and resizes to 80x80 (the paper); "fast" renders
+80x80 directly with the same projection (our choice, about 4x cheaper); "wide" renders 80x80
+directly with a 120° field of view (our choice)."""
+CAMERA_MODES = tuple(CAMERAS)
+DEFAULT_CAMERA = "default"
 NEAR_M = 0.1
 
 
@@ -157,7 +182,7 @@ def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0) -> di
     this code base: what its network takes and gives, what each action commands, how the
     navigator's turn (and climb) joins in. The JSON sidecar of an exported network, and what
     `quadnav serve` tells its clients."""
-    width, height = CAMERA_SIZE if check_camera(camera) == "default" else FRAME_SHAPE
+    mode = CAMERAS[check_camera(camera)]
     return {
         "format": 1,
         "input": {"name": "obs", "dtype": "uint8", "shape": ["batch", STACK, *FRAME_SHAPE],
@@ -167,7 +192,7 @@ def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0) -> di
                            f"(255: {DEPTH_RANGE_M:g} m or farther)"},
         "output": {"name": "q_values", "dtype": "float32", "shape": ["batch", NUM_ACTIONS],
                    "action": "the argmax"},
-        "camera": {"mode": camera, "image_px": [width, height], "hfov_deg": HFOV_DEG,
+        "camera": {"mode": camera, "image_px": list(mode.image_px), "hfov_deg": mode.hfov_deg,
                    "aspect": CAMERA_SIZE[0] / CAMERA_SIZE[1], "near_m": NEAR_M,
                    "far_m": DEPTH_RANGE_M, "to_80x80": "area-average resize (OpenCV INTER_AREA)"
                    if camera == "default" else "rendered at 80x80"},

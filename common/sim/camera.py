@@ -4,6 +4,7 @@
 buffer is non-linear; metric depth is `far*near / (far - (far-near)*buf)`, resized to 80x80
 with OpenCV's INTER_AREA and quantised to uint8 over [0, far]. The "fast" mode renders 80x80
 directly with the same 16:9 projection (non-square pixels): about 5x cheaper, not the default.
+The "wide" mode renders 80x80 with a 120° horizontal field of view (`common.spec.CAMERAS`).
 
 `corrupt` adds what a real depth camera gives, on request (the env's `depth_noise` and
 `dropout`, off by default): Gaussian noise proportional to depth, and pixels with no return.
@@ -13,19 +14,15 @@ range", never 0 (which would mean an obstacle touching the lens).
 
 from __future__ import annotations
 
-import math
-
 import cv2
 import numpy as np
 import pybullet as p
 
-from common.spec import CAMERA_SIZE, DEPTH_RANGE_M, FRAME_SIZE, HFOV_DEG, NEAR_M, check_camera
+from common.spec import CAMERA_SIZE, CAMERAS, DEPTH_RANGE_M, FRAME_SIZE, NEAR_M, check_camera
 
 WIDTH, HEIGHT = CAMERA_SIZE
 NEAR, FAR = NEAR_M, DEPTH_RANGE_M
 IMAGE_RATIO = WIDTH / HEIGHT
-VFOV_DEG = math.degrees(2 * math.atan(math.tan(math.radians(HFOV_DEG) / 2) / IMAGE_RATIO))
-_PROJECTION = p.computeProjectionMatrixFOV(VFOV_DEG, IMAGE_RATIO, NEAR, FAR)
 
 
 def metric_depth(buffer: np.ndarray) -> np.ndarray:
@@ -63,9 +60,10 @@ class DepthCamera:
     """Renders the drone's forward view and returns an 80x80 uint8 depth frame."""
 
     def __init__(self, client: int, mode: str = "default") -> None:
-        check_camera(mode)
+        spec = CAMERAS[check_camera(mode)]
         self.client = client
-        self.size = (WIDTH, HEIGHT) if mode == "default" else (FRAME_SIZE, FRAME_SIZE)
+        self.size = spec.image_px
+        self._projection = p.computeProjectionMatrixFOV(spec.vfov_deg, IMAGE_RATIO, NEAR, FAR)
         self.last_rgb: np.ndarray | None = None
 
     def render_metric(self, eye: tuple[float, float, float], forward: tuple[float, float, float],
@@ -75,7 +73,7 @@ class DepthCamera:
         view = p.computeViewMatrix(eye, target, up, physicsClientId=self.client)
         w, h = self.size
         _, _, rgb, depth, _ = p.getCameraImage(
-            w, h, view, _PROJECTION, renderer=p.ER_TINY_RENDERER,
+            w, h, view, self._projection, renderer=p.ER_TINY_RENDERER,
             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
         self.last_rgb = rgb
         return metric_depth(np.asarray(depth, dtype=np.float32).reshape(h, w))
