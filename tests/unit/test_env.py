@@ -189,6 +189,26 @@ def test_metric_depth_of_a_wall_at_known_distance(make_env):
     assert to_metres(obs[-1]).max() == pytest.approx(FAR)
 
 
+def test_the_wide_camera_sees_a_column_the_90_degree_one_does_not(make_env):
+    """A column 50° to the left of the heading, 4 m away: outside the 90° view (45° each
+    side), inside the wide camera's 120° (60°). Its nearest depth along the camera's axis is
+    the centre's, 4 cos 50° m, less the camera's offset and the radius."""
+    column = Obstacle("column", (4 * math.cos(math.radians(50)), 4 * math.sin(math.radians(50))),
+                      radius=0.3)
+    horizon = {}
+    for mode in ("fast", "wide"):
+        obs, _ = make_env(scene=open_street(obstacles=[column]), camera=mode).reset(seed=0)
+        horizon[mode] = to_metres(obs[-1][36:44])  # the rows about the horizon
+    assert horizon["fast"].min() == pytest.approx(FAR)  # nothing but open street in view
+    nearest = horizon["wide"].min()
+    assert nearest == pytest.approx(4 * math.cos(math.radians(50)) - CAMERA_OFFSET - 0.3,
+                                    abs=0.1)
+    # the column is in the left columns of the frame, and the wide card says 120°
+    assert np.unravel_index(horizon["wide"].argmin(), horizon["wide"].shape)[1] < 20
+    assert policy_card("wide", 150)["camera"]["hfov_deg"] == 120.0
+    assert policy_card("fast", 150)["camera"]["hfov_deg"] == 90.0
+
+
 def test_same_seed_same_observations(make_env):
     a, b = make_env(split="train"), make_env(split="train")
     actions = np.random.default_rng(0).integers(0, NUM_ACTIONS, 30)
