@@ -8,7 +8,8 @@ train), and takes its own time. Then `evaluator --ckpt` tests its final checkpoi
 --flights flights of each --split (OUT/seed-N/eval-SPLIT): the same flights for every seed.
 A seed already trained, or already tested, is not run again, so an interrupted sweep goes
 on where it stopped (with the same preset, configuration, precision and actors, or it stops
-with an error: the seeds of one sweep train alike).
+with an error: the seeds of one sweep train alike). Its records name each checkpoint within
+its seed's directory, so a sweep's directory can be moved, and extended from anywhere.
 
 With `--select N`, each seed's checkpoint is chosen before any test flight: every checkpoint
 of the run flies N validation flights on the training split (OUT/seed-N/eval-validation,
@@ -164,13 +165,20 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
     saved = ckpt.load_checkpoint(final)
     counters = saved["counters"]
     record = {"seed": seed, "train_s": round(time.monotonic() - began, 1),
-              "checkpoint": str(final), "flights": int(saved["flights"]),
+              "checkpoint": str(final.relative_to(run)), "flights": int(saved["flights"]),
               "env_steps": int(counters["env_steps"]), "updates": int(counters["updates"]),
               "trained_with": inputs}
     record_file.write_text(json.dumps(record, indent=1) + "\n")
     if not spec.keep_replay:
         shutil.rmtree(ckpt.replay_dir(run), ignore_errors=True)
     return record
+
+
+def final_checkpoint(spec: SweepSpec, seed: int, record: dict[str, Any]) -> Path:
+    """The final checkpoint a `TRAINED` record names, in the seed's directory as it is now:
+    a sweep's directory can be moved, or extended from another working directory. (Records
+    before 2026-12-18 hold the path as given at the time; its file name is what counts.)"""
+    return ckpt.checkpoint_dir(seed_dir(spec, seed)) / Path(record["checkpoint"]).name
 
 
 def trained_with(spec: SweepSpec) -> dict[str, Any]:
@@ -198,13 +206,15 @@ def select(spec: SweepSpec, seed: int, record: dict[str, Any]) -> tuple[Path, li
     """The checkpoint of seed `seed` to test, and the validation evaluations it was chosen by
     (none without `spec.select`: the final checkpoint)."""
     if not spec.select:
-        return Path(record["checkpoint"]), []
-    out = seed_dir(spec, seed) / "eval-validation"
+        return final_checkpoint(spec, seed, record), []
+    run = seed_dir(spec, seed)
+    out, paths = run / "eval-validation", ckpt.list_checkpoints(run)
     validated = [_evaluation(spec, seed, path, out, VALIDATION_SPLIT, spec.select,
-                             VALIDATION_SEED)
-                 for path in ckpt.list_checkpoints(seed_dir(spec, seed))]
-    best = max(validated, key=lambda e: (e.success_rate, -e.collision_rate, e.flights_trained))
-    return Path(best.checkpoint), validated
+                             VALIDATION_SEED) for path in paths]
+    best = max(range(len(paths)), key=lambda i: (validated[i].success_rate,
+                                                 -validated[i].collision_rate,
+                                                 validated[i].flights_trained))
+    return paths[best], validated
 
 
 def curve(spec: SweepSpec, seed: int) -> list[Evaluation]:
@@ -219,14 +229,18 @@ def curve(spec: SweepSpec, seed: int) -> list[Evaluation]:
 
 def _evaluation(spec: SweepSpec, seed: int, checkpoint: Path, out: Path, split: str,
                 flights: int, flight_seed: int) -> Evaluation:
-    want = str(checkpoint.resolve())
-    found = [e for e in load_evaluations(out) if e.checkpoint == want]
+    # `out` holds the evaluations of this seed's checkpoints only, so the file name names one
+    # (the path they were flown from may be another, if the sweep has moved since)
+    def flown() -> list[Evaluation]:
+        return [e for e in load_evaluations(out) if Path(e.checkpoint).name == checkpoint.name]
+
+    found = flown()
     if not found:
         subprocess.run([sys.executable, "-m", "evaluator.main", "--ckpt", str(checkpoint),
                         "--flights", str(flights), "--workers", str(spec.workers),
                         "--split", split, "--seed", str(flight_seed), "--out", str(out)],
                        check=True)
-        found = [e for e in load_evaluations(out) if e.checkpoint == want]
+        found = flown()
     if not found or (found[0].flights, found[0].seed) != (flights, flight_seed):
         raise RuntimeError(f"seed {seed}: no {flights}-flight evaluation in {out}")
     return found[0]
@@ -332,7 +346,8 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
         record = train(spec, seed)
         chosen, validated = select(spec, seed, record)
         if validated:
-            record = {**record, "tested": str(chosen), "validation": [
+            record = {**record, "tested": str(chosen.relative_to(seed_dir(spec, seed))),
+                      "validation": [
                 {"checkpoint": e.checkpoint, "flights_trained": e.flights_trained,
                  **{k: getattr(e, k) for k in RATES}} for e in validated]}
         records.append(record)

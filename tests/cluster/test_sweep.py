@@ -16,8 +16,8 @@ pytestmark = pytest.mark.slow
 
 
 def sweep(out: Path, *extra: str, fields: str = "checkpoint_every = 6\nhard_fraction = 0.5\n"
-          "per_alpha = 0.6\n") -> subprocess.CompletedProcess:
-    override = out.parent / "override.toml"
+          "per_alpha = 0.6\n", cwd: Path | None = None) -> subprocess.CompletedProcess:
+    override = (cwd or Path()) / out.parent / "override.toml"
     override.write_text("flights = 6\n" + fields)
     splits = [] if "--split" in extra else ["--split", "test", "--split", "test-hard"]
     try:
@@ -25,7 +25,7 @@ def sweep(out: Path, *extra: str, fields: str = "checkpoint_every = 6\nhard_frac
             [str(Path(sys.executable).parent / "quadnav"), "sweep", "--preset", "smoke",
              "--config", str(override), "--flights", "6", "--workers", "1", "--out", str(out),
              *splits, *(["--seeds", "2"] if "--seeds" not in extra else []), *extra],
-            capture_output=True, text=True, timeout=400)
+            capture_output=True, text=True, timeout=400, cwd=cwd)
     finally:
         for pid in (leftovers := processes_mentioning(str(out))):
             os.kill(pid, 9)  # never leave one behind, even when an assertion fails
@@ -45,7 +45,9 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
         assert "training on cpu in fp32" in log  # the learner was told
         assert seed["flights"] >= 6 and seed["env_steps"] > 0 and seed["train_s"] > 0
         assert isinstance(seed["updates"], int)
-        assert Path(seed["checkpoint"]).parent == out / f"seed-{seed['seed']}" / "checkpoints"
+        # the record names the checkpoint within the seed's directory, wherever that is
+        assert Path(seed["checkpoint"]).parent == Path("checkpoints")
+        assert (out / f"seed-{seed['seed']}" / seed["checkpoint"]).is_file()
         assert not (out / f"seed-{seed['seed']}" / "replay").exists()  # deleted once trained
         for split in ("test", "test-hard"):
             report = json.loads((out / f"seed-{seed['seed']}" / f"eval-{split}" /
@@ -69,6 +71,16 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert json.loads((out / "sweep.json").read_text()) == summary
+    # moved, and run from another directory with a relative --out: still nothing redone
+    moved = tmp_path / "elsewhere" / f"sweep-{tmp_path.name}"  # a name no other process has
+    moved.parent.mkdir()
+    out.rename(moved)
+    stamps = {moved / p.relative_to(out): t for p, t in stamps.items()}
+    again = sweep(Path(moved.name), "--precision", "fp32", cwd=moved.parent)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert json.loads((moved / "sweep.json").read_text())["over_seeds"] == summary["over_seeds"]
+    out = moved
     # a resume with other training inputs stops before training anything
     other = sweep(out, "--precision", "bf16")
     assert other.returncode == 1
@@ -91,7 +103,7 @@ def test_sweep_select_tests_the_checkpoint_with_the_most_validation_successes(tm
     assert {(e["split"], e["seed"], e["flights"]) for e in flown} == {("train", 1, 4)}
     best = max(flown, key=lambda e: (e["success_rate"], -e["collision_rate"],
                                      e["flights_trained"]))
-    assert record["tested"] == best["checkpoint"]
+    assert record["tested"] == f"checkpoints/{Path(best['checkpoint']).name}"
     tests = json.loads((out / "seed-0" / "eval-test" / "report.json").read_text())["evaluations"]
     by_name = {Path(e["checkpoint"]).name: e for e in tests}
     tested = by_name[Path(best["checkpoint"]).name]
