@@ -73,6 +73,11 @@ class TrainConfig:
     dueling: bool = False
     """Dueling head (Wang et al. 2016; `common.network.QNetwork`): Q = V + A - mean(A) from
     the last hidden layer. Off in the paper."""
+    policy_ema: float = 0.0
+    """With > 0, what flies in evaluation, export and serving is an exponential moving
+    average of the value network's weights, which moves this share of the way to them after
+    every update (`learner.trainer.Trainer`); the actors still fly the value network itself.
+    0 (the paper) flies the value network. Our choice."""
     augment_shift: int = 0
     """DrQ random shift of the learner's batches, in pixels (`learner.augment`; DrQ: 4 for
     84x84 frames); 0 (the paper) trains on the frames as they are."""
@@ -142,8 +147,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:
             raise ValueError("need per_alpha >= 0 and 0 <= per_beta <= 1")
-        if not 0.0 <= self.target_tau <= 1.0:
-            raise ValueError(f"target_tau must be in [0, 1], got {self.target_tau}")
+        for name in ("target_tau", "policy_ema"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if not 0.0 <= self.hard_fraction <= 1.0:
             raise ValueError(f"hard_fraction must be in [0, 1], got {self.hard_fraction}")
         check_camera(self.camera)

@@ -117,6 +117,12 @@ class Trainer:
         self.online, self.target = (QNetwork(dueling=cfg.dueling).to(self.device)
                                     for _ in range(2))
         self.target.load_state_dict(self.online.state_dict())
+        self.ema: QNetwork | None = None
+        """With `policy_ema`: the moving average of `online` that checkpoints hold as what
+        flies (`common.protocol.checkpoint.load_policy`)."""
+        if cfg.policy_ema:
+            self.ema = QNetwork(dueling=cfg.dueling).to(self.device).requires_grad_(False)
+            self.ema.load_state_dict(self.online.state_dict())
         # fused: one kernel for the whole step; a bf16 update on 2 threads of an Intel Xeon
         # took 20.3-21.8 ms with it against 23.5 ms with the default (foreach)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr,
@@ -200,6 +206,10 @@ class Trainer:
             self.updates += 1
             if self.cfg.target_tau:
                 self._soft_update()
+            if self.ema is not None:
+                with torch.no_grad():
+                    torch._foreach_lerp_(list(self.ema.parameters()),
+                                         list(self.online.parameters()), self.cfg.policy_ema)
         self.loss, self.q_mean = out["loss"], out["q_mean"]
         return out
 
@@ -252,6 +262,7 @@ class Trainer:
         with self.lock:
             return {"online": _copy(self.online.state_dict()),
                     "target": _copy(self.target.state_dict()),
+                    **({"ema": _copy(self.ema.state_dict())} if self.ema is not None else {}),
                     "optimizer": _copy(self.optimizer.state_dict()),
                     **({"scaler": self.scaler.state_dict()} if self.scaler.is_enabled() else {}),
                     "updates": self.updates, "target_syncs": self.target_syncs}
@@ -262,6 +273,8 @@ class Trainer:
             self.online.load_state_dict(state["online"])
             self.target.load_state_dict(state["target"])
             self._target_version += 1
+            if self.ema is not None:  # a run resumed with policy_ema newly set starts it here
+                self.ema.load_state_dict(state.get("ema", state["online"]))
             self.optimizer.load_state_dict(state["optimizer"])
             if self.scaler.is_enabled() and "scaler" in state:
                 self.scaler.load_state_dict(state["scaler"])

@@ -145,7 +145,7 @@ def resume_state(path: str | Path) -> dict[str, Any]:
 def export_policy(src: str | Path, dst: str | Path) -> Path:
     """Write the evaluation-only part of checkpoint `src` to `dst` (atomically)."""
     state = load_checkpoint(src)
-    keep = POLICY_KEYS | {"env_steps", "weights_version"}
+    keep = POLICY_KEYS | {"ema", "env_steps", "weights_version"}
     return save_checkpoint(dst, {k: v for k, v in state.items() if k in keep})
 
 
@@ -156,7 +156,8 @@ class PolicyCheckpoint:
 
     path: Path
     weights: dict[str, np.ndarray]
-    """The `online` network as named float32 arrays (the wire's tensors)."""
+    """The network that flies, as named float32 arrays (the wire's tensors): the `ema` one
+    where the run kept one (`policy_ema`), else `online`."""
     camera: str
     max_steps: int
     flights_trained: int
@@ -180,17 +181,19 @@ class PolicyCheckpoint:
 
 
 def load_policy(path: str | Path) -> PolicyCheckpoint:
-    """The value network (`online`) of a checkpoint or policy file, and its training camera,
-    step limit and navigator climb; `CheckpointError` naming the file when it is missing,
-    truncated, corrupt, does not fit `QNetwork`, or holds non-finite weights."""
+    """The network that flies of a checkpoint or policy file (`ema`, the moving average of
+    the value network, where the run kept one; else the value network, `online`), and its
+    training camera, step limit and navigator climb; `CheckpointError` naming the file when
+    it is missing, truncated, corrupt, does not fit `QNetwork`, or holds non-finite weights."""
     path = Path(path)
     state = load_checkpoint(path)
-    online = state["online"]
+    key = "ema" if "ema" in state else "online"
+    flies = state[key]
     try:
-        if not isinstance(online, dict):
-            raise TypeError(f"'online' is a {type(online).__name__}, not a state dict")
-        model = QNetwork.like(online)
-        model.load_state_dict(online, strict=True)
+        if not isinstance(flies, dict):
+            raise TypeError(f"{key!r} is a {type(flies).__name__}, not a state dict")
+        model = QNetwork.like(flies)
+        model.load_state_dict(flies, strict=True)
     except Exception as e:  # RuntimeError for names/shapes, TypeError/AttributeError for junk
         first = str(e).strip().splitlines()
         detail = " ".join(line.strip() for line in first[:3])[:200]

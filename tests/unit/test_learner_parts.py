@@ -67,6 +67,35 @@ def test_a_polyak_target_moves_tau_of_the_way_after_every_update_and_is_never_co
         dataclasses.replace(cfg, target_tau=1.5)
 
 
+def test_a_policy_ema_moves_after_every_update_and_is_what_a_checkpoint_flies(cfg, tmp_path):
+    averaged = dataclasses.replace(cfg, policy_ema=0.25)
+    trainer, ledger = Trainer(averaged, seed=0), Ledger(averaged.checkpoint_every)
+    start = {k: v.clone() for k, v in trainer.ema.state_dict().items()}
+    assert all(torch.equal(v, trainer.online.state_dict()[k]) for k, v in start.items())
+    trainer.update(a_batch())
+    online, ema = trainer.online.state_dict(), trainer.ema.state_dict()
+    for k, old in start.items():
+        torch.testing.assert_close(ema[k], old + 0.25 * (online[k] - old))
+    assert not torch.equal(ema["fc2.bias"], online["fc2.bias"])
+    # the actors get the value network; a checkpoint, its policy file and the evaluator the
+    # average
+    assert np.array_equal(trainer.weights()["fc2.bias"], online["fc2.bias"].numpy())
+    saved = state.save(tmp_path, 1, trainer, ledger, weights_version=2, cfg=averaged)
+    exported = ckpt.export_policy(saved.path, tmp_path / "policy.pt")
+    for path in (saved.path, exported):
+        assert np.array_equal(ckpt.load_policy(path).weights["fc2.bias"], ema["fc2.bias"].numpy())
+    # a resume restores it; resumed into from a run without one, it starts at the value net
+    again = Trainer(averaged, seed=1)
+    state.restore(tmp_path, again, Ledger(averaged.checkpoint_every))
+    assert torch.equal(again.ema.state_dict()["fc2.bias"], ema["fc2.bias"])
+    plain = state.save(tmp_path / "plain", 1, Trainer(cfg, seed=0), ledger, 2, cfg)
+    assert "ema" not in ckpt.load_checkpoint(plain.path)
+    state.restore(tmp_path / "plain", again, Ledger(averaged.checkpoint_every))
+    assert torch.equal(again.ema.state_dict()["fc2.bias"], again.online.state_dict()["fc2.bias"])
+    with pytest.raises(ValueError, match="policy_ema"):
+        dataclasses.replace(cfg, policy_ema=-0.1)
+
+
 def test_a_checkpoint_trained_with_a_navigator_climb_flies_with_it(cfg, tmp_path):
     from evaluator.evaluate import EvalOptions
     from evaluator.policy import from_checkpoint
