@@ -27,6 +27,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -73,7 +74,7 @@ class Actor:
         self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps,
                               depth_noise=cfg.depth_noise, dropout=cfg.dropout,
                               navigator_climb=cfg.navigator_climb)
-        self.model = QNetwork(dueling=cfg.dueling).eval()
+        self.model = QNetwork(dueling=cfg.dueling, flight_state=cfg.flight_state).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()
         self.pacer = Pacer()
@@ -83,7 +84,7 @@ class Actor:
         self._learner_steps = 0  # the learner's env steps at the running weights
         self._new_weights = threading.Event()
         self._finished = threading.Event()
-        self._standby = QNetwork(dueling=cfg.dueling).eval()
+        self._standby = QNetwork(dueling=cfg.dueling, flight_state=cfg.flight_state).eval()
         self._load_lock = threading.Lock()
         self._model_lock = threading.Lock()
         self._weights_at = time.monotonic()
@@ -92,8 +93,9 @@ class Actor:
         self._handles: list[Closeable] = []
         self._seq = 0
         self._episode = 0
-        self._batch: list[tuple[np.ndarray, int, float, bool, bool]] = []
+        self._batch: list[tuple[np.ndarray, np.ndarray, int, float, bool, bool]] = []
         self._first_frame: np.ndarray | None = None
+        self._first_state: np.ndarray | None = None
         self._started_at = self._heard_at = time.monotonic()
         self.health_timeout = 60.0
         """`health` fails after this many seconds without a weights message."""
@@ -112,8 +114,8 @@ class Actor:
         `max_episodes` flights are flown; then send what is pending."""
         if not self.wait_for_weights(stop):
             return
-        obs, _ = self.env.reset(seed=self._env_seed, options=self._next_split())
-        self._begin_episode(obs)
+        obs, info = self.env.reset(seed=self._env_seed, options=self._next_split())
+        self._begin_episode(obs, info)
         episode_return, steps = 0.0, 0
         while not (stop.is_set() or self._finished.is_set()):
             if time.monotonic() - self._weights_at > self.cfg.max_weights_lag_s:
@@ -121,19 +123,20 @@ class Actor:
                 self._weights_at = time.monotonic()  # try again after another period
             if self.cfg.pace_actors and not self._pace(stop):
                 break
-            action = self._act(obs)
+            action = self._act(obs, info["flight_state"])
             obs, reward, terminated, truncated, info = self.env.step(action)
             episode_return, steps = episode_return + reward, steps + 1
             self.stats.env_steps += 1
-            self._batch.append((obs[-1], action, reward, terminated, truncated))
+            self._batch.append((obs[-1], info["flight_state"], action, reward, terminated,
+                                truncated))
             if terminated or truncated or len(self._batch) >= self.cfg.transition_batch:
                 self._flush()
             if terminated or truncated:
                 self._summarise(steps, episode_return, info, truncated)
                 if self.max_episodes is not None and self.stats.episodes >= self.max_episodes:
                     break
-                obs, _ = self.env.reset(options=self._next_split())
-                self._begin_episode(obs)
+                obs, info = self.env.reset(options=self._next_split())
+                self._begin_episode(obs, info)
                 episode_return, steps = 0.0, 0
         self._flush()
         if not self._finished.is_set():  # a finished learner wants nothing more
@@ -225,11 +228,11 @@ class Actor:
             self.stats.paused_s += time.monotonic() - began
         return True
 
-    def _act(self, obs: np.ndarray) -> int:
+    def _act(self, obs: np.ndarray, flight_state: np.ndarray) -> int:
         if self._rng.random() < self.epsilon():
             return int(self._rng.integers(self.env.action_space.n))
         with self._model_lock:
-            return int(greedy_actions(self.model, obs[None])[0])
+            return int(greedy_actions(self.model, obs[None], flight_state[None])[0])
 
     # --- publishing ----------------------------------------------------------------------
 
@@ -240,25 +243,26 @@ class Actor:
         hard = self._rng.random() < self.cfg.hard_fraction
         return {"split": "train-hard" if hard else "train"}
 
-    def _begin_episode(self, obs: np.ndarray) -> None:
-        self._first_frame = obs[-1]
+    def _begin_episode(self, obs: np.ndarray, info: dict[str, Any]) -> None:
+        self._first_frame, self._first_state = obs[-1], info["flight_state"]
         self._batch.clear()
 
     def _flush(self) -> None:
         if not self._batch:
             return
-        frames, actions, rewards, terminated, truncated = zip(*self._batch, strict=True)
+        frames, states, actions, rewards, terminated, truncated = zip(*self._batch, strict=True)
         batch = wire.TransitionBatch(
             actor=self.id, weights_version=self.stats.weights_version, seq=self._seq,
             episode=self._episode, first_frame=self._first_frame,
-            frames=np.stack(frames), actions=np.array(actions, np.uint8),
+            first_state=self._first_state if self._first_frame is not None else None,
+            frames=np.stack(frames), states=np.stack(states), actions=np.array(actions, np.uint8),
             rewards=np.array(rewards, np.float32), terminated=np.array(terminated),
             truncated=np.array(truncated))
         routes.TRANSITIONS.publish(self.transport, self.ns, batch)
         n = len(self._batch)
         self._seq += n
         self.stats.transitions_sent += n
-        self._first_frame = None
+        self._first_frame = self._first_state = None
         self._batch.clear()
         if batch.done:
             self._episode += 1

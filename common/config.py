@@ -78,6 +78,10 @@ class TrainConfig:
     average of the value network's weights, which moves this share of the way to them after
     every update (`learner.trainer.Trainer`); the actors still fly the value network itself.
     0 (the paper) flies the value network. Our choice."""
+    flight_state: bool = False
+    """The network also takes the flight state beside the frames (`common.spec.FLIGHT_STATE`:
+    the goal's height above the drone, the distance to it, the range straight down), which
+    the navigator and an altimeter know; off (the paper): the frames alone. Our choice."""
     augment_shift: int = 0
     """DrQ random shift of the learner's batches, in pixels (`learner.augment`; DrQ: 4 for
     84x84 frames); 0 (the paper) trains on the frames as they are."""

@@ -6,7 +6,9 @@ the paper's printed strides do not give its 1600 flat features, so we pick pool 
 2, 1, 1: 80 -conv-> 40 -pool-> 20 -conv-> 10 -pool-> 10 -conv-> 5 -pool-> 5; 5 * 5 * 64 = 1600.
 Then FC 512 -> ReLU -> FC 13 (one Q-value per action of `common.spec.ACTIONS`). With
 `dueling`, a dueling head (Wang et al. 2016) on the same 512 features: FC 13 gives the
-advantages A and a second FC 1 the state value V, and Q = V + A - mean(A).
+advantages A and a second FC 1 the state value V, and Q = V + A - mean(A). With
+`flight_state`, the first FC layer also takes the 3 values of `common.spec.FLIGHT_STATE`
+(metres, divided by `FLIGHT_STATE_SCALE_M`) beside the 1600 features: 1603 inputs.
 
 PyTorch's `padding="same"` refuses stride 2, so padding is explicit and TF-style: the output
 size is ceil(n / stride) and an odd total pad puts the extra pixel on the right/bottom.
@@ -28,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.spec import NUM_ACTIONS, OBS_SHAPE, STACK
+from common.spec import FLIGHT_STATE, FLIGHT_STATE_SCALE_M, NUM_ACTIONS, OBS_SHAPE, STACK
 
 #: Flattened size after the three conv/pool blocks (paper §III-B: "1600 nodes").
 FLAT_FEATURES = 1600
@@ -52,18 +54,21 @@ def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> t
 
 class QNetwork(nn.Module):
     """Depth-stack -> 13 Q-values (paper §III-B). 904,365 parameters; 904,878 with the
-    dueling head (its `value` layer, 513 more)."""
+    dueling head (its `value` layer, 513 more); 1,536 more with the flight state."""
 
     #: (conv kernel, conv stride, pool stride) per block; pool kernel is always 2.
     BLOCKS = ((8, 2, 2), (4, 2, 1), (3, 2, 1))
     POOL_KERNEL = 2
 
-    def __init__(self, num_actions: int = NUM_ACTIONS, dueling: bool = False) -> None:
+    def __init__(self, num_actions: int = NUM_ACTIONS, dueling: bool = False,
+                 flight_state: bool = False) -> None:
         super().__init__()
+        self.flight_state = flight_state
         self.conv1 = nn.Conv2d(STACK, 32, kernel_size=8, stride=2)
         self.conv2 = nn.Conv2d(32, 64, kernel_size=4, stride=2)
         self.conv3 = nn.Conv2d(64, 64, kernel_size=3, stride=2)
-        self.fc1 = nn.Linear(FLAT_FEATURES, 512)
+        self.fc1 = nn.Linear(FLAT_FEATURES + len(FLIGHT_STATE) * flight_state, 512)
+        self.register_buffer("state_scale", torch.tensor(FLIGHT_STATE_SCALE_M), persistent=False)
         self.fc2 = nn.Linear(512, num_actions)
         self.value = nn.Linear(512, 1) if dueling else None
         # NHWC convolutions and pools are ~1.6x faster on CPU (oneDNN) than NCHW ones here;
@@ -104,9 +109,16 @@ class QNetwork(nn.Module):
             x = F.relu(F.max_pool2d(x, self.POOL_KERNEL, pool_stride))
         return torch.flatten(x, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Q(s, .) for a batch of stacks (B, 4, 80, 80), float in [0, 1] or uint8."""
-        hidden = F.relu(self.fc1(self.features(x)))
+    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Q(s, .) for a batch of stacks (B, 4, 80, 80), float in [0, 1] or uint8, and, for
+        a network with the flight state, their flight states (B, 3) in metres (a network
+        without it ignores `state`)."""
+        features = self.features(x)
+        if self.flight_state:
+            if state is None:
+                raise ValueError("this network takes the flight state beside the frames")
+            features = torch.cat([features, (state / self.state_scale).to(features.dtype)], 1)
+        hidden = F.relu(self.fc1(features))
         q = self.fc2(hidden)
         if self.value is None:
             return q
@@ -119,8 +131,11 @@ class QNetwork(nn.Module):
     @classmethod
     def like(cls, tensors: Mapping[str, Any]) -> QNetwork:
         """A network of the architecture these named tensors are of (a state dict or wire
-        arrays): with the dueling head if they hold its `value` layer."""
-        return cls(dueling="value.weight" in tensors)
+        arrays): with the dueling head if they hold its `value` layer, with the flight state
+        if its first FC layer takes more than the 1600 features."""
+        fc1 = tensors.get("fc1.weight")
+        inputs = fc1.shape[1] if fc1 is not None and len(fc1.shape) == 2 else FLAT_FEATURES
+        return cls(dueling="value.weight" in tensors, flight_state=inputs > FLAT_FEATURES)
 
 
 def named_arrays(model: nn.Module) -> dict[str, np.ndarray]:
@@ -195,28 +210,38 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def greedy_actions(model: nn.Module, obs: np.ndarray) -> np.ndarray:
-    """argmax_a Q(obs, a) for uint8 stacks (B, 4, 80, 80) -> int64 (B,) (paper §III-C)."""
+def greedy_actions(model: nn.Module, obs: np.ndarray,
+                   state: np.ndarray | None = None) -> np.ndarray:
+    """argmax_a Q(obs, a) for uint8 stacks (B, 4, 80, 80) (and flight states (B, 3), for a
+    network that takes them) -> int64 (B,) (paper §III-C)."""
     if obs.dtype != np.uint8 or obs.ndim != 4:
         raise ValueError(f"obs must be uint8 (B, 4, 80, 80), got {obs.dtype} {obs.shape}")
     if not obs.flags.writeable:  # torch.from_numpy warns on read-only arrays
         obs = obs.copy()
     device = next(model.parameters()).device
     with torch.inference_mode():
-        q = model(torch.from_numpy(obs).to(device))
+        flight = None if state is None else torch.as_tensor(
+            np.asarray(state, np.float32), device=device)
+        q = model(torch.from_numpy(obs).to(device), flight)
         return q.argmax(dim=1).cpu().numpy().astype(np.int64)
 
 
 def export_onnx(model: QNetwork, path: str | Path) -> Path:
     """Write `model` to `path` as ONNX (opset 20, PyTorch's torch.export-based exporter): input
-    ``obs`` uint8 (N, 4, 80, 80), output ``q_values`` float32 (N, 13), N dynamic. The /255
-    scaling is inside, as in `forward`. Needs the `onnx` extra; `RuntimeError` says so."""
+    ``obs`` uint8 (N, 4, 80, 80) (and, for a network with the flight state, ``flight_state``
+    float32 (N, 3) in metres), output ``q_values`` float32 (N, 13), N dynamic. The /255 and
+    the flight state's scaling are inside, as in `forward`. Needs the `onnx` extra;
+    `RuntimeError` says so."""
     try:
         import onnxscript  # noqa: F401  (the exporter's own dependency)
     except ImportError:
         raise RuntimeError("exporting to ONNX needs the onnx extra: "
                            "pip install 'quadnav[onnx]'") from None
-    example = torch.zeros((2, *OBS_SHAPE), dtype=torch.uint8)
+    example: tuple[torch.Tensor, ...] = (torch.zeros((2, *OBS_SHAPE), dtype=torch.uint8),)
+    names = ["obs"]
+    if model.flight_state:
+        example += (torch.zeros((2, len(FLIGHT_STATE))),)
+        names.append("flight_state")
     batch = torch.export.Dim("batch", min=1, max=1 << 16)
     exporter_log = logging.getLogger("torch.onnx")
     level = exporter_log.level
@@ -224,8 +249,9 @@ def export_onnx(model: QNetwork, path: str | Path) -> Path:
     try:
         with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
-            program = torch.onnx.export(model.eval(), (example,), input_names=["obs"],
-                                        output_names=["q_values"], dynamic_shapes=({0: batch},),
+            program = torch.onnx.export(model.eval(), example, input_names=names,
+                                        output_names=["q_values"],
+                                        dynamic_shapes=tuple({0: batch} for _ in example),
                                         dynamo=True, verbose=False)
     finally:
         exporter_log.setLevel(level)

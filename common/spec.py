@@ -45,6 +45,18 @@ DEPTH_RANGE_M = 20.0
 """A frame's pixel p means a depth of p * DEPTH_RANGE_M / 255 metres along the optical axis,
 255 meaning that far or farther (the camera's far plane; our choice)."""
 
+FLIGHT_STATE = ("goal_height_m", "goal_distance_m", "ground_range_m")
+"""What a drone knows of its flight besides the frames, in metres, after each step: the
+goal's height above it (negative: the goal is below), its horizontal distance to the goal (the
+navigator knows both: they are what its turn is computed from), and the range straight down to
+whatever is below (an altimeter's; at most `GROUND_RANGE_M`). A network trained with
+`flight_state` takes them beside the frames (our choice)."""
+FLIGHT_STATE_SCALE_M = (8.0, 40.0, 8.0)
+"""What the network divides each `FLIGHT_STATE` value by, so that they are about [-1, 1]: the
+ceiling's height, the longest standard street, the ceiling's height."""
+GROUND_RANGE_M = 8.0
+"""The downward range's largest reading (the ceiling's height: nothing is farther below)."""
+
 # --- actions (paper §III-C, §III-D)
 
 
@@ -177,11 +189,12 @@ def check_sensor(depth_noise: object, dropout: object) -> None:
             raise ValueError(f"{name} must be a number in [0, {top:g}), not {value!r}")
 
 
-def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0) -> dict[str, Any]:
-    """How to fly a policy trained with `camera`, `max_steps` and `navigator_climb` outside
-    this code base: what its network takes and gives, what each action commands, how the
-    navigator's turn (and climb) joins in. The JSON sidecar of an exported network, and what
-    `quadnav serve` tells its clients."""
+def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0,
+                flight_state: bool = False) -> dict[str, Any]:
+    """How to fly a policy trained with `camera`, `max_steps`, `navigator_climb` and (or
+    without) the flight state outside this code base: what its network takes and gives, what
+    each action commands, how the navigator's turn (and climb) joins in. The JSON sidecar of
+    an exported network, and what `quadnav serve` tells its clients."""
     mode = CAMERAS[check_camera(camera)]
     return {
         "format": 1,
@@ -190,6 +203,12 @@ def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0) -> di
                             "its first frame 4 times",
                   "pixel": f"depth along the camera axis: p * {DEPTH_RANGE_M:g} / 255 m "
                            f"(255: {DEPTH_RANGE_M:g} m or farther)"},
+        "flight_state": None if not flight_state else {
+            "name": "flight_state", "dtype": "float32", "shape": ["batch", len(FLIGHT_STATE)],
+            "values": list(FLIGHT_STATE),
+            "meaning": "after the observation's newest frame: the goal's height minus the "
+                       "drone's (m), the horizontal distance to the goal (m), and the range "
+                       f"straight down to whatever is below (m, at most {GROUND_RANGE_M:g})"},
         "output": {"name": "q_values", "dtype": "float32", "shape": ["batch", NUM_ACTIONS],
                    "action": "the argmax"},
         "camera": {"mode": camera, "image_px": list(mode.image_px), "hfov_deg": mode.hfov_deg,

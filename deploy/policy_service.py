@@ -44,16 +44,18 @@ log = logging.getLogger("quadnav.serve")
 MAX_STREAMS = 1024
 """Streams whose stacks the service keeps; the least recently used goes beyond. Our choice."""
 
-QValues = Callable[[np.ndarray], np.ndarray]
-"""uint8 stacks (B, 4, 80, 80) -> float32 Q-values (B, 13)."""
+QValues = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
+"""uint8 stacks (B, 4, 80, 80) and their flight states (B, 3) (None for a network that does
+not take them) -> float32 Q-values (B, 13)."""
 
 
 def torch_q_values(policy: PolicyCheckpoint) -> QValues:
     model = policy.network()
 
-    def q_values(obs: np.ndarray) -> np.ndarray:
+    def q_values(obs: np.ndarray, state: np.ndarray | None) -> np.ndarray:
         with torch.inference_mode():
-            return model(torch.from_numpy(obs)).numpy()
+            return model(torch.from_numpy(obs),
+                         None if state is None else torch.from_numpy(state)).numpy()
 
     return q_values
 
@@ -69,7 +71,9 @@ def onnx_q_values(policy: PolicyCheckpoint) -> QValues:
         options = ort.SessionOptions()
         options.intra_op_num_threads = options.inter_op_num_threads = 1
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    return lambda obs: session.run(None, {"obs": obs})[0]
+    if policy.flight_state:
+        return lambda obs, state: session.run(None, {"obs": obs, "flight_state": state})[0]
+    return lambda obs, state: session.run(None, {"obs": obs})[0]
 
 
 class PolicyServer:
@@ -78,6 +82,7 @@ class PolicyServer:
     def __init__(self, policy: PolicyCheckpoint, q_values: QValues, transport: Transport, *,
                  namespace: str = routes.DEFAULT_NAMESPACE, backend: str = "torch") -> None:
         self.q_values, self.transport = q_values, transport
+        self.flight_state = policy.flight_state
         self.ns = routes.check_namespace(namespace)
         self.version = policy.weights_version
         self.info = wire.encode(wire.PolicyInfo(json.dumps({**policy.card(),
@@ -125,8 +130,14 @@ class PolicyServer:
         """The encoded reply to one request, or the error saying why there is none."""
         try:
             request = wire.decode_policy_request(payload or b"")
+            state = None
+            if self.flight_state:
+                if request.flight_state is None:
+                    raise wire.WireError("value", "this policy takes the flight state: send "
+                                                  "flight_state with every request")
+                state = np.array(request.flight_state, np.float32)[None]
             stack = self._stack(request)
-            q = np.asarray(self.q_values(stack[None])[0], np.float32)
+            q = np.asarray(self.q_values(stack[None], state)[0], np.float32)
             action = int(np.argmax(q))
             c = command(action, request.navigator_turn_deg)
             reply = wire.PolicyReply(action=action, q_values=q, turn_deg=c.turn_deg,

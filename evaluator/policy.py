@@ -73,8 +73,10 @@ class Policy:
 class Pilot(Protocol):
     """Chooses each action of a flight."""
 
-    def act(self, obs: np.ndarray, navigator_turn_deg: float, new_flight: bool) -> int:
-        """The action for observation `obs` (4, 80, 80); `new_flight` at a flight's first."""
+    def act(self, obs: np.ndarray, navigator_turn_deg: float, flight_state: np.ndarray,
+            new_flight: bool) -> int:
+        """The action for observation `obs` (4, 80, 80) and its flight state (3,)
+        (`common.spec.FLIGHT_STATE`); `new_flight` at a flight's first."""
 
     def close(self) -> None: ...
 
@@ -82,7 +84,8 @@ class Pilot(Protocol):
 class NavigatorPilot:
     """The navigator alone: "go forward" (level, no DQN turn) at every step."""
 
-    def act(self, obs: np.ndarray, navigator_turn_deg: float, new_flight: bool) -> int:
+    def act(self, obs: np.ndarray, navigator_turn_deg: float, flight_state: np.ndarray,
+            new_flight: bool) -> int:
         return FORWARD
 
     def close(self) -> None:
@@ -95,8 +98,9 @@ class NetworkPilot:
 
     model: QNetwork
 
-    def act(self, obs: np.ndarray, navigator_turn_deg: float, new_flight: bool) -> int:
-        return int(greedy_actions(self.model, obs[None])[0])
+    def act(self, obs: np.ndarray, navigator_turn_deg: float, flight_state: np.ndarray,
+            new_flight: bool) -> int:
+        return int(greedy_actions(self.model, obs[None], flight_state[None])[0])
 
     def close(self) -> None:
         pass

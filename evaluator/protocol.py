@@ -92,7 +92,7 @@ def fly(env: QuadNavEnv, pilot: Pilot, settings: FlightSettings, index: int) -> 
     total, steps = 0.0, 0
     while True:
         turn = navigator_turn_deg(info["position"], math.radians(info["yaw_deg"]), env.scene.goal)
-        action = pilot.act(obs, turn, new_flight=steps == 0)
+        action = pilot.act(obs, turn, info["flight_state"], new_flight=steps == 0)
         if settings.epsilon > 0 and rng.random() < settings.epsilon:
             action = int(rng.integers(NUM_ACTIONS))
         obs, reward, terminated, truncated, info = env.step(action)

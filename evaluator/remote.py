@@ -44,12 +44,14 @@ class ServicePilot:
             time.sleep(0.2)
         raise ConnectionError(f"no policy service answered on {key} at {self.endpoint}")
 
-    def act(self, obs: np.ndarray, navigator_turn_deg: float, new_flight: bool) -> int:
-        """Send the newest frame of `obs` on this flight's stream; the service's action."""
+    def act(self, obs: np.ndarray, navigator_turn_deg: float, flight_state: np.ndarray,
+            new_flight: bool) -> int:
+        """Send the newest frame of `obs` and the flight state on this flight's stream; the
+        service's action."""
         if new_flight:
             self._stream = f"{self._stream_prefix}-{uuid.uuid4().hex[:8]}"
         reply = self.ask(wire.PolicyRequest(frames=obs[-1:], stream=self._stream,
-                                            reset=new_flight,
+                                            reset=new_flight, flight_state=flight_state,
                                             navigator_turn_deg=navigator_turn_deg))
         return reply.action
 

@@ -85,10 +85,12 @@ NextQ = tuple[torch.Tensor, torch.Tensor | None]
 """Q_target(s', .) and, for Double DQN, Q_online(s', .): what the TD target needs of s'."""
 
 
-def next_q_values(net: nn.Module, next_obs: torch.Tensor) -> torch.Tensor:
-    """`net`'s Q-values of s' as float32, without a graph (the targets are constants)."""
+def next_q_values(net: nn.Module, next_obs: torch.Tensor,
+                  next_state: torch.Tensor | None = None) -> torch.Tensor:
+    """`net`'s Q-values of s' (its frames and flight state) as float32, without a graph (the
+    targets are constants)."""
     with torch.no_grad():
-        return net(next_obs).float()
+        return net(next_obs, next_state).float()
 
 
 def train_step(
@@ -120,10 +122,11 @@ def train_step(
         batch = batch.to_torch(device)
     else:
         batch = TorchBatch(*(None if t is None else t.to(device) for t in batch))
-    q_values = online(batch.obs).float()
+    q_values = online(batch.obs, batch.obs_state).float()
     if next_q is None:
-        next_q_target = next_q_values(target, batch.next_obs)
-        next_q_online = next_q_values(online, batch.next_obs) if cfg.double_dqn else None
+        next_q_target = next_q_values(target, batch.next_obs, batch.next_state)
+        next_q_online = (next_q_values(online, batch.next_obs, batch.next_state)
+                         if cfg.double_dqn else None)
     else:
         next_q_target, next_q_online = next_q()
     targets = td_targets(batch.rewards, batch.discounts, batch.dones, next_q_target,

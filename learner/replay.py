@@ -14,11 +14,14 @@ n-step returns are formed per stream at insertion; at episode end the remaining 
 are flushed with k < n. Termination stores done = 1; truncation stores done = 0 with the final
 observation as next_obs, so the learner bootstraps through the step limit (docs/design.md §1.6).
 
+Each frame is stored with the flight state that goes with it (`common.spec.FLIGHT_STATE`,
+3 float32), so a transition's obs and next_obs states are those of their newest frames.
+
 Memory, all allocated in `__init__` and never grown: a ring of
-`capacity + capacity // 4 + frame_slack` frames of 80 * 80 = 6400 bytes, plus 53 bytes of
+`capacity + capacity // 4 + frame_slack` frames of 80 * 80 + 12 = 6412 bytes, plus 53 bytes of
 metadata per transition (2 x stack int32 slots, int64 sequence, int32 action, float32 reward,
-float32 discount, uint8 done) - about 8053 bytes per transition (for stack 4, 80x80), plus
-frame_slack * 6400 bytes. The transition ring evicts the oldest transition; when the frame
+float32 discount, uint8 done) - about 8068 bytes per transition (for stack 4, 80x80), plus
+frame_slack * 6412 bytes. The transition ring evicts the oldest transition; when the frame
 ring overwrites a frame (short episodes use more than 1.25 frames per transition), every
 transition that used it stops being sampleable: validity is "oldest frame still in the ring".
 """
@@ -33,11 +36,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from common.spec import FRAME_SHAPE, STACK
+from common.spec import FLIGHT_STATE, FRAME_SHAPE, STACK
 from learner.priority import EPSILON, SumTree, importance_weights
 
 #: The preallocated arrays (attributes `_NAME`), as saved by `ReplayBuffer.state_dict`.
-_ARRAYS = tuple("frames obs_slots next_slots first_seq actions rewards discounts dones".split())
+_ARRAYS = tuple("frames states obs_slots next_slots first_seq actions rewards discounts dones"
+                .split())
 #: What a snapshot must match to be loaded.
 _LAYOUT = ("capacity", "frame_capacity", "n_step", "gamma", "stack")
 
@@ -58,6 +62,10 @@ class Batch(NamedTuple):
     stamps: np.ndarray | None = None
     """int64 (B,) what each slot held when drawn (the transition's first frame's sequence
     number), so `update_priorities` can tell a slot the ring has reused since."""
+    obs_state: np.ndarray | None = None
+    """float32 (B, 3) the flight state of `obs` (None: zeros, for a network without it)."""
+    next_state: np.ndarray | None = None
+    """float32 (B, 3) the flight state of `next_obs`."""
 
     def to_torch(self, device: torch.device | str = "cpu") -> TorchBatch:
         """The same fields as tensors on `device`; obs stay uint8 (the network scales them).
@@ -82,6 +90,8 @@ class TorchBatch(NamedTuple):
     weights: torch.Tensor | None = None
     indices: torch.Tensor | None = None
     stamps: torch.Tensor | None = None
+    obs_state: torch.Tensor | None = None
+    next_state: torch.Tensor | None = None
 
 
 class StaleEpisodeError(ValueError):
@@ -136,6 +146,7 @@ class ReplayBuffer:
         # Slack covers the frames of open episodes not yet referenced by a stored transition.
         self.frame_capacity = capacity + capacity // 4 + frame_slack
         self._frames = np.zeros((self.frame_capacity, *self.frame_shape), np.uint8)
+        self._states = np.zeros((self.frame_capacity, len(FLIGHT_STATE)), np.float32)
         self._obs_slots = np.zeros((capacity, stack), np.int32)
         self._next_slots = np.zeros((capacity, stack), np.int32)
         self._first_seq = np.full(capacity, -1, np.int64)  # -1: empty slot, never valid
@@ -155,12 +166,14 @@ class ReplayBuffer:
 
     # --- ingest
 
-    def start_episode(self, stream: int, first_frame: np.ndarray) -> None:
-        """Open `stream`'s episode; an episode still open on it is discarded first."""
+    def start_episode(self, stream: int, first_frame: np.ndarray,
+                      first_state: np.ndarray | None = None) -> None:
+        """Open `stream`'s episode; an episode still open on it is discarded first.
+        `first_state`: the flight state at the reset (None: zeros)."""
         self._check_frame(first_frame)
         with self._lock:
             self._episodes.pop(stream, None)
-            slot, seq = self._write_frame(first_frame)
+            slot, seq = self._write_frame(first_frame, first_state)
             self._episodes[stream] = _Episode(window=deque([(slot, seq)] * self.stack))
 
     def add(
@@ -171,8 +184,10 @@ class ReplayBuffer:
         next_frame: np.ndarray,
         terminated: bool,
         truncated: bool,
+        next_state: np.ndarray | None = None,
     ) -> None:
-        """One env step of `stream`: the observation after it is the stream's last frames.
+        """One env step of `stream`: the observation after it is the stream's last frames,
+        its flight state `next_state` (None: zeros).
 
         Raises `ValueError` when the stream has no open episode (never started, discarded,
         or ended), and `StaleEpisodeError` (a `ValueError`; the episode is then discarded)
@@ -190,7 +205,7 @@ class ReplayBuffer:
             obs_slots = tuple(slot for slot, _ in ep.window)
             ep.pending.append(_Pending(obs_slots, ep.window[0][1], int(action)))
             ep.rewards.append(float(reward))
-            ep.window.append(self._write_frame(next_frame))
+            ep.window.append(self._write_frame(next_frame, next_state))
             ep.window.popleft()
             if terminated or truncated:
                 while ep.pending:
@@ -210,10 +225,11 @@ class ReplayBuffer:
                 f"frame must be uint8 {self.frame_shape}, got {frame.dtype} {frame.shape}"
             )
 
-    def _write_frame(self, frame: np.ndarray) -> tuple[int, int]:
+    def _write_frame(self, frame: np.ndarray, state: np.ndarray | None) -> tuple[int, int]:
         seq = self._frames_written
         slot = seq % self.frame_capacity
         self._frames[slot] = frame
+        self._states[slot] = 0.0 if state is None else state
         self._frames_written += 1
         return slot, seq
 
@@ -280,6 +296,8 @@ class ReplayBuffer:
                 weights=weights,
                 indices=idx.astype(np.int64),
                 stamps=self._first_seq[idx].astype(np.int64),
+                obs_state=self._states[self._obs_slots[idx, -1]],
+                next_state=self._states[self._next_slots[idx, -1]],
             )
 
     def _draw_uniform(self, batch_size: int, live_from: int) -> np.ndarray:
@@ -371,6 +389,9 @@ class ReplayBuffer:
                 raise ValueError(f"replay snapshot frame_shape {state.get('frame_shape')!r}")
             for name in _ARRAYS:
                 mine = getattr(self, f"_{name}")
+                if name == "states" and name not in state:  # saved before flight states
+                    mine[...] = 0.0
+                    continue
                 theirs = state[name].numpy() if torch.is_tensor(state[name]) else state[name]
                 if theirs.shape != mine.shape or theirs.dtype != mine.dtype:
                     raise ValueError(f"replay snapshot array {name}: {theirs.dtype} {theirs.shape}")

@@ -90,7 +90,9 @@ def _probe(cfg: TrainConfig, device: torch.device, precision: str, n: int = 4) -
     batch = Batch(obs=rng.integers(0, 256, (size, 4, 80, 80), dtype=np.uint8),
                   actions=rng.integers(0, 13, size), rewards=np.zeros(size, np.float32),
                   next_obs=rng.integers(0, 256, (size, 4, 80, 80), dtype=np.uint8),
-                  dones=np.zeros(size, np.float32), discounts=np.full(size, 0.99, np.float32))
+                  dones=np.zeros(size, np.float32), discounts=np.full(size, 0.99, np.float32),
+                  obs_state=np.zeros((size, 3), np.float32),
+                  next_state=np.zeros((size, 3), np.float32))
     with torch.random.fork_rng(devices=[]):
         probe = Trainer(cfg, device=device, precision=precision)
     times = []
@@ -114,14 +116,16 @@ class Trainer:
         self.precision = precision
         torch.manual_seed(seed)
         self._rng = np.random.default_rng([seed, 1])  # the augmentation's draws
-        self.online, self.target = (QNetwork(dueling=cfg.dueling).to(self.device)
-                                    for _ in range(2))
+        self.online, self.target = (
+            QNetwork(dueling=cfg.dueling, flight_state=cfg.flight_state).to(self.device)
+            for _ in range(2))
         self.target.load_state_dict(self.online.state_dict())
         self.ema: QNetwork | None = None
         """With `policy_ema`: the moving average of `online` that checkpoints hold as what
         flies (`common.protocol.checkpoint.load_policy`)."""
         if cfg.policy_ema:
-            self.ema = QNetwork(dueling=cfg.dueling).to(self.device).requires_grad_(False)
+            self.ema = QNetwork(dueling=cfg.dueling, flight_state=cfg.flight_state).to(
+                self.device).requires_grad_(False)
             self.ema.load_state_dict(self.online.state_dict())
         # fused: one kernel for the whole step; a bf16 update on 2 threads of an Intel Xeon
         # took 20.3-21.8 ms with it against 23.5 ms with the default (foreach)
@@ -162,13 +166,14 @@ class Trainer:
         ready = self._ahead.result() if self._ahead is not None else self._prepare(sample)
         online_next: Future[torch.Tensor] | None = None
         if self._forwards_alongside and self.cfg.double_dqn:  # first: the update waits for it
-            online_next = self._helper.submit(self._forward, self.online, ready.tensors.next_obs)
+            online_next = self._helper.submit(self._forward, self.online, ready.tensors)
         self._ahead = self._helper.submit(self._prepare, sample)
 
         def next_q() -> NextQ:
             target_q = ready.next_q_target  # from the target of then (-1: none computed)
             if ready.target_version != self._target_version:
-                target_q = next_q_values(self.target, ready.tensors.next_obs)
+                target_q = next_q_values(self.target, ready.tensors.next_obs,
+                                         ready.tensors.next_state)
             return target_q, None if online_next is None else online_next.result()
 
         return ready.batch, self._train(ready, next_q if self._forwards_alongside else None)
@@ -192,12 +197,13 @@ class Trainer:
             # always be one move old and computed again
             return _Ready(drawn, tensors, None, -1)
         with self._target_lock:
-            return _Ready(drawn, tensors, self._forward(self.target, tensors.next_obs),
+            return _Ready(drawn, tensors, self._forward(self.target, tensors),
                           self._target_version)
 
-    def _forward(self, net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    def _forward(self, net: torch.nn.Module, batch: TorchBatch) -> torch.Tensor:
+        """`net`'s Q-values of the batch's s', in the trainer's precision."""
         with self._precision():
-            return next_q_values(net, x)
+            return next_q_values(net, batch.next_obs, batch.next_state)
 
     def _train(self, ready: _Ready, next_q: Callable[[], NextQ] | None) -> dict[str, Any]:
         with self.lock, self._precision():

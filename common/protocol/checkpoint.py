@@ -166,6 +166,11 @@ class PolicyCheckpoint:
     navigator_climb: float = 0.0
     """The navigator climb it was trained with (m/s; 0: the altitude is the DQN's alone)."""
 
+    @property
+    def flight_state(self) -> bool:
+        """Whether its network takes the flight state beside the frames."""
+        return QNetwork.like(self.weights).flight_state
+
     def network(self) -> QNetwork:
         """A `QNetwork` in eval mode holding the weights."""
         model = QNetwork.like(self.weights).eval()
@@ -174,7 +179,8 @@ class PolicyCheckpoint:
 
     def card(self) -> dict[str, Any]:
         """How to fly it elsewhere (`common.spec.policy_card`) and where it came from."""
-        return {**policy_card(self.camera, self.max_steps, self.navigator_climb),
+        return {**policy_card(self.camera, self.max_steps, self.navigator_climb,
+                              self.flight_state),
                 "checkpoint": self.path.name,
                 "flights_trained": self.flights_trained,
                 "weights_version": self.weights_version}

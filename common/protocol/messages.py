@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from common.spec import FRAME_SHAPE, NUM_ACTIONS, STACK
+from common.spec import FLIGHT_STATE, FRAME_SHAPE, NUM_ACTIONS, STACK
 
 MAX_BATCH = 64
 """Most transitions in one batch."""
@@ -100,6 +100,11 @@ class TransitionBatch:
     truncated: np.ndarray
     weights_version: int = -1
     """The weights the actor flew the batch's last step with (-1: none yet)."""
+    first_state: np.ndarray | None = None
+    """float32 (3,): the flight state (`common.spec.FLIGHT_STATE`) at the reset, with
+    `first_frame`; None there means zeros (a peer that knows no flight state)."""
+    states: np.ndarray | None = None
+    """float32 (n, 3): the flight state after each step; None means zeros."""
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -119,6 +124,14 @@ class TransitionBatch:
             if first.dtype != np.uint8:
                 raise WireError("schema", f"first_frame has dtype {first.dtype}, want uint8")
             put(self, "first_frame", first)
+        size = len(FLIGHT_STATE)
+        first_state = None
+        if self.first_frame is not None:
+            first_state = _flight_states("first_state", self.first_state, (size,))
+        elif self.first_state is not None:
+            raise WireError("value", "first_state without first_frame")
+        put(self, "first_state", first_state)
+        put(self, "states", _flight_states("states", self.states, (n, size)))
         actions = check_array("actions", self.actions, "ui", (n,))
         if n and not (actions.min() >= 0 and actions.max() < NUM_ACTIONS):
             raise WireError("value", f"actions outside [0, {NUM_ACTIONS}): {actions.tolist()}")
@@ -146,6 +159,17 @@ class TransitionBatch:
     def done(self) -> bool:
         """Whether this batch ends its episode (terminated or truncated on the last step)."""
         return bool(self.terminated[-1] or self.truncated[-1])
+
+
+def _flight_states(name: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """Finite float32 flight states of `shape` (zeros for None)."""
+    if x is None:
+        return np.zeros(shape, np.float32)
+    with np.errstate(over="ignore"):  # beyond float32's range becomes inf: caught below
+        states = check_array(name, x, "fiu", shape).astype(np.float32, copy=False)
+    if not np.isfinite(states).all():
+        raise WireError("value", f"non-finite {name}: {states.tolist()}")
+    return states
 
 
 @dataclass(frozen=True)
@@ -294,9 +318,15 @@ class PolicyRequest:
     """A name the client gives one flight; the service keeps its stack. None: no stream."""
     reset: bool = False
     """The stream starts afresh: its stack becomes this frame 4 times (a flight's start)."""
+    flight_state: np.ndarray | None = None
+    """float32 (3,), `common.spec.FLIGHT_STATE` now; None: the client sends none (a policy
+    trained with it cannot answer then)."""
 
     def __post_init__(self) -> None:
         put = object.__setattr__
+        if self.flight_state is not None:
+            put(self, "flight_state",
+                _flight_states("flight_state", self.flight_state, (len(FLIGHT_STATE),)))
         frames = np.asarray(self.frames)
         if frames.dtype != np.uint8:
             raise WireError("schema", f"frames have dtype {frames.dtype}, want uint8")

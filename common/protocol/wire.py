@@ -1,4 +1,4 @@
-"""The quadnav wire format, schema version 4: every byte that crosses the network.
+"""The quadnav wire format, schema version 5: every byte that crosses the network.
 
 This docstring is the format's definition: a peer in any language can be written from it
 (`docs/design.md` §3 says why it is shaped so). The key each kind travels on is in
@@ -17,7 +17,7 @@ types. Field types below:
 - ``bin(N)``: msgpack bin of exactly N bytes. Arrays travel as raw bytes in C (row-major) order;
   multi-byte numbers are little-endian (IEEE 754 binary32 for float32).
 
-Every message has ``"v"`` (int, = 4) and ``"kind"`` (str, one of the kinds below). The other
+Every message has ``"v"`` (int, = 5) and ``"kind"`` (str, one of the kinds below). The other
 fields, per kind (`MAX_BYTES` is the largest message of each kind a receiver accepts):
 
 ``"transitions"`` (key ``ns/transitions/<actor>``, <= 1 MiB): n = 1..64 consecutive env steps of
@@ -39,6 +39,13 @@ pixels, row-major, top row first; pixel p is a depth of p * 20 / 255 m along the
     (f_{t-3}, f_{t-2}, f_{t-1}, f_t), oldest first, where f_j for j < 0 is f_0 (at reset the
     first frame repeated 4 times). Step t + 1 goes from the observation after t steps to the
     one after t + 1.
+  - ``first_state`` bin(12) or nil, present iff ``first_frame`` is: the flight state at the
+    reset, 3 float32 little-endian, finite: the goal's height above the drone (m, negative
+    below it), the horizontal distance to the goal (m), and the range straight down to
+    whatever is below (m, at most 8) (`common.spec.FLIGHT_STATE`).
+  - ``states`` bin(12*n): the flight state after step i (bytes [12i, 12(i+1))), as
+    ``first_state``. The observation after t steps goes with the state after t steps. (A
+    peer that knows no flight state sends zeros; a run whose network takes it needs them.)
   - ``actions`` bin(n): uint8 each, action i, in [0, 13) (the table in `common.spec`).
   - ``rewards`` bin(4*n): float32 little-endian each, reward of step i, finite.
   - ``terminated``, ``truncated`` bin(n) each: uint8 0 or 1 per step (Gymnasium's flags).
@@ -90,6 +97,8 @@ The header's fields:
   in this order: ``conv1.weight`` (32, 4, 8, 8), ``conv1.bias`` (32), ``conv2.weight``
   (64, 32, 4, 4), ``conv2.bias`` (64), ``conv3.weight`` (64, 64, 3, 3), ``conv3.bias`` (64),
   ``fc1.weight`` (512, 1600), ``fc1.bias`` (512), ``fc2.weight`` (13, 512), ``fc2.bias`` (13).
+  With the flight state (the ``flight_state`` option), ``fc1.weight`` is (512, 1603): its last
+  3 inputs are the flight state, each divided by 8, 40 and 8 m.
   Convolution weights are (out channels, in channels, kernel rows, kernel columns), whatever
   memory layout a process computes in; a fully connected weight is (out, in): y = W x + b. The
   1600 inputs of fc1 are the last pooled map (64 channels of 5x5) flattened channel by
@@ -113,7 +122,9 @@ request, the reply an answer) and ``ns/policy/info`` (no payload; the reply is a
 
 ``"policy_request"`` (<= 64 KiB): ``frames`` bin(k*F), k = 4 (a whole observation, oldest frame
 first) or 1 (a stream's new frame); ``navigator_turn_deg`` float in [-180, 180] (the turn that
-would face the goal now, left positive); ``stream`` str (1..128 chars) or nil; ``reset`` bool.
+would face the goal now, left positive); ``flight_state`` bin(12) or nil (the flight state
+now, as in ``transitions``; a policy trained with it needs it); ``stream`` str (1..128 chars)
+or nil; ``reset`` bool.
 With a stream, the service keeps that stream's stack: k = 1 pushes the frame (``reset``: the
 stack becomes the frame 4 times, as at a flight's start; a stream it does not know must be
 reset), k = 4 replaces the stack. Without a stream, k must be 4 and ``reset`` false. A client
@@ -184,7 +195,7 @@ from common.protocol.messages import (
     check_int,
     check_str,
 )
-from common.spec import FRAME_BYTES, FRAME_SHAPE, NUM_ACTIONS
+from common.spec import FLIGHT_STATE, FRAME_BYTES, FRAME_SHAPE, NUM_ACTIONS
 
 __all__ = ["SCHEMA_VERSION", "MAX_BYTES", "MAX_BATCH", "MAX_INT", "REASONS", "WireError",
            "Message", "TransitionBatch", "EpisodeSummary", "Weights", "CheckpointAnnouncement",
@@ -193,7 +204,9 @@ __all__ = ["SCHEMA_VERSION", "MAX_BYTES", "MAX_BATCH", "MAX_INT", "REASONS", "Wi
            "decode_weights", "decode_checkpoint", "decode_finished", "decode_eval_report",
            "decode_policy_request", "decode_policy_answer", "decode_policy_info"]
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
+STATE_BYTES = 4 * len(FLIGHT_STATE)
+"""One flight state: 3 float32."""
 MAX_BYTES = {"transitions": 1 << 20, "episode": 64 << 10, "weights": 16 << 20,
              "checkpoint": 64 << 10, "finished": 64 << 10, "eval_report": 256 << 10,
              "policy_request": 64 << 10, "policy_reply": 4 << 10, "policy_error": 4 << 10,
@@ -202,7 +215,7 @@ MAX_BYTES = {"transitions": 1 << 20, "episode": 64 << 10, "weights": 16 << 20,
 _WEIGHTS_HEADER_MAX, _ALIGN = 2 << 20, 16
 _FIELDS = {
     "transitions": ("actor", "weights_version", "seq", "episode", "first_frame", "frames",
-                    "actions", "rewards", "terminated", "truncated"),
+                    "first_state", "states", "actions", "rewards", "terminated", "truncated"),
     "episode": ("actor", "episode", "steps", "episode_return", "collided", "reached_goal",
                 "truncated", "transitions_sent", "weights_version", "epsilon", "steps_per_s",
                 "weights_rejected"),
@@ -211,7 +224,7 @@ _FIELDS = {
     "checkpoint": ("path", "flights", "env_steps", "weights_version"),
     "finished": ("flights", "env_steps", "checkpoint"),
     "eval_report": ("checkpoint", "flights_trained", "metrics"),
-    "policy_request": ("frames", "navigator_turn_deg", "stream", "reset"),
+    "policy_request": ("frames", "navigator_turn_deg", "flight_state", "stream", "reset"),
     "policy_reply": ("action", "q_values", "turn_deg", "yaw_rate_deg_s", "climb_m_s",
                      "forward_m_s", "policy_version"),
     "policy_error": ("reason", "detail"),
@@ -248,6 +261,9 @@ def encode(msg: Message) -> bytes:
         body = {"kind": "transitions", "actor": msg.actor,
                 "weights_version": msg.weights_version, "seq": msg.seq,
                 "episode": msg.episode, "first_frame": first, "frames": msg.frames.tobytes(),
+                "first_state": None if msg.first_state is None else
+                msg.first_state.astype("<f4", copy=False).tobytes(),
+                "states": msg.states.astype("<f4", copy=False).tobytes(),
                 "actions": msg.actions.tobytes(), "rewards": rewards,
                 "terminated": msg.terminated.view(np.uint8).tobytes(),
                 "truncated": msg.truncated.view(np.uint8).tobytes()}
@@ -263,7 +279,8 @@ def encode(msg: Message) -> bytes:
     elif isinstance(msg, PolicyRequest):
         body = {"kind": "policy_request", "frames": msg.frames.tobytes(),
                 "navigator_turn_deg": msg.navigator_turn_deg, "stream": msg.stream,
-                "reset": msg.reset}
+                "reset": msg.reset, "flight_state": None if msg.flight_state is None else
+                msg.flight_state.astype("<f4", copy=False).tobytes()}
     elif isinstance(msg, PolicyReply):
         body = {"kind": "policy_reply", **{f: getattr(msg, f) for f in _FIELDS["policy_reply"]},
                 "q_values": msg.q_values.astype("<f4", copy=False).tobytes()}
@@ -351,13 +368,16 @@ def decode_transitions(data: bytes) -> TransitionBatch:
     n = len(_bin(m, "actions"))
     if not 1 <= n <= MAX_BATCH:
         raise WireError("shape", f"batch of {n} transitions, want 1..{MAX_BATCH}")
-    first = None
+    first = first_state = None
     if m["first_frame"] is not None:
         first = np.frombuffer(_bin(m, "first_frame", FRAME_BYTES), np.uint8).reshape(FRAME_SHAPE)
+    if m["first_state"] is not None:
+        first_state = np.frombuffer(_bin(m, "first_state", STATE_BYTES), "<f4")
     frames = np.frombuffer(_bin(m, "frames", n * FRAME_BYTES), np.uint8)
     return TransitionBatch(
         actor=m["actor"], weights_version=m["weights_version"], seq=m["seq"],
-        episode=m["episode"], first_frame=first,
+        episode=m["episode"], first_frame=first, first_state=first_state,
+        states=np.frombuffer(_bin(m, "states", n * STATE_BYTES), "<f4").reshape(n, -1),
         frames=frames.reshape(n, *FRAME_SHAPE), actions=np.frombuffer(m["actions"], np.uint8),
         rewards=np.frombuffer(_bin(m, "rewards", 4 * n), "<f4"),
         terminated=np.frombuffer(_bin(m, "terminated", n), np.uint8),
@@ -431,9 +451,12 @@ def decode_policy_request(data: bytes) -> PolicyRequest:
     frames = _bin(m, "frames")
     if len(frames) % FRAME_BYTES:
         raise WireError("shape", f"frames of {len(frames)} bytes, not whole frames")
+    state = m["flight_state"]
     return PolicyRequest(
         frames=np.frombuffer(frames, np.uint8).reshape(-1, *FRAME_SHAPE),
-        navigator_turn_deg=m["navigator_turn_deg"], stream=m["stream"], reset=m["reset"])
+        navigator_turn_deg=m["navigator_turn_deg"], stream=m["stream"], reset=m["reset"],
+        flight_state=None if state is None else np.frombuffer(
+            _bin(m, "flight_state", STATE_BYTES), "<f4"))
 
 
 def decode_policy_answer(data: bytes) -> PolicyReply | PolicyError:

@@ -27,6 +27,7 @@ from common.spec import (
     DECISION_PERIOD,
     DEFAULT_CAMERA,
     GOAL_RADIUS,
+    GROUND_RANGE_M,
     MAX_STEPS,
     NUM_ACTIONS,
     OBS_SHAPE,
@@ -229,7 +230,18 @@ class QuadNavEnv(gym.Env):
         return {"position": np.asarray(s.position), "distance": s.distance,
                 "collided": s.collided, "hit": s.hit, "reached_goal": self._reached_goal(),
                 "navigator_turn_deg": s.navigator_turn_deg, "yaw_deg": math.degrees(s.yaw),
-                "steps": s.steps, "scene": self.scene.name}
+                "steps": s.steps, "scene": self.scene.name,
+                "flight_state": self._flight_state()}
+
+    def _flight_state(self) -> np.ndarray:
+        """`common.spec.FLIGHT_STATE` now: the goal's height above the drone, the horizontal
+        distance to it, and the range straight down from the drone's centre to the first
+        thing below (a ray from just under its body; `GROUND_RANGE_M` if nothing is hit)."""
+        (x, y, z), goal = self.state.position, self.scene.goal
+        hit = p.rayTest((x, y, z - quad.BODY_HEIGHT), (x, y, z - GROUND_RANGE_M),
+                        physicsClientId=self.client)[0]
+        below = GROUND_RANGE_M if hit[0] < 0 else min(max(z - hit[3][2], 0.0), GROUND_RANGE_M)
+        return np.array([goal[2] - z, math.hypot(goal[0] - x, goal[1] - y), below], np.float32)
 
     # --- the world ----------------------------------------------------------------------
 

@@ -11,6 +11,7 @@ import onnxruntime as ort
 import torch
 from support.observations import recorded_observations
 
+from common.network import QNetwork, export_onnx
 from common.protocol.checkpoint import load_policy
 from common.spec import ACTIONS, NUM_ACTIONS
 from learner.checkpoint import main as checkpoint_tool
@@ -45,6 +46,22 @@ def test_the_exported_network_acts_as_the_checkpoint(tmp_path):
     assert [(a["turn_deg"], a["climb_m_s"]) for a in card["actions"]] == [
         (a.turn_deg, float(int(a.altitude))) for a in ACTIONS]
     assert card["input"]["name"] == inp.name and card["output"]["name"] == outp.name
+
+
+def test_a_flight_state_network_exports_with_its_second_input(tmp_path):
+    torch.manual_seed(0)
+    model = QNetwork(flight_state=True).eval()
+    session = ort.InferenceSession(str(export_onnx(model, tmp_path / "policy.onnx")),
+                                   providers=["CPUExecutionProvider"])
+    assert [(i.name, i.type) for i in session.get_inputs()] == [
+        ("obs", "tensor(uint8)"), ("flight_state", "tensor(float)")]
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 256, (5, 4, 80, 80), dtype=np.uint8)
+    state = rng.normal([0, 20, 2], [2, 10, 1], (5, 3)).astype(np.float32)
+    got = session.run(None, {"obs": obs, "flight_state": state})[0]
+    with torch.inference_mode():
+        want = model(torch.from_numpy(obs), torch.from_numpy(state)).numpy()
+    np.testing.assert_allclose(got, want, **TOLERANCE)
 
 
 def test_a_bad_checkpoint_is_refused_in_one_line(tmp_path, capsys):

@@ -76,6 +76,23 @@ def test_a_dueling_cluster_trains_and_its_actors_fly_its_weights(tmp_path):
     assert ckpt.load_policy(ckpt.list_checkpoints(tmp_path)[-1]).network().dueling
 
 
+def test_a_flight_state_cluster_trains_and_its_policy_flies_with_the_flight_state(tmp_path):
+    from evaluator.policy import from_checkpoint
+    from evaluator.protocol import FlightSettings, run_flights
+
+    cfg = dataclasses.replace(load_config("smoke"), flight_state=True)
+    learner, team, _ = run_cluster(tmp_path, cfg)
+    assert learner.finished and learner.stats()["updates"] > 0
+    assert all(a.model.flight_state for a in team)
+    assert learner.replay.sample(64).obs_state.any()  # what the actors sent, not zeros
+    path = ckpt.list_checkpoints(tmp_path)[-1]
+    assert ckpt.load_policy(path).flight_state
+    assert ckpt.load_policy(path).card()["flight_state"]["name"] == "flight_state"
+    flights = run_flights(from_checkpoint(path), FlightSettings(camera="fast", max_steps=20), 2,
+                          progress=False)
+    assert len(flights) == 2
+
+
 def tensorboard_tags(log_dir) -> set[str]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -300,26 +317,28 @@ def test_actor_mixes_hard_layouts_in_by_share(hard_fraction):
 
 
 def test_replay_rebuilds_exactly_the_stacks_the_env_produced(tmp_path):
-    """Frames travel once (actor -> wire -> learner); the replay's stacks are the env's."""
+    """Frames travel once (actor -> wire -> learner); the replay's stacks are the env's, and
+    so are the flight states that go with them."""
     cfg = dataclasses.replace(load_config("smoke"), flights=10**6, learning_starts=10**6,
-                              transition_batch=5)
+                              transition_batch=5, flight_state=True)
     bus = InMemoryBus()
     learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="r")
     learner.start()
     actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="r", max_episodes=3)
-    seen: list[np.ndarray] = []  # every observation the env produced, in order
-    pairs: set[tuple[bytes, bytes]] = set()
+    seen: list[tuple[np.ndarray, np.ndarray]] = []  # every (obs, flight state), in order
+    pairs: set[tuple[bytes, ...]] = set()
     reset, step = actor.env.reset, actor.env.step
 
     def record_reset(**kw):
         obs, info = reset(**kw)
-        seen.append(obs)
+        seen.append((obs, info["flight_state"]))
         return obs, info
 
     def record_step(action):
         out = step(action)
-        pairs.add((seen[-1].tobytes(), out[0].tobytes()))
-        seen.append(out[0])
+        pairs.add((*(a.tobytes() for a in seen[-1]), out[0].tobytes(),
+                   out[4]["flight_state"].tobytes()))
+        seen.append((out[0], out[4]["flight_state"]))
         return out
 
     actor.env.reset, actor.env.step = record_reset, record_step
@@ -332,8 +351,8 @@ def test_replay_rebuilds_exactly_the_stacks_the_env_produced(tmp_path):
         learner.close()
     assert len(learner.replay) == actor.stats.transitions_sent == len(seen) - 3  # 3 resets
     batch = learner.replay.sample(512)
-    for obs, next_obs in zip(batch.obs, batch.next_obs, strict=True):
-        assert (obs.tobytes(), next_obs.tobytes()) in pairs
+    for drawn in zip(batch.obs, batch.obs_state, batch.next_obs, batch.next_state, strict=True):
+        assert tuple(a.tobytes() for a in drawn) in pairs
     assert len({o.tobytes() for o in batch.obs}) > 10  # many different transitions sampled
 
 

@@ -15,13 +15,15 @@ def recorded_observations(model: torch.nn.Module, camera: str, n: int) -> np.nda
     pilot, rng = NetworkPilot(model), np.random.default_rng(0)
     seen = []
     try:
-        obs, _ = env.reset(seed=0)
+        obs, info = env.reset(seed=0)
         while len(seen) < n:
             seen.append(obs)
-            action = pilot.act(obs, 0.0, False) if rng.random() < 0.7 else rng.integers(13)
-            obs, _, terminated, truncated, _ = env.step(int(action))
+            greedy = rng.random() < 0.7
+            action = (pilot.act(obs, 0.0, info["flight_state"], False) if greedy
+                      else rng.integers(13))
+            obs, _, terminated, truncated, info = env.step(int(action))
             if terminated or truncated:
-                obs, _ = env.reset()
+                obs, info = env.reset()
     finally:
         env.close()
     return np.stack(seen)

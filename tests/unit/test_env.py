@@ -209,6 +209,24 @@ def test_the_wide_camera_sees_a_column_the_90_degree_one_does_not(make_env):
     assert policy_card("fast", 150)["camera"]["hfov_deg"] == 90.0
 
 
+def test_the_flight_state_is_the_goals_height_and_distance_and_the_range_below(make_env):
+    """Over open ground the range below is the height; over a 1 m cube it is 1 m less."""
+    cube = Obstacle("cube", (6.0, 0.0), size=1.0)
+    env = make_env(scene=open_street(goal=(30.0, 0.0, 3.0), obstacles=[cube]), camera="fast")
+    _, info = env.reset(seed=0)
+    x, y, z = info["position"]
+    np.testing.assert_allclose(info["flight_state"], [3.0 - z, 30.0 - x, z], atol=1e-4)
+    below = []
+    for _ in range(8):  # level and forward: over the cube and past it, high enough at 2 m
+        _, _, terminated, _, info = env.step(FORWARD)
+        assert not terminated
+        x, _, z = info["position"]
+        below.append((x, info["flight_state"][2] - z))
+    over = [d for x, d in below if 5.6 < x < 6.4]  # the centre over the cube's top
+    assert over and all(d == pytest.approx(-1.0, abs=0.01) for d in over)
+    assert any(x > 7.0 and d == pytest.approx(0.0, abs=0.01) for x, d in below)
+
+
 def test_same_seed_same_observations(make_env):
     a, b = make_env(split="train"), make_env(split="train")
     actions = np.random.default_rng(0).integers(0, NUM_ACTIONS, 30)

@@ -206,3 +206,26 @@ def test_the_dueling_head_is_value_plus_centred_advantages() -> None:
     other = QNetwork.like(arrays)
     load_named_arrays(other, arrays)
     assert torch.equal(other(x), q)
+
+
+def test_the_flight_state_enters_fc1_beside_the_features_scaled() -> None:
+    torch.manual_seed(0)
+    net = QNetwork(flight_state=True)
+    assert sum(p.numel() for p in net.parameters()) == 904_365 + 3 * 512
+    x = torch.randint(0, 256, (2, 4, 80, 80), dtype=torch.uint8)
+    state = torch.tensor([[-2.0, 30.0, 2.0], [4.0, 5.0, 8.0]])
+    scaled = state / torch.tensor([8.0, 40.0, 8.0])
+    hidden = torch.relu(net.fc1(torch.cat([net.features(x), scaled], 1)))
+    assert torch.allclose(net(x, state), net.fc2(hidden), atol=1e-6)
+    assert not torch.allclose(net(x, state), net(x, torch.zeros_like(state)))
+    with pytest.raises(ValueError, match="flight state"):
+        net(x)
+    # a network without it ignores a state; the architecture travels with the tensors
+    plain = QNetwork()
+    assert torch.equal(plain(x, state), plain(x))
+    assert QNetwork.like(named_arrays(net)).flight_state
+    assert not QNetwork.like(named_arrays(plain)).flight_state
+    with pytest.raises(ValueError, match="fc1.weight"):
+        load_named_arrays(plain, named_arrays(net))
+    actions = greedy_actions(net, x.numpy(), state.numpy())
+    assert actions.tolist() == net(x, state).argmax(1).tolist()

@@ -4,6 +4,7 @@ streams, the commands it returns, and an error answer (never an exception) for a
 from __future__ import annotations
 
 import json
+import struct
 
 import msgpack
 import numpy as np
@@ -23,18 +24,19 @@ class Recorder:
     """Q-values that make action `best` win, and a record of every stack asked about."""
 
     def __init__(self, best: int = 3) -> None:
-        self.best, self.stacks = best, []
+        self.best, self.stacks, self.states = best, [], []
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, state: np.ndarray | None) -> np.ndarray:
         assert obs.shape == (1, STACK, 80, 80) and obs.dtype == np.uint8
         self.stacks.append(obs[0].copy())
+        self.states.append(state)
         q = np.zeros((1, 13), np.float32)
         q[0, self.best] = 1.0
         return q
 
 
-def server(q_values=None) -> PolicyServer:
-    policy = PolicyCheckpoint(path=__import__("pathlib").Path("x.pt"), weights={},
+def server(q_values=None, weights=None) -> PolicyServer:
+    policy = PolicyCheckpoint(path=__import__("pathlib").Path("x.pt"), weights=weights or {},
                               camera="fast", max_steps=40, flights_trained=300,
                               weights_version=7, env_steps=0)
     return PolicyServer(policy, q_values or Recorder(), InMemoryTransport(InMemoryBus()),
@@ -92,7 +94,8 @@ def test_the_least_recently_used_streams_are_forgotten(monkeypatch):
 
 def _request_map(**changes) -> bytes:
     m = {"v": wire.SCHEMA_VERSION, "kind": "policy_request", "frames": bytes(6400),
-         "navigator_turn_deg": 0.0, "stream": "a", "reset": True, **changes}
+         "navigator_turn_deg": 0.0, "stream": "a", "reset": True, "flight_state": None,
+         **changes}
     return msgpack.packb({k: v for k, v in m.items() if v is not ...}, use_bin_type=True)
 
 
@@ -105,6 +108,8 @@ def _request_map(**changes) -> bytes:
     (_request_map(stream=None), "value"),  # one frame needs a stream
     (_request_map(stream=""), "value"), (_request_map(reset=...), "schema"),
     (_request_map(extra=1), "schema"), (bytes(70_000), "oversized"),
+    (_request_map(flight_state=bytes(8)), "shape"),
+    (_request_map(flight_state=struct.pack("<3f", 1, float("inf"), 2)), "value"),
 ])
 def test_a_bad_request_gets_an_error_answer_with_its_reason(payload, reason):
     s = server()
@@ -158,3 +163,22 @@ def test_the_service_answers_over_a_transport():
         assert wire.decode_policy_answer(payload).action == 3
         assert client.query(routes.POLICY_INFO.key("s"), 1.0) == s.info
     s.close()
+
+
+def test_a_flight_state_policy_needs_the_flight_state_and_gets_it():
+    """A network with the flight state (fc1 takes 1603 inputs) answers only requests that
+    carry it, and computes on it; its card says what it is."""
+    recorder = Recorder()
+    srv = server(recorder, weights={"fc1.weight": np.zeros((512, 1603), np.float32)})
+    assert json.loads(wire.decode_policy_info(srv.info).card)["flight_state"]["values"] == [
+        "goal_height_m", "goal_distance_m", "ground_range_m"]
+    refused = ask(srv, frames=frames(1, 2, 3, 4), navigator_turn_deg=0.0)
+    assert isinstance(refused, wire.PolicyError) and "flight_state" in refused.detail
+    state = np.array([-1.5, 12.0, 2.0], np.float32)
+    reply = ask(srv, frames=frames(1, 2, 3, 4), navigator_turn_deg=0.0, flight_state=state)
+    assert reply.action == 3 and np.array_equal(recorder.states[-1], state[None])
+    # a policy without it ignores what a client sends
+    plain = Recorder()
+    ask(server(plain), frames=frames(1, 2, 3, 4), navigator_turn_deg=0.0, flight_state=state)
+    assert plain.states == [None]
+    assert json.loads(wire.decode_policy_info(server().info).card)["flight_state"] is None

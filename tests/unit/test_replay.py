@@ -240,7 +240,8 @@ def test_stalled_stream_is_dropped_not_corrupted() -> None:
 
 def test_memory_is_preallocated_and_bounded() -> None:
     buf = ReplayBuffer(200, n_step=3, frame_slack=16)
-    fixed = buf.frame_capacity * 80 * 80 + 200 * 53  # 53 metadata bytes per transition
+    # each frame with its flight state (3 float32), 53 metadata bytes per transition
+    fixed = buf.frame_capacity * (80 * 80 + 12) + 200 * 53
     assert buf.frame_capacity == 200 + 50 + 16 and buf.nbytes == fixed
     frames = [make_frame(uid) for uid in range(1, 9)]
 

@@ -36,7 +36,8 @@ def make_batch(n: int = 4, *, first: bool = True, done: str | None = None, seed:
         first_frame=rng.integers(0, 256, (80, 80), dtype=np.uint8) if first else None,
         frames=rng.integers(0, 256, (n, 80, 80), dtype=np.uint8),
         actions=rng.integers(0, NUM_ACTIONS, n), rewards=rng.normal(size=n),
-        terminated=terminated, truncated=truncated)
+        terminated=terminated, truncated=truncated,
+        first_state=rng.normal(size=3) if first else None, states=rng.normal(size=(n, 3)))
 
 
 def make_weights(version: int = 7) -> wire.Weights:
@@ -97,9 +98,10 @@ def test_transitions_round_trip(n, first, done, seed, actor, seq, rewards):
 
 
 def test_each_frame_travels_once():
-    """16 transitions cost 16 frames plus a small header, not (obs, next_obs) stacks."""
+    """16 transitions cost 16 frames (and their flight states) plus a small header, not
+    (obs, next_obs) stacks."""
     size = len(wire.encode(make_batch(16, first=False)))
-    assert 16 * F < size < 16 * F + 16 * 8 + 200
+    assert 16 * F < size < 16 * (F + 12) + 16 * 8 + 200
 
 
 def test_episode_round_trip():
@@ -150,13 +152,16 @@ def test_the_docstring_lists_the_networks_tensors_and_every_rejection_reason():
 def test_a_stranger_can_decode_from_the_docstring():
     """A message built by hand from the module docstring alone decodes (the format is the doc)."""
     frames = bytes(range(256)) * 50  # two frames of 6400 bytes
-    raw = {"v": 4, "kind": "transitions", "actor": 4, "weights_version": 9, "seq": 0,
+    raw = {"v": 5, "kind": "transitions", "actor": 4, "weights_version": 9, "seq": 0,
            "episode": 0,
            "first_frame": b"\x07" * F, "frames": frames, "actions": bytes([12, 0]),
+           "first_state": struct.pack("<3f", 0.0, 30.0, 2.0),
+           "states": struct.pack("<6f", 0.5, 29.0, 1.5, 1.0, 28.0, 1.0),
            "rewards": struct.pack("<2f", 0.5, -50.0), "terminated": b"\x00\x01",
            "truncated": b"\x00\x00"}
     b = wire.decode_transitions(msgpack.packb(raw, use_bin_type=True))
     assert b.actions.tolist() == [12, 0] and b.rewards.tolist() == [0.5, -50.0]
+    assert b.first_state.tolist() == [0.0, 30.0, 2.0] and b.states[1].tolist() == [1, 28, 1]
     assert b.terminated.tolist() == [False, True] and b.frames[1, 0, 0] == frames[F]
     assert b.weights_version == 9
     # Weights, as documented: a msgpack header, zero bytes to a multiple of 16, the data; the
@@ -164,14 +169,14 @@ def test_a_stranger_can_decode_from_the_docstring():
     data = struct.pack("<6f", *range(6))
     digest = xxhash.xxh3_64_intdigest(struct.pack("<I", 1) + b"w" + struct.pack("<IQQ", 2, 2, 3)
                                       + data)
-    head = msgpack.packb({"v": 4, "kind": "weights", "version": 0, "env_steps": 0,
+    head = msgpack.packb({"v": 5, "kind": "weights", "version": 0, "env_steps": 0,
                           "epsilon": 1, "env_steps_allowed": 5, "actors": [3, 8],
                           "tensors": [{"name": "w", "shape": [2, 3]}],
                           "checksum": struct.pack("<Q", digest)}, use_bin_type=True)
     w = wire.decode_weights(head + bytes(-len(head) % 16) + data)
     assert w.tensors["w"].tolist() == [[0, 1, 2], [3, 4, 5]] and w.env_steps_allowed == 5
     assert w.actors == (3, 8)
-    done = msgpack.packb({"v": 4, "kind": "finished", "flights": 200, "env_steps": 9000,
+    done = msgpack.packb({"v": 5, "kind": "finished", "flights": 200, "env_steps": 9000,
                           "checkpoint": "runs/a/checkpoints/flights-000200.pt"})
     assert wire.decode_finished(done) == wire.RunFinished(200, 9000,
                                                           "runs/a/checkpoints/flights-000200.pt")
@@ -406,3 +411,27 @@ def test_bad_policy_messages_are_refused():
         climb_m_s=0, forward_m_s=2, policy_version=0))
     assert reason_of(wire.decode_policy_answer, repack(reply, q_values=bytes(51))) == "shape"
     assert reason_of(wire.decode_policy_answer, repack(reply, kind="policy_info")) == "kind"
+
+
+def test_flight_states_travel_with_their_frames_and_are_checked():
+    batch = make_batch(3)
+    back = wire.decode_transitions(wire.encode(batch))
+    assert back.states.dtype == np.float32 and back.states.shape == (3, 3)
+    assert np.array_equal(back.states, batch.states)
+    assert np.array_equal(back.first_state, batch.first_state)
+    # a peer without flight states sends zeros; a state without its frame, or a non-finite
+    # one, is refused
+    plain = wire.TransitionBatch(0, 0, 0, np.zeros((80, 80), np.uint8),
+                                 np.zeros((1, 80, 80), np.uint8), [0], [0.0], [0], [0])
+    assert not plain.states.any() and not plain.first_state.any()
+    with pytest.raises(wire.WireError, match="first_state without first_frame"):
+        wire.TransitionBatch(0, 0, 0, None, np.zeros((1, 80, 80), np.uint8), [0], [0.0], [0],
+                             [0], first_state=np.zeros(3))
+    for bad, reason in (([[1.0, float("nan"), 2.0]], "value"), ([[1.0, 2.0]], "shape")):
+        with pytest.raises(wire.WireError) as e:
+            wire.TransitionBatch(0, 0, 0, None, np.zeros((1, 80, 80), np.uint8), [0], [0.0],
+                                 [0], [0], states=bad)
+        assert e.value.reason == reason
+    with pytest.raises(wire.WireError) as e:
+        wire.decode_transitions(repack(wire.encode(batch), states=bytes(12 * 2)))
+    assert e.value.reason == "shape"
