@@ -283,6 +283,25 @@ def test_state_dict_round_trip_through_torch_save() -> None:
         ReplayBuffer(60, n_step=2, gamma=0.9, frame_slack=4).load_state_dict(state)
 
 
+def test_each_stack_has_the_flight_state_of_its_newest_frame() -> None:
+    buf = ReplayBuffer(20, n_step=1, frame_slack=4)
+    state = [np.array([k, 10.0 * k, 2.0], np.float32) for k in range(4)]
+    buf.start_episode(0, make_frame(1), state[0])
+    for k in (1, 2, 3):
+        buf.add(0, 1, 0.5, make_frame(k + 1), k == 3, False, state[k])
+    batch = buf.sample(64)
+    newest = batch.obs[:, -1, 0, 0]  # make_frame(uid) fills the frame with uid
+    for first, obs_state, next_state in zip(newest, batch.obs_state, batch.next_state,
+                                            strict=True):
+        np.testing.assert_array_equal(obs_state, state[first - 1])
+        np.testing.assert_array_equal(next_state, state[first])
+    # a snapshot from before flight states loads, with zeros for them
+    old = {k: v for k, v in buf.state_dict().items() if k != "states"}
+    restored = ReplayBuffer(20, n_step=1, frame_slack=4)
+    restored.load_state_dict(old)
+    assert len(restored) == 3 and not restored.sample(8).obs_state.any()
+
+
 def test_batch_to_torch() -> None:
     buf = hand_episode(True)
     batch = buf.sample(8)
