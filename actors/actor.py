@@ -254,7 +254,7 @@ class Actor:
         batch = wire.TransitionBatch(
             actor=self.id, weights_version=self.stats.weights_version, seq=self._seq,
             episode=self._episode, first_frame=self._first_frame,
-            first_state=self._first_state if self._first_frame is not None else None,
+            first_state=self._first_state,
             frames=np.stack(frames), states=np.stack(states), actions=np.array(actions, np.uint8),
             rewards=np.array(rewards, np.float32), terminated=np.array(terminated),
             truncated=np.array(truncated))
