@@ -3,6 +3,7 @@ checkpoint does on recorded observations, and its sidecar says how to fly it."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -11,10 +12,15 @@ import onnxruntime as ort
 import torch
 from support.observations import recorded_observations
 
+from common.config import load_config
 from common.network import QNetwork, export_onnx
 from common.protocol.checkpoint import load_policy
 from common.spec import ACTIONS, NUM_ACTIONS
+from deploy.policy_service import onnx_q_values, torch_q_values
+from learner import state as state_io
 from learner.checkpoint import main as checkpoint_tool
+from learner.ledger import Ledger
+from learner.trainer import Trainer
 
 SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-300.pt"
 """A trained network: its greedy actions differ from one observation to the next."""
@@ -62,6 +68,12 @@ def test_a_flight_state_network_exports_with_its_second_input(tmp_path):
     with torch.inference_mode():
         want = model(torch.from_numpy(obs), torch.from_numpy(state)).numpy()
     np.testing.assert_allclose(got, want, **TOLERANCE)
+    # the policy service's two backends agree on a checkpoint trained with it
+    cfg = dataclasses.replace(load_config("smoke"), flight_state=True)
+    saved = state_io.save(tmp_path / "run", 1, Trainer(cfg), Ledger(1), 1, cfg)
+    policy = load_policy(saved.path)
+    np.testing.assert_allclose(onnx_q_values(policy)(obs, state),
+                               torch_q_values(policy)(obs, state), **TOLERANCE)
 
 
 def test_a_bad_checkpoint_is_refused_in_one_line(tmp_path, capsys):
