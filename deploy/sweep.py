@@ -150,9 +150,9 @@ def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
     inputs = trained_with(spec)
     if record_file.is_file():
         record = json.loads(record_file.read_text())
-        if record.get("trained_with", inputs) != inputs:
+        if _as_now(record.get("trained_with", inputs)) != inputs:
             raise RuntimeError(f"seed {seed} in {spec.out} was trained with other inputs "
-                               f"({_differences(record['trained_with'], inputs)}); "
+                               f"({_differences(_as_now(record['trained_with']), inputs)}); "
                                "give a new --out, or the first run's options")
         return record
     began = time.monotonic()
@@ -185,6 +185,15 @@ def trained_with(spec: SweepSpec) -> dict[str, Any]:
     """What a seed's training depends on; a resumed sweep must give the same."""
     return {"preset": spec.preset, "config_fields": spec.cfg.to_dict(),
             "precision": spec.precision, "actors": spec.actors}
+
+
+def _as_now(was: dict[str, Any]) -> dict[str, Any]:
+    """A record's training inputs with the fields `TrainConfig` has gained since at their
+    defaults: every new option defaults to what training did before it existed."""
+    defaults = TrainConfig().to_dict()
+    fields = was.get("config_fields", {})
+    return {**was, "config_fields": {**{k: v for k, v in defaults.items() if k not in fields},
+                                     **fields}}
 
 
 def _differences(was: dict[str, Any], now: dict[str, Any]) -> str:

@@ -71,6 +71,15 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert json.loads((out / "sweep.json").read_text()) == summary
+    # a record from before an option existed resumes: it trained with the option's default
+    record_file = out / "seed-0" / "trained.json"
+    record = json.loads(record_file.read_text())
+    del record["trained_with"]["config_fields"]["policy_ema"]
+    record_file.write_text(json.dumps(record))
+    stamps[record_file] = record_file.stat().st_mtime_ns
+    again = sweep(out, "--precision", "fp32")
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     # moved, and run from another directory with a relative --out: still nothing redone
     moved = tmp_path / "elsewhere" / f"sweep-{tmp_path.name}"  # a name no other process has
     moved.parent.mkdir()
