@@ -47,7 +47,7 @@ def test_the_exported_network_acts_as_the_checkpoint(tmp_path):
         assert (got.argmax(1) == expected.argmax(1)).all()
     assert len({int(a) for a in want.argmax(1)}) > 1, "the observations all want one action"
     card = json.loads(out.with_suffix(".json").read_text())
-    assert card["camera"]["mode"] == policy.camera == "fast" and card["max_steps"] == 150
+    assert card["camera"]["mode"] == policy.camera == "wide" and card["max_steps"] == 150
     assert card["flights_trained"] == 300 and card["weights_version"] == policy.weights_version
     assert [(a["turn_deg"], a["climb_m_s"]) for a in card["actions"]] == [
         (a.turn_deg, float(int(a.altitude))) for a in ACTIONS]
