@@ -133,9 +133,13 @@ class QNetwork(nn.Module):
         """A network of the architecture these named tensors are of (a state dict or wire
         arrays): with the dueling head if they hold its `value` layer, with the flight state
         if its first FC layer takes more than the 1600 features."""
-        fc1 = tensors.get("fc1.weight")
-        inputs = fc1.shape[1] if fc1 is not None and len(fc1.shape) == 2 else FLAT_FEATURES
-        return cls(dueling="value.weight" in tensors, flight_state=inputs > FLAT_FEATURES)
+        return cls(dueling="value.weight" in tensors, flight_state=takes_flight_state(tensors))
+
+
+def takes_flight_state(tensors: Mapping[str, Any]) -> bool:
+    """Whether these named tensors' first FC layer takes more than the 1600 features."""
+    fc1 = tensors.get("fc1.weight")
+    return fc1 is not None and len(fc1.shape) == 2 and fc1.shape[1] > FLAT_FEATURES
 
 
 def named_arrays(model: nn.Module) -> dict[str, np.ndarray]:

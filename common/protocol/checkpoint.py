@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.network import QNetwork, load_named_arrays, named_arrays
+from common.network import QNetwork, load_named_arrays, named_arrays, takes_flight_state
 from common.runtime import atomic_file, atomic_write
 from common.spec import (
     DEFAULT_CAMERA,
@@ -169,7 +169,7 @@ class PolicyCheckpoint:
     @property
     def flight_state(self) -> bool:
         """Whether its network takes the flight state beside the frames."""
-        return QNetwork.like(self.weights).flight_state
+        return takes_flight_state(self.weights)
 
     def network(self) -> QNetwork:
         """A `QNetwork` in eval mode holding the weights."""
