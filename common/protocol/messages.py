@@ -136,12 +136,7 @@ class TransitionBatch:
         if n and not (actions.min() >= 0 and actions.max() < NUM_ACTIONS):
             raise WireError("value", f"actions outside [0, {NUM_ACTIONS}): {actions.tolist()}")
         put(self, "actions", actions.astype(np.uint8, copy=False))
-        with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf: caught
-            rewards = check_array("rewards", self.rewards, "fiu", (n,))
-            rewards = rewards.astype(np.float32, copy=False)
-        if not np.isfinite(rewards).all():
-            raise WireError("value", f"non-finite reward: {rewards.tolist()}")
-        put(self, "rewards", rewards)
+        put(self, "rewards", _finite_float32("rewards", self.rewards, (n,)))
         for name in ("terminated", "truncated"):
             flags = check_array(name, getattr(self, name), "biu", (n,))
             if flags.dtype != np.bool_:
@@ -161,15 +156,18 @@ class TransitionBatch:
         return bool(self.terminated[-1] or self.truncated[-1])
 
 
+def _finite_float32(name: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """`x` as finite float32 of `shape`, or `WireError`."""
+    with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf: caught
+        a = check_array(name, x, "fiu", shape).astype(np.float32, copy=False)
+    if not np.isfinite(a).all():
+        raise WireError("value", f"non-finite {name}: {a.tolist()}")
+    return a
+
+
 def _flight_states(name: str, x: Any, shape: tuple[int, ...]) -> np.ndarray:
     """Finite float32 flight states of `shape` (zeros for None)."""
-    if x is None:
-        return np.zeros(shape, np.float32)
-    with np.errstate(over="ignore"):  # beyond float32's range becomes inf: caught below
-        states = check_array(name, x, "fiu", shape).astype(np.float32, copy=False)
-    if not np.isfinite(states).all():
-        raise WireError("value", f"non-finite {name}: {states.tolist()}")
-    return states
+    return np.zeros(shape, np.float32) if x is None else _finite_float32(name, x, shape)
 
 
 @dataclass(frozen=True)
