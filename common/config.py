@@ -119,7 +119,8 @@ class TrainConfig:
     # --- environment (docs/design.md §1)
     camera: str = DEFAULT_CAMERA
     """Depth camera mode (`common.spec.CAMERAS`): "default" renders 256x144 and resizes
-    (the paper), "fast" renders 80x80, "wide" renders 80x80 with a 120° field of view."""
+    (the paper), "fast" renders 80x80, "wide" renders 80x80 with a 120° field of view,
+    "wide-min" renders that view 240x80 and keeps the nearest of each 3 pixels across."""
     max_steps: int = MAX_STEPS
     """Episode step limit (truncation). Our choice."""
     depth_noise: float = 0.0

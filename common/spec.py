@@ -148,11 +148,14 @@ heading, or a cube's back edge below the drone, stays in view. Our choice."""
 
 @dataclass(frozen=True)
 class CameraMode:
-    """How a camera mode renders: its image in pixels (resized to 80x80 when it differs)
-    and its horizontal field of view; every mode has the 16:9 projection of `CAMERA_SIZE`."""
+    """How a camera mode renders: its image in pixels, its horizontal field of view (every
+    mode has the 16:9 projection of `CAMERA_SIZE`), and how an image larger than 80x80 is
+    reduced to it: "area" averages (OpenCV's INTER_AREA); "min" keeps each block's nearest
+    depth, so that an obstacle narrower than a frame pixel still shows in the frame."""
 
     image_px: tuple[int, int]
     hfov_deg: float
+    reduce: str = "area"
 
     @property
     def vfov_deg(self) -> float:
@@ -164,10 +167,15 @@ CAMERAS: dict[str, CameraMode] = {
     "default": CameraMode(CAMERA_SIZE, HFOV_DEG),
     "fast": CameraMode(FRAME_SHAPE, HFOV_DEG),
     "wide": CameraMode(FRAME_SHAPE, WIDE_HFOV_DEG),
+    "wide-min": CameraMode((3 * FRAME_SIZE, FRAME_SIZE), WIDE_HFOV_DEG, reduce="min"),
 }
 """"default" renders 256x144 like AirSim and resizes to 80x80 (the paper); "fast" renders
 80x80 directly with the same projection (our choice, about 4x cheaper); "wide" renders 80x80
-directly with a 120° field of view (our choice)."""
+directly with a 120° field of view (our choice); "wide-min" renders the wide view 240x80 and
+keeps the nearest depth of each 3 pixels side by side (our choice): at 1.5° a frame pixel,
+the renderer, which samples each pixel's centre, misses a 0.2 m column 10 m away in about
+half of the frames; rendered 3x finer across and min-reduced, it shows in all of them.
+Columns stand upright, so only the width is refined (about a third of 240x240's render time)."""
 CAMERA_MODES = tuple(CAMERAS)
 DEFAULT_CAMERA = "default"
 NEAR_M = 0.1
@@ -187,6 +195,11 @@ def check_sensor(depth_noise: object, dropout: object) -> None:
         if (isinstance(value, bool) or not isinstance(value, (int, float))
                 or not 0.0 <= value < top):
             raise ValueError(f"{name} must be a number in [0, {top:g}), not {value!r}")
+
+
+_TO_FRAME = {"area": "area-average resize (OpenCV INTER_AREA)",
+             "min": "each block's nearest depth (the minimum over blocks of image_px / 80 "
+                    "pixels), before quantisation"}
 
 
 def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0,
@@ -213,8 +226,8 @@ def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0,
                    "action": "the argmax"},
         "camera": {"mode": camera, "image_px": list(mode.image_px), "hfov_deg": mode.hfov_deg,
                    "aspect": CAMERA_SIZE[0] / CAMERA_SIZE[1], "near_m": NEAR_M,
-                   "far_m": DEPTH_RANGE_M, "to_80x80": "area-average resize (OpenCV INTER_AREA)"
-                   if camera == "default" else "rendered at 80x80"},
+                   "far_m": DEPTH_RANGE_M, "to_80x80": _TO_FRAME[mode.reduce]
+                   if mode.image_px != FRAME_SHAPE else "rendered at 80x80"},
         "actions": [{"index": i, "name": a.name, "altitude": a.altitude.name.lower(),
                      "climb_m_s": VERTICAL_SPEED * int(a.altitude), "turn_deg": a.turn_deg}
                     for i, a in enumerate(ACTIONS)],

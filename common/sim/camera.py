@@ -4,7 +4,9 @@
 buffer is non-linear; metric depth is `far*near / (far - (far-near)*buf)`, resized to 80x80
 with OpenCV's INTER_AREA and quantised to uint8 over [0, far]. The "fast" mode renders 80x80
 directly with the same 16:9 projection (non-square pixels): about 5x cheaper, not the default.
-The "wide" mode renders 80x80 with a 120° horizontal field of view (`common.spec.CAMERAS`).
+The "wide" mode renders 80x80 with a 120° horizontal field of view (`common.spec.CAMERAS`);
+"wide-min" renders that view 240 pixels wide and keeps the nearest depth of each 3 side by
+side, so that a column thinner than a frame pixel is not missed between pixel centres.
 
 `corrupt` adds what a real depth camera gives, on request (the env's `depth_noise` and
 `dropout`, off by default): Gaussian noise proportional to depth, and pixels with no return.
@@ -51,6 +53,15 @@ def corrupt(depth_m: np.ndarray, rng: np.random.Generator, noise: float = 0.0,
     return out
 
 
+def min_reduce(depth_m: np.ndarray) -> np.ndarray:
+    """(ky*80, kx*80) metric depth -> (80, 80): each ky x kx block's nearest depth."""
+    h, w = depth_m.shape
+    ky, kx = h // FRAME_SIZE, w // FRAME_SIZE
+    if (h, w) != (ky * FRAME_SIZE, kx * FRAME_SIZE) or not ky * kx:
+        raise ValueError(f"min_reduce needs multiples of {FRAME_SIZE} px, not {w}x{h}")
+    return depth_m.reshape(FRAME_SIZE, ky, FRAME_SIZE, kx).min(axis=(1, 3))
+
+
 def to_metres(frame: np.ndarray) -> np.ndarray:
     """Inverse of `quantise` (to within FAR/255 = 7.8 cm)."""
     return frame.astype(np.float32) * (FAR / 255.0)
@@ -63,6 +74,7 @@ class DepthCamera:
         spec = CAMERAS[check_camera(mode)]
         self.client = client
         self.size = spec.image_px
+        self._reduce = spec.reduce
         self._projection = p.computeProjectionMatrixFOV(spec.vfov_deg, IMAGE_RATIO, NEAR, FAR)
         self.last_rgb: np.ndarray | None = None
 
@@ -87,6 +99,8 @@ class DepthCamera:
                      up: tuple[float, float, float]) -> np.ndarray:
         """The 80x80 frame in metres, before quantisation."""
         depth = self.render_metric(eye, forward, up)
-        if depth.shape != (FRAME_SIZE, FRAME_SIZE):
-            depth = cv2.resize(depth, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
-        return depth
+        if depth.shape == (FRAME_SIZE, FRAME_SIZE):
+            return depth
+        if self._reduce == "min":
+            return min_reduce(depth)
+        return cv2.resize(depth, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)

@@ -62,14 +62,14 @@ class FlightState:
 class QuadNavEnv(gym.Env):
     """Fly from the start to the goal down a street, around obstacles, from depth images.
 
-    `split` picks the procedural places (`train` or `test`, disjoint; `train-hard` or
-    `test-hard` for the hard layouts); `scene` (a path or a `Scene`) flies one fixed layout
-    instead. `camera="fast"` renders 80x80 directly, `camera="wide"` with a 120° field of
-    view. `depth_noise` (relative standard deviation, e.g. 0.02 for 2 % of the depth) and
-    `dropout` (chance a pixel has no return and reads 255, far) make the frames a real depth
-    camera's (`camera.corrupt`); both are off by default, and their draws come from a
-    generator spawned from the env's RNG at a seeded reset, so a seeded run is reproducible
-    and the layouts and starts stay those without them.
+    `split` picks the procedural places (`train` or `test`, disjoint; `train-hard` or `test-hard`
+    for the hard layouts); `scene` (a path or a `Scene`) flies one fixed layout instead.
+    `camera="fast"` renders 80x80 directly, `camera="wide"` with a 120° field of view,
+    `camera="wide-min"` that view min-reduced from 240x80. `depth_noise` (relative standard
+    deviation, e.g. 0.02 for 2 % of the depth) and `dropout` (chance a pixel has no return and reads
+    255, far) make the frames a real depth camera's (`camera.corrupt`); both are off by default, and
+    their draws come from a generator spawned from the env's RNG at a seeded reset, so a seeded run
+    is reproducible and the layouts and starts stay those without them.
     `navigator_climb` (m/s, 0: off, the paper) adds the navigator's glide to the goal's
     altitude, at most that fast, to the action's climb (`navigator.navigator_climb_m_s`).
     `reset(options={"split": NAME})` changes the split from that flight on.

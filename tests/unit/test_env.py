@@ -209,6 +209,29 @@ def test_the_wide_camera_sees_a_column_the_90_degree_one_does_not(make_env):
     assert policy_card("fast", 150)["camera"]["hfov_deg"] == 90.0
 
 
+
+def test_the_min_reduced_wide_camera_does_not_miss_a_thin_column(make_env):
+    """A column of 0.1 m radius 10 m ahead, moved across one frame pixel (1.5°, 0.26 m there)
+    in 12 steps: the wide camera samples each pixel's centre and misses it in some of these
+    frames; "wide-min" renders 3x finer across and keeps the nearest depth of each 3 pixels,
+    so it sees the column in every one, at its depth (the centre's distance less the camera's
+    offset and the radius)."""
+    offsets = np.linspace(0.0, 0.26, 12)
+    nearest = {}
+    for mode in ("wide", "wide-min"):
+        env = make_env(scene=open_street(), camera=mode)
+        nearest[mode] = []
+        for y in offsets:
+            env.fixed_scene = open_street(obstacles=[Obstacle("column", (10.0, float(y)),
+                                                              radius=0.1)])
+            obs, _ = env.reset(seed=0)
+            nearest[mode].append(to_metres(obs[-1][36:44]).min())
+    assert max(nearest["wide"]) == pytest.approx(FAR)  # missed between pixel centres
+    assert nearest["wide-min"] == pytest.approx(
+        [math.hypot(10.0, y) - CAMERA_OFFSET - 0.1 for y in offsets], abs=0.1)
+    card = policy_card("wide-min", 150)["camera"]
+    assert card["image_px"] == [240, 80] and "nearest" in card["to_80x80"]
+
 def test_the_flight_state_is_the_goals_height_and_distance_and_the_range_below(make_env):
     """Over open ground the range below is the height; over a 1 m cube it is 1 m less."""
     cube = Obstacle("cube", (6.0, 0.0), size=1.0)
