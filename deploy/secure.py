@@ -35,30 +35,27 @@ import os
 import re
 import secrets
 import shutil
-import subprocess
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
 from common.protocol import routes
+from deploy.pki import CA_DAYS, LEAF_DAYS, PkiError, issue, issued_by, make_ca
+from deploy.zenoh_access import EVALUATOR, LEARNER, actor_name, client_config, json5, learner_config
 
 PROG = "python -m deploy.secure"
 DEFAULT_PORT = 7447
 DEFAULT_INSTALL_DIR = "/etc/quadnav"
 DEFAULT_HOSTS = ("learner",)
 """The learner certificate's names by default: the compose service name."""
-CA_DAYS = 3650
-LEAF_DAYS = 825
 COMPOSE_FILE = "docker-compose.secured.yml"
 COMPOSE_PORT = 7447
 """The learner's Zenoh port inside the compose network (the base file's)."""
 BASE_COMPOSE_DIR = Path(__file__).resolve().parent
 """Where deploy/docker-compose.yml is: compose resolves an override's relative paths from it."""
 
-LEARNER, EVALUATOR = "learner", "evaluator"
 _HOSTNAME = re.compile(r"(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)"
                        r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
 _ACTOR_DIR = re.compile(r"actor-(0|[1-9][0-9]*)")
@@ -66,125 +63,6 @@ _ACTOR_DIR = re.compile(r"actor-(0|[1-9][0-9]*)")
 
 class SecureError(Exception):
     """A mistake in what the user asked for, or a step that failed: one line, exit code 2."""
-
-
-def actor_name(i: int) -> str:
-    """The CN, user name and directory of actor `i`."""
-    return f"actor-{routes.check_actor_id(i)}"
-
-
-# --- what each process may do: the learner's access control --------------------------------
-
-
-def _rule(rule_id: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict[str, Any]:
-    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages,
-            "key_exprs": key_exprs}
-
-
-def access_control(namespace: str, actors: int) -> dict[str, Any]:
-    """The learner's `access_control` section for actors 0..`actors`-1 and the evaluator.
-
-    Default deny. What crosses the learner's links *to* an authenticated process (egress) is
-    what the learner sends: its declarations, its publications (weights, checkpoints, the end
-    of the run) and its answers; only what the process subscribed to or asked for is routed to
-    it. What comes *from* a process (ingress) is what its role sends, on its own keys:
-
-    - actor i: `put` on `NS/transitions/i` and `NS/episodes/i`, the liveliness token
-      `NS/alive/actor/i`, `declare_subscriber` on `NS/weights` and `NS/finished`, `query` on
-      `NS/weights/latest`;
-    - the evaluator: `put` on `NS/eval_reports`, the token `NS/alive/evaluator`,
-      `declare_subscriber` on `NS/checkpoints` and `NS/finished`.
-
-    A subject is a certificate CN *and* a user name: actor 1's certificate with actor 0's
-    password matches no subject and may do nothing. Zenoh has no per-subject variables in
-    rules, so each actor's keys are spelt out: two rules, a subject and a policy per actor.
-    """
-    ns = routes.check_namespace(namespace)
-    finished = routes.FINISHED.key(ns)
-    rules = [
-        _rule("from-learner", "egress",
-              ["put", "reply", "declare_subscriber", "declare_queryable",
-               "declare_liveliness_subscriber", "liveliness_token"], [routes.everything(ns)]),
-        _rule("actor-subscribe", "ingress", ["declare_subscriber"],
-              [routes.WEIGHTS.key(ns), finished]),
-        _rule("actor-query", "ingress", ["query"], [routes.WEIGHTS_LATEST.key(ns)]),
-        _rule("evaluator-subscribe", "ingress", ["declare_subscriber"],
-              [routes.CHECKPOINTS.key(ns), finished]),
-        _rule("evaluator-publish", "ingress", ["put"], [routes.EVAL_REPORTS.key(ns)]),
-        _rule("evaluator-alive", "ingress", ["liveliness_token"],
-              [routes.ALIVE_EVALUATOR.key(ns)]),
-    ]
-    subjects = []
-    policies = []
-    for i in range(actors):
-        name = actor_name(i)
-        rules += [
-            _rule(f"{name}-publish", "ingress", ["put"],
-                  [routes.TRANSITIONS.key(ns, i), routes.EPISODES.key(ns, i)]),
-            _rule(f"{name}-alive", "ingress", ["liveliness_token"],
-                  [routes.ALIVE_ACTOR.key(ns, i)]),
-        ]
-        subjects.append({"id": name, "cert_common_names": [name], "usernames": [name]})
-        policies.append({"id": name, "subjects": [name],
-                         "rules": ["from-learner", "actor-subscribe", "actor-query",
-                                   f"{name}-publish", f"{name}-alive"]})
-    subjects.append({"id": EVALUATOR, "cert_common_names": [EVALUATOR],
-                     "usernames": [EVALUATOR]})
-    policies.append({"id": EVALUATOR, "subjects": [EVALUATOR],
-                     "rules": ["from-learner", "evaluator-subscribe", "evaluator-publish",
-                               "evaluator-alive"]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
-
-
-# --- the Zenoh configs ---------------------------------------------------------------------
-
-
-def _tls_link(files: str, side: str) -> dict[str, Any]:
-    """TLS only, mutual: the CA, and this process's key and certificate for its `side`
-    ("listen" or "connect") of the links; `files` is its directory's path."""
-    return {"protocols": ["tls"],
-            "tls": {"root_ca_certificate": f"{files}/ca.pem",
-                    f"{side}_private_key": f"{files}/key.pem",
-                    f"{side}_certificate": f"{files}/cert.pem",
-                    "enable_mtls": True}}
-
-
-def learner_config(files: str, namespace: str, actors: int, port: int,
-                   password: str) -> dict[str, Any]:
-    """The learner's Zenoh config: a router listening on TLS only, mTLS and user/password
-    required of every client, and the access control; `files` is its directory's path."""
-    return {
-        "mode": "router",
-        "listen": {"endpoints": [f"tls/0.0.0.0:{port}"]},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {
-            "link": _tls_link(files, "listen"),
-            "auth": {"usrpwd": {"user": LEARNER, "password": password,
-                                "dictionary_file": f"{files}/users.txt"}},
-        },
-        "access_control": access_control(namespace, actors),
-    }
-
-
-def client_config(files: str, name: str, password: str, host: str,
-                  port: int) -> dict[str, Any]:
-    """An actor's or the evaluator's Zenoh config: a client of the learner over TLS only,
-    with its certificate and its user name and password; `files` is its directory's path."""
-    return {
-        "mode": "client",
-        "connect": {"endpoints": [f"tls/{host}:{port}"]},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {
-            "link": _tls_link(files, "connect"),
-            "auth": {"usrpwd": {"user": name, "password": password}},
-        },
-    }
-
-
-def _json5(config: dict[str, Any], header: str) -> str:
-    comment = "".join(f"// {line}".rstrip() + "\n" for line in header.splitlines())
-    return comment + json.dumps(config, indent=2) + "\n"
 
 
 # --- the compose override ------------------------------------------------------------------
@@ -280,84 +158,6 @@ def compose_source(directory: Path) -> str:
     if directory.is_relative_to(BASE_COMPOSE_DIR.parent):
         return os.path.relpath(directory, BASE_COMPOSE_DIR)
     return str(directory)
-
-
-# --- certificates --------------------------------------------------------------------------
-
-
-def _openssl(*argv: str, cwd: Path) -> str:
-    try:
-        done = subprocess.run(["openssl", *argv], cwd=cwd, capture_output=True, text=True,
-                              timeout=120)
-    except FileNotFoundError:
-        raise SecureError("the openssl command is not installed (Debian: apt-get install "
-                          "openssl)") from None
-    if done.returncode != 0:
-        last = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
-        raise SecureError(f"openssl {argv[0]} failed: {last}")
-    return done.stdout
-
-
-_KEY = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
-"""ECDSA P-256 keys: quick to make, and what TLS 1.3 (rustls, Zenoh's TLS) does best."""
-
-
-def make_ca(ca_dir: Path) -> None:
-    """A self-signed CA, `ca_dir/ca.pem` and `ca_dir/ca.key`."""
-    ca_dir.mkdir(parents=True, exist_ok=True)
-    _openssl("req", "-x509", *_KEY, "-days", str(CA_DAYS), "-subj", "/CN=quadnav cluster CA",
-             "-keyout", "ca.key", "-out", "ca.pem",
-             "-addext", "basicConstraints=critical,CA:TRUE",
-             "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=ca_dir)
-    (ca_dir / "ca.key").chmod(0o600)
-
-
-def subject_alt_names(hosts: Sequence[str]) -> str:
-    """openssl's subjectAltName value for `hosts` (IP addresses as IP, the rest as DNS)."""
-    names = []
-    for host in hosts:
-        try:
-            names.append(f"IP:{ipaddress.ip_address(host)}")
-        except ValueError:
-            names.append(f"DNS:{host}")
-    return ",".join(names)
-
-
-def issue(ca_dir: Path, directory: Path, name: str, alt_names: Sequence[str], *,
-          server: bool, days: int = LEAF_DAYS) -> None:
-    """`directory/key.pem` and `directory/cert.pem`: a key, and its certificate signed by the
-    CA with CN `name`, subjectAltNames `alt_names`, for a TLS server (the learner) or client."""
-    directory.mkdir(parents=True, exist_ok=True)
-    usage = "serverAuth" if server else "clientAuth"
-    with tempfile.TemporaryDirectory(prefix="quadnav-secure-") as tmp:
-        work = Path(tmp)
-        (work / "ext").write_text(
-            f"subjectAltName={subject_alt_names(alt_names)}\nbasicConstraints=CA:FALSE\n"
-            f"keyUsage=critical,digitalSignature\nextendedKeyUsage={usage}\n")
-        _openssl("req", "-new", *_KEY, "-subj", f"/CN={name}", "-keyout", "key.pem",
-                 "-out", "csr.pem", cwd=work)
-        _openssl("x509", "-req", "-in", "csr.pem", "-CA", str(ca_dir / "ca.pem"),
-                 "-CAkey", str(ca_dir / "ca.key"), "-set_serial",
-                 f"0x{secrets.token_hex(16)}", "-days", str(days), "-extfile", "ext",
-                 "-out", "cert.pem", cwd=work)
-        for file, mode in (("key.pem", 0o600), ("cert.pem", 0o644)):
-            target = directory / file
-            shutil.copyfile(work / file, target)
-            target.chmod(mode)
-
-
-def issued_by(ca_dir: Path, directory: Path, name: str) -> bool:
-    """Whether `directory` holds a key and a certificate for CN `name` that the CA signed."""
-    cert, key = directory / "cert.pem", directory / "key.pem"
-    if not (cert.is_file() and key.is_file()):
-        return False
-    try:
-        _openssl("verify", "-CAfile", str(ca_dir / "ca.pem"), str(cert), cwd=directory)
-        subject = _openssl("x509", "-in", str(cert), "-noout", "-subject", "-nameopt",
-                           "RFC2253", cwd=directory)
-    except SecureError:
-        return False
-    return subject.strip() == f"subject=CN={name}"
 
 
 # --- the whole cluster ---------------------------------------------------------------------
@@ -467,7 +267,7 @@ def make_cluster(plan: Plan) -> Made:
         shutil.copyfile(ca_dir / "ca.pem", out / name / "ca.pem")
     _write(out / LEARNER / "users.txt",
            "".join(f"{name}:{passwords[name]}\n" for name in clients), 0o600)
-    _write(out / LEARNER / "zenoh.json5", _json5(
+    _write(out / LEARNER / "zenoh.json5", json5(
         learner_config(files(LEARNER), ns, plan.actors, plan.port, secrets.token_urlsafe(24)),
         f"quadnav, secured: the learner's Zenoh config ({PROG}; docs/deployment.md).\n"
         f"Router, TLS only, mTLS, user/password; access control for actors 0..{plan.actors - 1}"
@@ -477,7 +277,7 @@ def make_cluster(plan: Plan) -> Made:
     for name in clients:
         role = (f"actor --id {name.removeprefix('actor-')}" if name != EVALUATOR
                 else "evaluator --follow")
-        _write(out / name / "zenoh.json5", _json5(
+        _write(out / name / "zenoh.json5", json5(
             client_config(files(name), name, passwords[name], plan.hosts[0], plan.port),
             f"quadnav, secured: {name}'s Zenoh config ({PROG}; docs/deployment.md).\n"
             f"A client of the learner over TLS, CN and user {name}; files in {files(name)}.\n"
@@ -581,7 +381,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     plan = parse_args(argv)
     try:
         made = make_cluster(plan)
-    except SecureError as e:
+    except (SecureError, PkiError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     out = plan.out
