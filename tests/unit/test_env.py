@@ -232,6 +232,7 @@ def test_the_min_reduced_wide_camera_does_not_miss_a_thin_column(make_env):
     card = policy_card("wide-min", 150)["camera"]
     assert card["image_px"] == [240, 80] and "nearest" in card["to_80x80"]
 
+
 def test_the_flight_state_is_the_goals_height_and_distance_and_the_range_below(make_env):
     """Over open ground the range below is the height; over a 1 m cube it is 1 m less."""
     cube = Obstacle("cube", (6.0, 0.0), size=1.0)
