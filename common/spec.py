@@ -173,8 +173,8 @@ CAMERAS: dict[str, CameraMode] = {
 80x80 directly with the same projection (our choice, about 4x cheaper); "wide" renders 80x80
 directly with a 120° field of view (our choice); "wide-min" renders the wide view 240x80 and
 keeps the nearest depth of each 3 pixels side by side (our choice): at 1.5° a frame pixel,
-the renderer, which samples each pixel's centre, misses a column of 0.1 m radius 10 m away in about
-half of the frames; rendered 3x finer across and min-reduced, it shows in all of them.
+the renderer, which samples each pixel's centre, misses a column of 0.1 m radius 10 m away
+in about half of the frames; rendered 3x finer across and min-reduced, it shows in all of them.
 Columns stand upright, so only the width is refined (about a third of 240x240's render time)."""
 CAMERA_MODES = tuple(CAMERAS)
 DEFAULT_CAMERA = "default"
