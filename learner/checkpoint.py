@@ -1,6 +1,7 @@
 """Tools for a run's checkpoints (the format is `common.protocol.checkpoint`).
 
     python -m learner.checkpoint export CKPT OUT.pt        # keep only the policy (3.6 MB)
+    python -m learner.checkpoint export --online CKPT OUT.pt  # the value network, not its average
     python -m learner.checkpoint export-onnx CKPT OUT.onnx # the network as ONNX, + OUT.json
 
 An exported policy file flies with `evaluator --ckpt OUT.pt`; it cannot `--resume` training.
@@ -37,13 +38,16 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     export = sub.add_parser("export", help="keep only the policy (for evaluator --ckpt)")
     onnx = sub.add_parser("export-onnx", help="the network as ONNX, with a JSON sidecar")
+    export.add_argument("--online", action="store_true",
+                        help="the value network, even where the run kept its moving average "
+                             "(policy_ema), which flies otherwise: to test the two apart")
     for p in (export, onnx):
         p.add_argument("src", type=Path, help="a checkpoint file")
         p.add_argument("dst", type=Path, help="where the exported file goes")
     args = parser.parse_args(argv)
     try:
         if args.command == "export":
-            written = [export_policy(args.src, args.dst)]
+            written = [export_policy(args.src, args.dst, online=args.online)]
         else:
             written = list(write_onnx(args.src, args.dst))
     except (CheckpointError, RuntimeError, OSError) as e:

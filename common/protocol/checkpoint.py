@@ -142,10 +142,12 @@ def resume_state(path: str | Path) -> dict[str, Any]:
     return state
 
 
-def export_policy(src: str | Path, dst: str | Path) -> Path:
-    """Write the evaluation-only part of checkpoint `src` to `dst` (atomically)."""
+def export_policy(src: str | Path, dst: str | Path, *, online: bool = False) -> Path:
+    """Write the evaluation-only part of checkpoint `src` to `dst` (atomically). With
+    `online`, the value network flies from it even where the run kept an average of it
+    (`policy_ema`): the file leaves the average out, so the two can be tested apart."""
     state = load_checkpoint(src)
-    keep = POLICY_KEYS | {"ema", "env_steps", "weights_version"}
+    keep = POLICY_KEYS | {"env_steps", "weights_version"} | (set() if online else {"ema"})
     return save_checkpoint(dst, {k: v for k, v in state.items() if k in keep})
 
 

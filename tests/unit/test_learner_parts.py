@@ -84,6 +84,11 @@ def test_a_policy_ema_moves_after_every_update_and_is_what_a_checkpoint_flies(cf
     exported = ckpt.export_policy(saved.path, tmp_path / "policy.pt")
     for path in (saved.path, exported):
         assert np.array_equal(ckpt.load_policy(path).weights["fc2.bias"], ema["fc2.bias"].numpy())
+    # exported with --online, the same checkpoint flies its value network
+    value_net = ckpt.export_policy(saved.path, tmp_path / "online.pt", online=True)
+    assert "ema" not in ckpt.load_checkpoint(value_net)
+    assert np.array_equal(ckpt.load_policy(value_net).weights["fc2.bias"],
+                          online["fc2.bias"].numpy())
     # a resume restores it; resumed into from a run without one, it starts at the value net
     again = Trainer(averaged, seed=1)
     state.restore(tmp_path, again, Ledger(averaged.checkpoint_every))
