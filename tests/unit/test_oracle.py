@@ -1,0 +1,88 @@
+"""The planner that asks which flights the 13 actions can fly at all (evaluator/oracle.py)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from common.sim.scene import Obstacle, Scene, Start
+from evaluator import oracle
+
+START = (0.0, 0.0, 2.0)
+
+
+def street(*obstacles: Obstacle) -> Scene:
+    return Scene(goal=(20.0, 0.0, 2.0), start=Start(y_std=0.0), obstacles=obstacles,
+                 street_width=16.0)
+
+
+def test_an_empty_street_is_flown_straight_to_the_goal() -> None:
+    verdict = oracle.plan(street(), START)
+    assert verdict.outcome == "flyable"
+    assert verdict.steps == 18  # 1 m a step, the goal reached within 2 m of its 20 m
+
+
+def test_a_wide_column_just_ahead_cannot_be_turned_around_within_15_degrees() -> None:
+    # 1 m radius, 3 m ahead: passing it needs 1.25 m to the side by then, and 15° off the
+    # goal's bearing gives 3 m * tan 15° = 0.8 m; the column reaches the ceiling
+    near = street(Obstacle("column", (3.0, 0.0), radius=1.0))
+    assert oracle.plan(near, START).outcome == "unflyable"
+    far = street(Obstacle("column", (10.0, 0.0), radius=1.0))
+    verdict = oracle.plan(far, START)
+    assert verdict.outcome == "flyable" and verdict.steps > 18
+
+
+def test_a_low_wall_is_flown_over_and_a_wall_to_the_ceiling_is_not() -> None:
+    def wall(height: float) -> Obstacle:
+        return Obstacle("wall", (8.0, 0.0), length=16.0, height=height, thickness=0.3)
+
+    assert oracle.plan(street(wall(1.5)), START).outcome == "flyable"
+    assert oracle.plan(street(wall(8.0)), START).outcome == "unflyable"
+
+
+def test_the_drone_touches_what_is_within_its_radius_and_below_a_box_top() -> None:
+    solids = oracle.Obstacles(street(Obstacle("cube", (5.0, 0.0), size=2.0)))
+    points = np.array([[5.0, 1.2, 1.0],     # 0.2 m from the cube's side: touching
+                       [5.0, 1.3, 1.0],     # 0.3 m from it: clear
+                       [5.0, 0.0, 2.05],    # above its top, but the body's lower half in it
+                       [5.0, 0.0, 2.2],     # clear above it
+                       [0.0, 0.0, 0.05]])   # the ground
+    assert solids.hit(points).tolist() == [True, False, True, False, True]
+
+
+def test_a_budget_too_small_leaves_the_flight_undecided() -> None:
+    verdict = oracle.plan(street(Obstacle("column", (10.0, 0.0), radius=1.0)), START,
+                          expansions=3)
+    assert verdict.outcome == "undecided" and verdict.expanded == 3
+
+
+def test_the_test_splits_flights_are_planned_with_the_evaluators_layouts() -> None:
+    verdicts = oracle.plan_flights("test-hard", 3, progress=False)
+    assert [v.index for v in verdicts] == [0, 1, 2]
+    assert all(v.outcome == "flyable" for v in verdicts)
+    s = oracle.summary(verdicts)
+    assert s["flyable"] == 100.0 and s["flights"] == 3
+
+
+def test_the_planner_flies_the_real_drone_around_a_column_to_the_goal() -> None:
+    from common.sim.env import QuadNavEnv
+
+    env = QuadNavEnv(scene=street(Obstacle("column", (10.0, 0.0), radius=1.0)), camera="fast")
+    try:
+        # searching one state deep, it takes the step nearest the goal: into the column
+        greedy = oracle.fly_planned(env, 0, margin=0.0, expansions=1)
+        result = oracle.fly_planned(env, 0)
+    finally:
+        env.close()
+    assert greedy.outcome == "collision" and greedy.hit == "column"
+    assert result.outcome == "goal" and result.steps > 18
+
+
+def test_the_command_line_writes_each_flights_outcome(tmp_path, capsys) -> None:
+    out = tmp_path / "fly.json"
+    assert oracle.main(["--fly", "--split", "test", "--flights", "2", "--no-progress",
+                        "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["mode"] == "fly" and len(record["flights"]) == 2
+    assert "the planner flying the drone" in capsys.readouterr().out
