@@ -53,7 +53,7 @@ from common.spec import (
     VERTICAL_SPEED,
 )
 from evaluator.metrics import FlightResult, compute_metrics, failures
-from evaluator.protocol import flight_seeds
+from evaluator.protocol import FlightSettings, flight_seeds, fly
 
 T = TypeVar("T")
 
@@ -216,28 +216,38 @@ def plan_flights(split: str, flights: int, *, seed: int = 0, expansions: int = 2
         env.scene, env.state.position, expansions=expansions, radius=radius, index=i))
 
 
+class PlannerPilot:
+    """A pilot that knows the layout: before each step it plans again (`plan`) from where
+    `env`'s drone is, and takes the first action of the path found, or of the way to the most
+    promising state searched (the forward action where there is none)."""
+
+    def __init__(self, env: QuadNavEnv, *, radius: float = FLY_RADIUS,
+                 margin: float = FLY_MARGIN, above: float = FLY_ABOVE,
+                 expansions: int = 2_000) -> None:
+        self.env, self.expansions = env, expansions
+        self.radius, self.margin, self.above = radius, margin, above
+
+    def act(self, obs: np.ndarray, navigator_turn_deg: float, flight_state: np.ndarray,
+            new_flight: bool) -> int:
+        env = self.env
+        verdict = plan(env.scene, tuple(env.state.position),
+                       max_steps=env.max_steps - env.state.steps, expansions=self.expansions,
+                       radius=self.radius, margin=self.margin, above=self.above)
+        return FORWARD if verdict.first_action is None else verdict.first_action
+
+    def close(self) -> None:
+        pass
+
+
 def fly_planned(env: QuadNavEnv, index: int, *, seed: int = 0, radius: float = FLY_RADIUS,
                 margin: float = FLY_MARGIN, above: float = FLY_ABOVE,
                 expansions: int = 2_000) -> FlightResult:
-    """Flight `index` of the evaluator's protocol flown by the planner on the real drone:
-    before each step it plans again from where the drone is (at most `expansions` states)
-    and takes the first action of the path found, or of the way to the most promising state
-    searched (the forward action where there is none). What knowing the layout achieves
-    with the 13 actions and the drone's own dynamics, for this planner."""
-    obs, info = env.reset(seed=flight_seeds(seed, index)[0])
-    total, steps = 0.0, 0
-    while True:
-        verdict = plan(env.scene, tuple(info["position"]), max_steps=env.max_steps - steps,
-                       expansions=expansions, radius=radius, margin=margin, above=above)
-        action = FORWARD if verdict.first_action is None else verdict.first_action
-        obs, reward, terminated, truncated, info = env.step(action)
-        total, steps = total + reward, steps + 1
-        if terminated or truncated:
-            break
-    outcome = "collision" if info["collided"] else "goal" if info["reached_goal"] else "timeout"
-    return FlightResult(index=index, outcome=outcome, steps=steps, total_reward=total,
-                        hit=info["hit"],
-                        height_above_goal_m=float(info["position"][2] - env.scene.goal[2]))
+    """Flight `index` of the evaluator's protocol (`evaluator.protocol.fly`) flown by a
+    `PlannerPilot` on the real drone: what knowing the layout achieves with the 13 actions
+    and the drone's own dynamics, for this planner."""
+    pilot = PlannerPilot(env, radius=radius, margin=margin, above=above, expansions=expansions)
+    settings = FlightSettings(split=env.split, max_steps=env.max_steps, seed=seed)
+    return fly(env, pilot, settings, index)
 
 
 def summary(verdicts: list[Verdict]) -> dict[str, float]:
