@@ -119,11 +119,13 @@ class Obstacles:
             out = np.minimum(out, np.where(under, gap, np.inf).min(-1))
         return out
 
-    def hit(self, points: np.ndarray) -> np.ndarray:
-        """For points (..., 3): whether the ideal drone there touches anything."""
+    def hit(self, points: np.ndarray, clearance: np.ndarray | None = None) -> np.ndarray:
+        """For points (..., 3): whether the ideal drone there touches anything (`clearance`:
+        the points' `clearance`, where the caller has it already)."""
         z = points[..., 2]
-        return ((z < HALF_HEIGHT) | (z > self.ceiling - HALF_HEIGHT)
-                | (self.clearance(points) < self.radius))
+        if clearance is None:
+            clearance = self.clearance(points)
+        return (z < HALF_HEIGHT) | (z > self.ceiling - HALF_HEIGHT) | (clearance < self.radius)
 
 
 @dataclass(frozen=True)
@@ -169,9 +171,9 @@ def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MA
         step = np.stack([FORWARD_SPEED * DECISION_PERIOD * np.cos(heading),
                          FORWARD_SPEED * DECISION_PERIOD * np.sin(heading), _CLIMBS], -1)
         path = here + _T[None, :, None] * step[:, None, :]  # (actions, samples, 3)
-        clear = ~solids.hit(path).any(-1)
-        short = (MARGIN_COST * np.maximum(margin - solids.clearance(path).min(-1), 0.0)
-                 if margin > 0 else np.zeros(len(path)))
+        gap = solids.clearance(path)
+        clear = ~solids.hit(path, gap).any(-1)
+        short = MARGIN_COST * np.maximum(margin - gap.min(-1), 0.0)  # 0 without a margin
         for action in np.flatnonzero(clear):
             nxt, via = path[action, -1], int(action) if first < 0 else first
             if np.linalg.norm(nxt - goal) <= GOAL_RADIUS:
@@ -182,17 +184,19 @@ def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MA
             seen.add(key)
             tie += 1
             c = cost + float(short[action])
-            heapq.heappush(frontier, (h(nxt) + c, steps + 1, tie, tuple(nxt), via, c))
-            best = min(best, (h(nxt) + c, via), key=lambda b: b[0])
+            priority = h(nxt) + c
+            heapq.heappush(frontier, (priority, steps + 1, tie, tuple(nxt), via, c))
+            if priority < best[0]:
+                best = (priority, via)
     if frontier:  # the budget ran out: the way to the most promising state so far
         return Verdict(index, "undecided", None, expanded, best[1])
     return Verdict(index, "unflyable", None, expanded)
 
 
-def _flights(split: str, flights: int, seed: int, progress: bool,
+def _flights(split: str, flights: int, progress: bool,
              each: Callable[[QuadNavEnv, int], T]) -> list[T]:
-    """`each(env, i)` for flights 0..flights-1, `env` reset to flight i of the evaluator's
-    protocol on `split` (the same layouts and starts as `evaluator --split SPLIT --seed SEED`)."""
+    """`each(env, i)` for flights 0..flights-1 with one env on `split`; `each` resets it to
+    flight i of the evaluator's protocol (`flight_seeds`)."""
     env = QuadNavEnv(split=split, camera="fast")
     out = []
     try:
@@ -202,7 +206,6 @@ def _flights(split: str, flights: int, seed: int, progress: bool,
 
             indices = tqdm(indices, desc=f"planning {split}", unit="flight")
         for i in indices:
-            env.reset(seed=flight_seeds(seed, i)[0])
             out.append(each(env, i))
     finally:
         env.close()
@@ -211,9 +214,15 @@ def _flights(split: str, flights: int, seed: int, progress: bool,
 
 def plan_flights(split: str, flights: int, *, seed: int = 0, expansions: int = 20_000,
                  radius: float = RADIUS, progress: bool = True) -> list[Verdict]:
-    """`plan` for each of the evaluator's flights 0..flights-1 on `split`."""
-    return _flights(split, flights, seed, progress, lambda env, i: plan(
-        env.scene, env.state.position, expansions=expansions, radius=radius, index=i))
+    """`plan` for each of the evaluator's flights 0..flights-1 on `split` (the same layouts
+    and starts as `evaluator --split SPLIT --seed SEED`)."""
+
+    def each(env: QuadNavEnv, i: int) -> Verdict:
+        env.reset(seed=flight_seeds(seed, i)[0])
+        return plan(env.scene, env.state.position, expansions=expansions, radius=radius,
+                    index=i)
+
+    return _flights(split, flights, progress, each)
 
 
 class PlannerPilot:
@@ -272,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
                              f"{FLY_ABOVE:g} m over box tops; ~5 s a hard flight)")
     parser.add_argument("--expansions", type=cli.positive_int,
                         help="states searched per plan (default 20,000; 2,000 with --fly)")
-    parser.add_argument("--radius", type=float, metavar="M",
+    parser.add_argument("--radius", type=cli.positive_float, metavar="M",
                         help=f"the drone's radius (default {RADIUS:g}, the body's inscribed "
                              f"circle; {FLY_RADIUS:g} with --fly)")
     parser.add_argument("--out", type=Path, metavar="FILE.json", help="each flight's outcome")
@@ -280,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     progress = not args.no_progress
     if args.fly:
-        radius, budget = args.radius or FLY_RADIUS, args.expansions or 2_000
-        results = _flights(args.split, args.flights, args.seed, progress, lambda env, i:
+        radius = FLY_RADIUS if args.radius is None else args.radius
+        budget = args.expansions or 2_000
+        results = _flights(args.split, args.flights, progress, lambda env, i:
                            fly_planned(env, i, seed=args.seed, radius=radius, expansions=budget))
         m, why = compute_metrics(results), failures(results)
         hits = ", ".join(f"{k} {100 * v:.1f} %" for k, v in why["collision_by_hit"].items())
@@ -292,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
         record = {"mode": "fly", "radius_m": radius, "expansions": budget, **m, **why,
                   "flights": [asdict(r) for r in results]}
     else:
-        radius, budget = args.radius or RADIUS, args.expansions or 20_000
+        radius = RADIUS if args.radius is None else args.radius
+        budget = args.expansions or 20_000
         verdicts = plan_flights(args.split, args.flights, seed=args.seed, expansions=budget,
                                 radius=radius, progress=progress)
         s = summary(verdicts)

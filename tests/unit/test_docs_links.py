@@ -9,6 +9,7 @@ and also count explicit `<a id="...">` tags.
 from __future__ import annotations
 
 import re
+from functools import cache
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,7 @@ LINK = re.compile(r"\]\(([^)\s]+)\)")
 FENCE = re.compile(r"^```.*?^```", re.S | re.M)
 
 
+@cache
 def anchors(page: Path) -> set[str]:
     """The anchors a page offers: its headings' GitHub slugs and its `<a id>` tags."""
     text = FENCE.sub("", page.read_text())
