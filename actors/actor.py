@@ -73,7 +73,9 @@ class Actor:
         self.ns = routes.check_namespace(namespace)
         self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps,
                               depth_noise=cfg.depth_noise, dropout=cfg.dropout,
-                              navigator_climb=cfg.navigator_climb)
+                              navigator_climb=cfg.navigator_climb,
+                              clearance_penalty=cfg.clearance_penalty,
+                              clearance_margin=cfg.clearance_margin)
         self.model = QNetwork(dueling=cfg.dueling, flight_state=cfg.flight_state).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()

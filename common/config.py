@@ -19,6 +19,7 @@ from common.spec import (
     DEFAULT_CAMERA,
     MAX_STEPS,
     check_camera,
+    check_clearance,
     check_navigator_climb,
     check_sensor,
 )
@@ -136,6 +137,12 @@ class TrainConfig:
     hard_fraction: float = 0.0
     """Share of the training flights flown on the `train-hard` layouts instead of `train`
     (each flight drawn by its actor); 0 (the paper) flies `train` only. Our choice."""
+    clearance_penalty: float = 0.0
+    """Reward the actors' flights lose per metre that a step ends nearer than
+    `clearance_margin` to a solid (`common.sim.env.QuadNavEnv`); 0 (the paper) disables. The
+    evaluator always scores the paper's reward. Our choice."""
+    clearance_margin: float = 1.0
+    """Metres from a solid within which `clearance_penalty` applies. Our choice."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
@@ -160,6 +167,7 @@ class TrainConfig:
         check_camera(self.camera)
         check_sensor(self.depth_noise, self.dropout)
         check_navigator_climb(self.navigator_climb)
+        check_clearance(self.clearance_penalty, self.clearance_margin)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:

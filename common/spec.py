@@ -197,6 +197,17 @@ def check_sensor(depth_noise: object, dropout: object) -> None:
             raise ValueError(f"{name} must be a number in [0, {top:g}), not {value!r}")
 
 
+def check_clearance(penalty: object, margin: object) -> None:
+    """`ValueError` unless `penalty` >= 0 and `margin` > 0: the environment's clearance
+    shaping (reward per metre nearer than `margin` metres to a solid; `common.sim.env`)."""
+    for name, value, low_ok in (("clearance_penalty", penalty, True),
+                                ("clearance_margin", margin, False)):
+        if (isinstance(value, bool) or not isinstance(value, (int, float))
+                or not math.isfinite(value) or value < 0 or (value == 0 and not low_ok)):
+            bound = "[0, inf)" if low_ok else "(0, inf)"
+            raise ValueError(f"{name} must be a finite number in {bound}, not {value!r}")
+
+
 _TO_FRAME = {"area": "area-average resize (OpenCV INTER_AREA)",
              "min": "each block's nearest depth (the minimum over blocks of image_px / 80 "
                     "pixels), before quantisation"}

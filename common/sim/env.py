@@ -23,6 +23,7 @@ from common.sim.camera import DepthCamera, corrupt, quantise
 from common.sim.layouts import generate
 from common.sim.navigator import navigator_climb_m_s, navigator_turn_deg
 from common.sim.scene import Obstacle, Scene, check_split, load_scene
+from common.sim.solids import Solids
 from common.spec import (
     DECISION_PERIOD,
     DEFAULT_CAMERA,
@@ -32,6 +33,7 @@ from common.spec import (
     NUM_ACTIONS,
     OBS_SHAPE,
     STACK,
+    check_clearance,
     check_navigator_climb,
     check_sensor,
     command,
@@ -72,6 +74,9 @@ class QuadNavEnv(gym.Env):
     is reproducible and the layouts and starts stay those without them.
     `navigator_climb` (m/s, 0: off, the paper) adds the navigator's glide to the goal's
     altitude, at most that fast, to the action's climb (`navigator.navigator_climb_m_s`).
+    `clearance_penalty` (0: off, the paper) takes that much reward per metre that a step ends
+    nearer than `clearance_margin` metres to a solid (horizontally, at the body's height;
+    `solids.Solids`), so that passes close by cost something before they end in a collision.
     `reset(options={"split": NAME})` changes the split from that flight on.
     """
 
@@ -80,9 +85,14 @@ class QuadNavEnv(gym.Env):
     def __init__(self, split: str = "train", scene: str | Path | Scene | None = None,
                  camera: str = DEFAULT_CAMERA, max_steps: int = MAX_STEPS,
                  render_mode: str | None = None, depth_noise: float = 0.0,
-                 dropout: float = 0.0, navigator_climb: float = 0.0) -> None:
+                 dropout: float = 0.0, navigator_climb: float = 0.0,
+                 clearance_penalty: float = 0.0, clearance_margin: float = 1.0) -> None:
         check_split(split)
         check_sensor(depth_noise, dropout)
+        check_clearance(clearance_penalty, clearance_margin)
+        self.clearance_penalty = float(clearance_penalty)
+        self.clearance_margin = float(clearance_margin)
+        self._solids: Solids | None = None
         self.navigator_climb = check_navigator_climb(navigator_climb)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
@@ -212,9 +222,21 @@ class QuadNavEnv(gym.Env):
         return np.stack(self._frames)
 
     def _reward(self, last_distance: float) -> float:
-        """R = (D_last - D_now) - 50 * collision: the paper's text, not its misprinted eq. (9)."""
+        """R = (D_last - D_now) - 50 * collision: the paper's text, not its misprinted eq. (9);
+        minus the clearance shaping where it is on."""
         s = self.state
-        return float(last_distance - s.distance - COLLISION_PENALTY * s.collided)
+        reward = last_distance - s.distance - COLLISION_PENALTY * s.collided
+        if self.clearance_penalty:
+            short = self.clearance_margin - self.clearance()
+            reward -= self.clearance_penalty * max(short, 0.0)
+        return float(reward)
+
+    def clearance(self) -> float:
+        """Metres from the drone's centre to the nearest solid, horizontally at its height
+        (`solids.Solids.clearance`; inf where none is)."""
+        if self._solids is None or self._solids.scene is not self.scene:
+            self._solids = Solids(self.scene)
+        return float(self._solids.clearance(np.asarray(self.state.position, float)))
 
     def _reached_goal(self) -> bool:
         return self.state.distance <= GOAL_RADIUS and not self.state.collided

@@ -316,6 +316,15 @@ def test_actor_mixes_hard_layouts_in_by_share(hard_fraction):
         actor.close()
 
 
+def test_the_actors_env_takes_the_clearance_shaping_of_the_config():
+    cfg = dataclasses.replace(load_config("smoke"), clearance_penalty=2.0, clearance_margin=0.8)
+    actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="c", max_episodes=1)
+    try:
+        assert (actor.env.clearance_penalty, actor.env.clearance_margin) == (2.0, 0.8)
+    finally:
+        actor.close()
+
+
 def test_replay_rebuilds_exactly_the_stacks_the_env_produced(tmp_path):
     """Frames travel once (actor -> wire -> learner); the replay's stacks are the env's, and
     so are the flight states that go with them."""

@@ -31,3 +31,15 @@ def test_extends_chains_and_a_loop_is_an_error(tmp_path, monkeypatch):
     (tmp_path / "lost.toml").write_text('extends = "nowhere"\n')
     with pytest.raises(ValueError, match="unknown preset 'nowhere'"):
         load_config("lost")
+
+
+def test_the_clearance_shaping_is_off_by_default_and_checked(tmp_path):
+    assert load_config("improved").clearance_penalty == 0.0  # the paper's reward
+    good = tmp_path / "c.toml"
+    good.write_text("clearance_penalty = 2\nclearance_margin = 0.8\n")
+    cfg = load_config("improved", good)
+    assert (cfg.clearance_penalty, cfg.clearance_margin) == (2.0, 0.8)
+    for text in ("clearance_penalty = -1.0\n", "clearance_margin = 0.0\n"):
+        (tmp_path / "bad.toml").write_text(text)
+        with pytest.raises(ValueError, match="clearance_"):
+            load_config("improved", tmp_path / "bad.toml")

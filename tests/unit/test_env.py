@@ -159,6 +159,37 @@ def test_the_navigator_climb_takes_the_drone_to_a_goal_above_it(make_env):
         QuadNavEnv(navigator_climb=1.5)
 
 
+def test_the_clearance_penalty_charges_each_step_that_ends_near_a_solid(make_env):
+    """A column 1 m beside the line: the drone passes it at 0.7 m. With the shaping on, each
+    step loses the penalty times how far inside the margin it ended, the same flight otherwise;
+    off (the default, and the evaluator's), the reward is the paper's."""
+    column = Obstacle("column", (10.0, 1.0), radius=0.3)
+    plain = make_env(scene=open_street(obstacles=[column]))
+    shaped = make_env(scene=open_street(obstacles=[column]), clearance_penalty=2.0,
+                      clearance_margin=1.0)
+    plain.reset(seed=0)
+    shaped.reset(seed=0)
+    paper_rewards, infos, terminated, _ = fly(plain)
+    shaped_rewards, shaped_infos, _, _ = fly(shaped)
+    assert terminated and infos[-1]["reached_goal"]
+    assert len(shaped_infos) == len(infos)
+    charged = 0
+    for paper_r, shaped_r, info, other in zip(paper_rewards, shaped_rewards, infos,
+                                              shaped_infos, strict=True):
+        np.testing.assert_allclose(other["position"], info["position"])  # the same flight
+        x, y, _ = info["position"]
+        clearance = math.hypot(x - 10.0, y - 1.0) - 0.3
+        assert paper_r - shaped_r == pytest.approx(2.0 * max(1.0 - clearance, 0.0), abs=1e-6)
+        charged += clearance < 1.0
+    assert 1 <= charged <= 3  # 1 m a step: the steps that end within 1 m of the column
+    assert shaped.clearance() == pytest.approx(math.hypot(*np.subtract(
+        shaped_infos[-1]["position"][:2], (10.0, 1.0))) - 0.3)
+    for bad in ({"clearance_penalty": -1.0}, {"clearance_margin": 0.0},
+                {"clearance_penalty": math.nan}, {"clearance_margin": True}):
+        with pytest.raises(ValueError, match="clearance_"):
+            QuadNavEnv(**bad)
+
+
 def test_navigator_alone_reaches_an_unobstructed_goal(make_env):
     env = make_env(scene=open_street(goal=(30.0, 8.0, 2.0)))
     env.reset(seed=0)

@@ -7,6 +7,7 @@ import json
 import numpy as np
 
 from common.sim.scene import Obstacle, Scene, Start
+from common.sim.solids import Solids
 from evaluator import oracle
 
 START = (0.0, 0.0, 2.0)
@@ -42,7 +43,7 @@ def test_a_low_wall_is_flown_over_and_a_wall_to_the_ceiling_is_not() -> None:
 
 
 def test_the_drone_touches_what_is_within_its_radius_and_below_a_box_top() -> None:
-    solids = oracle.Obstacles(street(Obstacle("cube", (5.0, 0.0), size=2.0)))
+    solids = Solids(street(Obstacle("cube", (5.0, 0.0), size=2.0)))
     points = np.array([[5.0, 1.2, 1.0],     # 0.2 m from the cube's side: touching
                        [5.0, 1.3, 1.0],     # 0.3 m from it: clear
                        [5.0, 0.0, 2.05],    # above its top, but the body's lower half in it
