@@ -234,8 +234,6 @@ class QuadNavEnv(gym.Env):
     def clearance(self) -> float:
         """Metres from the drone's centre to the nearest solid, horizontally at its height
         (`solids.Solids.clearance`; inf where none is)."""
-        if self._solids is None or self._solids.scene is not self.scene:
-            self._solids = Solids(self.scene)
         return float(self._solids.clearance(np.asarray(self.state.position, float)))
 
     def _reached_goal(self) -> bool:
@@ -268,7 +266,8 @@ class QuadNavEnv(gym.Env):
     # --- the world ----------------------------------------------------------------------
 
     def _build(self, scene: Scene) -> None:
-        """(Re)create the PyBullet world for `scene`: ground, ceiling, houses, obstacles."""
+        """(Re)create the PyBullet world for `scene`: ground, ceiling, houses, obstacles (and
+        their `Solids`, which the clearance measures)."""
         c = self.client
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -quad.GRAVITY, physicsClientId=c)
@@ -282,6 +281,7 @@ class QuadNavEnv(gym.Env):
         for o in scene.obstacles:
             kinds[_obstacle(c, o, scene.ceiling)] = o.kind
         self._kinds = kinds
+        self._solids = Solids(scene)
         start = scene.draw_start(np.random.default_rng(0))
         self.drone = quad.create_body(c, start, 0.0)
         inertia = p.getDynamicsInfo(self.drone, -1, physicsClientId=c)[2]

@@ -26,7 +26,7 @@ class Solids:
     to be clear of it (0: just above)."""
 
     def __init__(self, scene: Scene, radius: float = RADIUS, above: float = 0.0) -> None:
-        self.scene, self.radius, self.above = scene, radius, above
+        self.radius, self.above = radius, above
         cols = [o for o in scene.obstacles if o.kind == "column"]
         self.columns = np.array([(*o.center, o.radius) for o in cols]).reshape(-1, 3)
         boxes = []
