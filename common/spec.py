@@ -120,11 +120,15 @@ def command(action: int, navigator_turn_deg: float, navigator_climb_m_s: float =
                    forward_m_s=FORWARD_SPEED)
 
 
+def _is_number(x: object) -> bool:
+    """An int or a float, not a bool."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
 def check_navigator_climb(cap_m_s: object) -> float:
     """`cap_m_s` if it is a number in [0, `VERTICAL_SPEED`], else `ValueError`: the navigator
     climb's largest rate (0: none)."""
-    if (isinstance(cap_m_s, bool) or not isinstance(cap_m_s, (int, float))
-            or not 0.0 <= cap_m_s <= VERTICAL_SPEED):
+    if not _is_number(cap_m_s) or not 0.0 <= cap_m_s <= VERTICAL_SPEED:
         raise ValueError(f"navigator_climb must be a number in [0, {VERTICAL_SPEED:g}] m/s, "
                          f"not {cap_m_s!r}")
     return float(cap_m_s)
@@ -192,20 +196,17 @@ def check_sensor(depth_noise: object, dropout: object) -> None:
     """`ValueError` unless `depth_noise` >= 0 and 0 <= `dropout` < 1: the depth camera's
     optional noise (relative standard deviation) and pixel dropout (`common.sim.camera`)."""
     for name, value, top in (("depth_noise", depth_noise, math.inf), ("dropout", dropout, 1.0)):
-        if (isinstance(value, bool) or not isinstance(value, (int, float))
-                or not 0.0 <= value < top):
+        if not _is_number(value) or not 0.0 <= value < top:
             raise ValueError(f"{name} must be a number in [0, {top:g}), not {value!r}")
 
 
 def check_clearance(penalty: object, margin: object) -> None:
     """`ValueError` unless `penalty` >= 0 and `margin` > 0: the environment's clearance
     shaping (reward per metre nearer than `margin` metres to a solid; `common.sim.env`)."""
-    for name, value, low_ok in (("clearance_penalty", penalty, True),
-                                ("clearance_margin", margin, False)):
-        if (isinstance(value, bool) or not isinstance(value, (int, float))
-                or not math.isfinite(value) or value < 0 or (value == 0 and not low_ok)):
-            bound = "[0, inf)" if low_ok else "(0, inf)"
-            raise ValueError(f"{name} must be a finite number in {bound}, not {value!r}")
+    if not _is_number(penalty) or not 0.0 <= penalty < math.inf:
+        raise ValueError(f"clearance_penalty must be a finite number in [0, inf), not {penalty!r}")
+    if not _is_number(margin) or not 0.0 < margin < math.inf:
+        raise ValueError(f"clearance_margin must be a finite number in (0, inf), not {margin!r}")
 
 
 _TO_FRAME = {"area": "area-average resize (OpenCV INTER_AREA)",
