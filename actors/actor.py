@@ -38,7 +38,7 @@ from common.metrics import Metric, counter, gauge
 from common.network import QNetwork, greedy_actions, load_named_arrays
 from common.protocol import routes, wire
 from common.runtime import RateLimitedLog
-from common.schedule import Pacer, actor_epsilon
+from common.schedule import Pacer, actor_epsilon, cluster_epsilon
 from common.sim.env import QuadNavEnv
 
 log = logging.getLogger("quadnav.actor")
@@ -82,7 +82,7 @@ class Actor:
         self.pacer = Pacer()
         self._rng = np.random.default_rng([seed, actor_id])
         self._env_seed = int(self._rng.integers(2**31))
-        self._learner_epsilon = cfg.eps_start  # the ε the running weights carry
+        self._learner_epsilon = cluster_epsilon(cfg, 0)  # the ε the running weights carry
         self._learner_steps = 0  # the learner's env steps at the running weights
         self._new_weights = threading.Event()
         self._finished = threading.Event()

@@ -97,6 +97,11 @@ class TrainConfig:
     per_actor_eps: bool = False
     """Ape-X per-actor ε_i = ε^(1 + 7 i / (N - 1)) instead of one shared schedule (Horgan et
     al. 2018; `common.schedule`)."""
+    random_warmup: bool = False
+    """Every actor acts uniformly at random (ε = 1) until the cluster has taken
+    `learning_starts` env steps, as DQN's replay start does (Mnih et al. 2015), and only
+    then with the schedule's ε; off: the untrained network flies from the first step, with
+    the schedule's ε. Our choice."""
 
     # --- service (docs/design.md §3)
     flights: int = 500

@@ -19,7 +19,10 @@ actors do not run ahead of it either:
 **Exploration** (paper §III-C). ε decays linearly from `eps_start` to `eps_end` over
 `eps_decay_steps` env steps of the whole cluster. The learner computes it (`cluster_epsilon`)
 and sends it with the weights. An actor flies with it, or, with `per_actor_eps`, with the
-Ape-X ε_i = ε^(1 + 7 i / (N - 1)) of its rank i among N actors (`actor_epsilon`).
+Ape-X ε_i = ε^(1 + 7 i / (N - 1)) of its rank i among N actors (`actor_epsilon`). With
+`random_warmup`, ε is 1 for every actor until the cluster's first `learning_starts` env steps
+are taken (1^k = 1, so the ranks agree), and the schedule's from then on: the replay starts
+with uniformly random flights, not with what one untrained network happens to prefer.
 
 **Learning rate.** Constant (`lr`), or, with `lr_end` > 0, linear from `lr` at the first
 flight to `lr_end` at the last (`learning_rate`): smaller steps as the run ends, so the
@@ -40,7 +43,10 @@ NO_LIMIT = wire.MAX_INT
 # --- exploration
 
 def cluster_epsilon(cfg: TrainConfig, env_steps: int) -> float:
-    """ε after `env_steps` env steps of all actors: linear decay (paper §III-C)."""
+    """ε after `env_steps` env steps of all actors: linear decay (paper §III-C), after
+    `learning_starts` steps at 1 with `random_warmup`."""
+    if cfg.random_warmup and env_steps < cfg.learning_starts:
+        return 1.0
     frac = min(1.0, env_steps / cfg.eps_decay_steps)
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 

@@ -18,6 +18,7 @@ from common.network import QNetwork, named_arrays
 from common.protocol import checkpoint as ckpt
 from common.protocol import routes, wire
 from common.schedule import ReplayRatio
+from common.spec import NUM_ACTIONS
 from common.transport.memory import InMemoryBus, InMemoryTransport
 from deploy.inprocess import run_in_process
 from learner.service import Learner
@@ -323,6 +324,34 @@ def test_the_actors_env_takes_the_clearance_shaping_of_the_config():
         assert (actor.env.clearance_penalty, actor.env.clearance_margin) == (2.0, 0.8)
     finally:
         actor.close()
+
+
+@pytest.mark.parametrize("random_warmup", [False, True])
+def test_random_warmup_flies_uniform_actions_until_learning_starts(tmp_path, random_warmup):
+    """With ε 0 in the schedule, the untrained network alone flies without the warm-up; with
+    it, the learner's first weights carry ε 1 and the actor draws its actions uniformly."""
+    cfg = dataclasses.replace(load_config("smoke"), eps_start=0.0, eps_end=0.0,
+                              learning_starts=10**6, random_warmup=random_warmup)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="w")
+    learner.start()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="w", max_episodes=4)
+    taken: list[int] = []
+    step = actor.env.step
+    actor.env.step = lambda action: (taken.append(action), step(action))[1]
+    try:
+        actor.start()
+        assert actor.wait_for_weights(threading.Event())
+        assert actor.epsilon() == (1.0 if random_warmup else 0.0)
+        actor.run(threading.Event())
+    finally:
+        actor.close()
+        learner.close()
+    shares = np.bincount(taken, minlength=NUM_ACTIONS) / len(taken)
+    if random_warmup:
+        assert len(taken) >= 30 and (shares > 0).sum() >= 10 and shares.max() < 0.3
+    else:  # an untrained network's argmax: a few actions, whatever it sees
+        assert (shares > 0).sum() <= 6 or shares.max() >= 0.3
 
 
 def test_replay_rebuilds_exactly_the_stacks_the_env_produced(tmp_path):

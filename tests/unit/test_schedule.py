@@ -26,6 +26,19 @@ def test_epsilon_decays_linearly_then_stays():
     assert cluster_epsilon(cfg, 1000) == cluster_epsilon(cfg, 10**6) == pytest.approx(0.001)
 
 
+def test_random_warmup_explores_fully_until_learning_starts_then_follows_the_schedule():
+    cfg = dataclasses.replace(load_config("improved"), eps_start=0.5, eps_end=0.01,
+                              eps_decay_steps=8000, learning_starts=500)
+    on = dataclasses.replace(cfg, random_warmup=True)
+    assert cluster_epsilon(cfg, 0) == 0.5  # off: the schedule from the first step
+    assert cluster_epsilon(on, 0) == cluster_epsilon(on, 499) == 1.0
+    assert cluster_epsilon(on, 500) == cluster_epsilon(cfg, 500) < 0.5
+    assert cluster_epsilon(on, 10**6) == pytest.approx(0.01)
+    # every rank explores fully during the warm-up, Ape-X's ranks apart after it
+    assert {actor_epsilon(cluster_epsilon(on, 0), r, 4, per_actor=True) for r in range(4)} == {1.0}
+    assert actor_epsilon(cluster_epsilon(on, 500), 3, 4, per_actor=True) < 0.01
+
+
 def test_learning_rate_constant_or_linear_over_the_flights():
     cfg = dataclasses.replace(load_config("improved"), lr=5e-4, flights=300)
     assert learning_rate(cfg, 0) == learning_rate(cfg, 300) == 5e-4
