@@ -338,7 +338,12 @@ def test_random_warmup_flies_uniform_actions_until_learning_starts(tmp_path, ran
     actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="w", max_episodes=4)
     taken: list[int] = []
     step = actor.env.step
-    actor.env.step = lambda action: (taken.append(action), step(action))[1]
+
+    def record_step(action):
+        taken.append(action)
+        return step(action)
+
+    actor.env.step = record_step
     try:
         actor.start()
         assert actor.wait_for_weights(threading.Event())
