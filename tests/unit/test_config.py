@@ -43,3 +43,23 @@ def test_the_clearance_shaping_is_off_by_default_and_checked(tmp_path):
         (tmp_path / "bad.toml").write_text(text)
         with pytest.raises(ValueError, match="clearance_"):
             load_config("improved", tmp_path / "bad.toml")
+
+
+ABLATIONS = sorted((config.PRESET_DIR.parents[1] / "docs" / "ablations").glob("*.toml"))
+
+
+def test_the_ablation_files_are_found():
+    assert len(ABLATIONS) >= 20
+
+
+@pytest.mark.parametrize("path", ABLATIONS, ids=lambda p: p.stem)
+def test_each_ablation_file_sets_known_fields_on_improved_and_is_documented(path):
+    """Every `docs/ablations/*.toml` loads on top of `improved` (the sweeps' `--config`), each of
+    its fields takes the value the file gives, and the results pages name it."""
+    cfg = load_config("improved", path)
+    for key, value in config._read_toml(path).items():
+        assert getattr(cfg, key) == value, key
+    assert path.read_text().startswith("#"), "an ablation file says what it changes and why"
+    docs = path.parents[1]
+    pages = (docs / "results.md").read_text() + (docs / "results-history.md").read_text()
+    assert f"`{path.stem}`" in pages or path.name in pages
