@@ -83,6 +83,10 @@ class TrainConfig:
     """The network also takes the flight state beside the frames (`common.spec.FLIGHT_STATE`:
     the goal's height above the drone, the distance to it, the range straight down), which
     the navigator and an altimeter know; off (the paper): the frames alone. Our choice."""
+    init_seed: int = -1
+    """Seed of the networks' first weights; -1 takes the run's seed. Set apart from the run's
+    seed (which also draws the layouts, the ε draws and the replay's sampling), it tells what
+    a run owes to its initialisation. Our choice."""
     augment_shift: int = 0
     """DrQ random shift of the learner's batches, in pixels (`learner.augment`; DrQ: 4 for
     84x84 frames); 0 (the paper) trains on the frames as they are."""
@@ -167,6 +171,8 @@ class TrainConfig:
         for name in ("target_tau", "policy_ema"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.init_seed < -1:
+            raise ValueError(f"init_seed must be -1 (the run's seed) or >= 0, got {self.init_seed}")
         if not 0.0 <= self.hard_fraction <= 1.0:
             raise ValueError(f"hard_fraction must be in [0, 1], got {self.hard_fraction}")
         check_camera(self.camera)

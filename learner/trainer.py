@@ -114,7 +114,7 @@ class Trainer:
         if precision not in ("fp32", "bf16", "fp16"):
             raise ValueError(f"precision must be fp32, bf16 or fp16, not {precision!r}")
         self.precision = precision
-        torch.manual_seed(seed)
+        torch.manual_seed(seed if cfg.init_seed < 0 else cfg.init_seed)  # the first weights
         self._rng = np.random.default_rng([seed, 1])  # the augmentation's draws
         self.online, self.target = (
             QNetwork(dueling=cfg.dueling, flight_state=cfg.flight_state).to(self.device)

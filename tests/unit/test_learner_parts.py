@@ -53,6 +53,21 @@ def test_the_trainer_updates_counts_and_copies_the_target_once_per_period(cfg):
     assert np.array_equal(trainer.target.state_dict()["fc2.bias"].numpy(), after["fc2.bias"])
 
 
+def test_init_seed_draws_the_first_weights_apart_from_the_run_seed(cfg):
+    """`init_seed` sets the networks' first weights alone: a run of seed 2 with `init_seed` 0
+    starts from seed 0's weights, and its augmentation draws stay seed 2's."""
+    def first(c, seed):
+        t = Trainer(c, seed=seed)
+        return t, t.weights()
+    (t0, w0), (t2, w2) = first(cfg, 0), first(cfg, 2)
+    t20, w20 = first(dataclasses.replace(cfg, init_seed=0), 2)
+    assert all(np.array_equal(w20[k], w0[k]) for k in w0)
+    assert not np.array_equal(w20["fc1.weight"], w2["fc1.weight"])
+    assert t20._rng.integers(2**31) == t2._rng.integers(2**31) != t0._rng.integers(2**31)
+    with pytest.raises(ValueError, match="init_seed"):
+        dataclasses.replace(cfg, init_seed=-2)
+
+
 def test_a_polyak_target_moves_tau_of_the_way_after_every_update_and_is_never_copied(cfg):
     trainer = Trainer(dataclasses.replace(cfg, target_tau=0.25), seed=0)
     before = {k: v.clone() for k, v in trainer.target.state_dict().items()}
