@@ -1,14 +1,14 @@
 """`quadnav up`: the whole cluster on one machine with one command (docs/design.md §6).
 
-Starts the learner, N actors and a following evaluator as separate OS processes. They talk
-over embedded Zenoh on loopback: the learner listens on a free 127.0.0.1 port, the others
-connect to it (peer mode, no broker to install). With `router`, a Zenoh router
-(`quadnav router`) listens there instead and every role is its client
-(deploy/zenoh/client.json5), the topology for many actors. Shows progress (flights trained,
-env steps/s, latest collision rate). When the preset's flights are done the learner announces
-the end: the actors stop, the evaluator evaluates the final checkpoint and stops (then the
-router), and `up` prints the evaluation table. Ctrl-C stops every process cleanly (the learner
-writes its checkpoint) and prints what was evaluated so far.
+Starts the learner, N actors and a following evaluator as separate OS processes. They talk over
+embedded Zenoh on loopback: the learner listens on a free 127.0.0.1 port, the others connect to
+it (peer mode, no broker to install). With `router`, a Zenoh router (`quadnav router`) listens
+there instead and every role is its client (deploy/zenoh/client.json5), the topology for many
+actors. Shows progress (flights trained, env steps/s, the recent training flights' collision
+rate and the latest checkpoint's test collision rate). When the preset's flights are done the
+learner announces the end: the actors stop, the evaluator evaluates the final checkpoint and
+stops (then the router), and `up` prints the evaluation table. Ctrl-C stops every process
+cleanly (the learner writes its checkpoint) and prints what was evaluated so far.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -191,12 +192,7 @@ def _watch_training(cluster: Cluster, flights: int) -> int:
             stats = cluster.stats()
             if stats:
                 bar.n = min(stats["flights"], flights)
-                postfix = f"{stats['env_steps_per_s']:.0f} env steps/s, {stats['updates']} updates"
-                if cluster.follow:  # the latest checkpoint's test collisions
-                    evaluations = cluster.evaluations()
-                    postfix += (", collision " + (f"{evaluations[-1].collision_rate:.0%}"
-                                                  if evaluations else "-"))
-                bar.set_postfix_str(postfix)
+                bar.set_postfix_str(_progress(stats, cluster))
                 bar.refresh()
             time.sleep(1.0)
         bar.n = min((cluster.stats() or {}).get("flights", bar.n), flights)
@@ -205,6 +201,19 @@ def _watch_training(cluster: Cluster, flights: int) -> int:
         print(f"learner exited with {learner.returncode}; see {cluster.run_dir}/logs")
         return 1
     return 0
+
+
+def _progress(stats: dict[str, Any], cluster: Cluster) -> str:
+    """The bar's figures: rates, updates, the training flights' recent collisions (ε
+    included) and, when an evaluator follows, the latest checkpoint's test collisions."""
+    text = f"{stats['env_steps_per_s']:.0f} env steps/s, {stats['updates']} updates"
+    if (recent := stats.get("recent_collision_rate")) is not None:
+        text += f", training collisions {recent:.0%}"
+    if cluster.follow:
+        evaluations = cluster.evaluations()
+        text += ", test collisions " + (f"{evaluations[-1].collision_rate:.0%}"
+                                        if evaluations else "-")
+    return text
 
 
 def _wait_final_evaluation(cluster: Cluster) -> int:

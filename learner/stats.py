@@ -4,12 +4,18 @@
 counters and per-actor details, the trainer's counts, rates over the last 30 s, and whether
 the run is finished. `quadnav up`, the tests and operators read it.
 
+The stats also give the training flights' own outcomes over the last `RECENT_FLIGHTS`
+flights, exploration included: the mean return and the share that collided and that reached
+the goal (`recent_collision_rate`, `recent_success_rate`); they are not test figures, which
+only the evaluator makes.
+
 TensorBoard event files go to `RUN_DIR/tensorboard`, with namespaced tags: `train/` (loss,
 q_mean, epsilon, updates_per_s, env_steps_per_s, replay_size), `actor/` (episode_return,
-episode_steps, steps_per_s), `transport/` (transitions received, lost, dropped, messages
-rejected) and `eval/` (collision_rate, success_rate, timeout_rate, reward_per_step_mean, by
-training flights). TensorBoard is an optional extra (`pip install 'quadnav[tensorboard]'`);
-without it the learner says so once and trains on.
+episode_steps, steps_per_s, and collided and reached_goal as 0 or 1 per flight),
+`transport/` (transitions received, lost, dropped, messages rejected) and `eval/`
+(collision_rate, success_rate, timeout_rate, reward_per_step_mean, by training flights).
+TensorBoard is an optional extra (`pip install 'quadnav[tensorboard]'`); without it the
+learner says so once and trains on.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import math
 import os
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +41,8 @@ STATS_PERIOD_S = 1.0
 """How often `learner_stats.json` is rewritten. Our choice."""
 RATE_WINDOW_S = 30.0
 """The rates in the stats are over this much recent time."""
+RECENT_FLIGHTS = 100
+"""The stats' return and outcome rates are over this many latest training flights."""
 _EVAL_CURVES = ("collision_rate", "success_rate", "timeout_rate", "reward_per_step_mean")
 _STATS_CURVES = (("train/env_steps_per_s", "env_steps_per_s"),
                  ("train/updates_per_s", "updates_per_s"),
@@ -77,13 +86,16 @@ class LearnerStats:
         self.scalars = Scalars(Path(run_dir) / "tensorboard")
         self._started_at = time.monotonic()
         self._rates: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=64)
-        self._returns: collections.deque[float] = collections.deque(maxlen=100)
+        self._flights: collections.deque[wire.EpisodeSummary] = collections.deque(
+            maxlen=RECENT_FLIGHTS)
 
     def on_episode(self, summary: wire.EpisodeSummary, env_steps: int) -> None:
-        self._returns.append(summary.episode_return)
+        self._flights.append(summary)
         self.scalars.add("actor/episode_return", summary.episode_return, env_steps)
         self.scalars.add("actor/episode_steps", summary.steps, env_steps)
         self.scalars.add("actor/steps_per_s", summary.steps_per_s, env_steps)
+        self.scalars.add("actor/collided", float(summary.collided), env_steps)
+        self.scalars.add("actor/reached_goal", float(summary.reached_goal), env_steps)
 
     def on_update(self, out: dict[str, Any], epsilon: float, env_steps: int) -> None:
         self.scalars.add("train/loss", out["loss"], env_steps)
@@ -106,10 +118,12 @@ class LearnerStats:
             self._rates.popleft()
         t0, steps0, updates0 = self._rates[0]
         span = now - t0
-        returns = list(self._returns)
+        flights = list(self._flights)
         stats.update(
             loss=_finite(stats.get("loss")), q_mean=_finite(stats.get("q_mean")),
-            episode_return_mean=sum(returns) / len(returns) if returns else None,
+            episode_return_mean=_mean(f.episode_return for f in flights),
+            recent_collision_rate=_mean(f.collided for f in flights),
+            recent_success_rate=_mean(f.reached_goal for f in flights),
             env_steps_per_s=round((stats["env_steps"] - steps0) / span, 2) if span else 0.0,
             updates_per_s=round((stats["updates"] - updates0) / span, 3) if span else 0.0,
             uptime_s=round(now - self._started_at, 1), pid=os.getpid(), time=time.time())
@@ -127,3 +141,8 @@ class LearnerStats:
 
 def _finite(x: float | None) -> float | None:
     return x if x is not None and math.isfinite(x) else None
+
+
+def _mean(values: Iterable[float]) -> float | None:
+    values = list(values)
+    return sum(values) / len(values) if values else None

@@ -333,6 +333,49 @@ def test_stats_compose_the_parts_and_write_atomically(tmp_path):
         stats.close()
 
 
+def test_stats_give_the_recent_training_flights_outcomes(tmp_path):
+    """Over the last RECENT_FLIGHTS flights only: the oldest ones leave the rates."""
+    from learner.stats import RECENT_FLIGHTS
+
+    def flight(i, collided, reached):
+        return wire.EpisodeSummary(actor=0, episode=i, steps=20, episode_return=float(i),
+                                   collided=collided, reached_goal=reached, truncated=False,
+                                   transitions_sent=20, weights_version=1, epsilon=0.1,
+                                   steps_per_s=50.0)
+
+    stats = LearnerStats(tmp_path)
+    try:
+        books = Ledger(checkpoint_every=10).snapshot()
+        assert stats.compose(books, updates=0)["recent_collision_rate"] is None
+        for i in range(RECENT_FLIGHTS):  # these all collide, then leave the window
+            stats.on_episode(flight(i, True, False), env_steps=20 * i)
+        assert stats.compose(books, updates=0)["recent_collision_rate"] == 1.0
+        for i in range(RECENT_FLIGHTS, 2 * RECENT_FLIGHTS):  # 1 in 4 collide, the rest arrive
+            stats.on_episode(flight(i, i % 4 == 0, i % 4 != 0), env_steps=20 * i)
+        out = stats.compose(books, updates=0)
+        assert out["recent_collision_rate"] == 0.25 and out["recent_success_rate"] == 0.75
+        assert out["episode_return_mean"] == pytest.approx(1.5 * RECENT_FLIGHTS - 0.5)
+    finally:
+        stats.close()
+
+
+def test_quadnav_ups_bar_shows_training_collisions_and_the_latest_test_ones():
+    from types import SimpleNamespace
+
+    from deploy.cluster import _progress
+
+    stats = {"env_steps_per_s": 181.4, "updates": 90, "recent_collision_rate": None}
+    alone = SimpleNamespace(follow=False)
+    assert _progress(stats, alone) == "181 env steps/s, 90 updates"
+    stats["recent_collision_rate"] = 0.25
+    assert _progress(stats, alone) == "181 env steps/s, 90 updates, training collisions 25%"
+    followed = SimpleNamespace(follow=True, evaluations=list)
+    assert _progress(stats, followed).endswith("training collisions 25%, test collisions -")
+    tested = [SimpleNamespace(collision_rate=0.5), SimpleNamespace(collision_rate=0.08)]
+    followed.evaluations = lambda: tested
+    assert _progress(stats, followed).endswith(", test collisions 8%")
+
+
 def test_learner_health_fails_only_when_due_updates_stall_while_actors_send(cfg, tmp_path):
     from learner.service import Learner
 
