@@ -12,8 +12,9 @@ with an error: the seeds of one sweep train alike). Its records name each checkp
 its seed's directory, so a sweep's directory can be moved, and extended from anywhere.
 
 With `--select N`, each seed's checkpoint is chosen before any test flight: every checkpoint
-of the run flies N validation flights on the training split (OUT/seed-N/eval-validation,
-flights seeded apart from the tests'), and the one with the most successes is tested (ties:
+of the run flies N validation flights on each --select-split, a training split (default
+`train`; OUT/seed-N/eval-validation, or eval-validation-SPLIT for another; flights seeded
+apart from the tests'), and the one with the most successes over those splits is tested (ties:
 fewer collisions, then the later one). Without it, the final checkpoint is tested.
 
 A seed's replay buffer (about 390 MB for `improved`) is deleted once its training is
@@ -72,6 +73,8 @@ class SweepSpec:
     precision: str = "auto"
     select: int = 0
     """Validation flights per checkpoint to choose each seed's by; 0: test the final one."""
+    select_splits: tuple[str, ...] = ("train",)
+    """The training splits those validation flights fly on, `select` flights each."""
     curves: bool = False
     """Test every periodic checkpoint on the first split too, and draw the curves."""
     keep_replay: bool = False
@@ -83,7 +86,7 @@ class SweepSpec:
         return load_config(self.preset, self.config)
 
 
-VALIDATION_SPLIT = "train"
+TRAINING_SPLITS = tuple(s for s in SPLITS if s.startswith("train"))
 VALIDATION_SEED = 1
 """The validation flights' seed: flight i is seeded from (1, i), the tests' from (0, i)."""
 
@@ -107,8 +110,12 @@ def add_sweep_args(parser: argparse.ArgumentParser) -> None:
     cluster.add_precision_arg(parser)
     parser.add_argument("--select", type=positive_int, default=None, metavar="N",
                         help="choose each seed's checkpoint by N validation flights of each "
-                             "on the training split (the most successes) instead of "
+                             "on each --select-split (the most successes) instead of "
                              "testing the final one")
+    parser.add_argument("--select-split", action="append", choices=TRAINING_SPLITS,
+                        dest="select_splits",
+                        help="a training split the --select flights fly on (repeatable; "
+                             "default train)")
     parser.add_argument("--curves", action="store_true",
                         help="also test every checkpoint written each checkpoint_every "
                              "flights on the first split, and draw the curves over training "
@@ -141,6 +148,11 @@ def seed_dir(spec: SweepSpec, seed: int) -> Path:
 
 def eval_dir(spec: SweepSpec, seed: int, split: str) -> Path:
     return seed_dir(spec, seed) / f"eval-{split}"
+
+
+def validation_dir(spec: SweepSpec, seed: int, split: str) -> Path:
+    return seed_dir(spec, seed) / ("eval-validation" if split == "train"
+                                   else f"eval-validation-{split}")
 
 
 def train(spec: SweepSpec, seed: int) -> dict[str, Any]:
@@ -216,14 +228,17 @@ def select(spec: SweepSpec, seed: int, record: dict[str, Any]) -> tuple[Path, li
     (none without `spec.select`: the final checkpoint)."""
     if not spec.select:
         return final_checkpoint(spec, seed, record), []
-    run = seed_dir(spec, seed)
-    out, paths = run / "eval-validation", ckpt.list_checkpoints(run)
-    validated = [_evaluation(spec, seed, path, out, VALIDATION_SPLIT, spec.select,
-                             VALIDATION_SEED) for path in paths]
-    best = max(range(len(paths)), key=lambda i: (validated[i].success_rate,
-                                                 -validated[i].collision_rate,
-                                                 validated[i].flights_trained))
-    return paths[best], validated
+    paths = ckpt.list_checkpoints(seed_dir(spec, seed))
+    validated = [[_evaluation(spec, seed, path, validation_dir(spec, seed, split), split,
+                              spec.select, VALIDATION_SEED) for split in spec.select_splits]
+                 for path in paths]
+
+    def score(i: int) -> tuple[float, float, int]:
+        flown = validated[i]
+        return (sum(e.success_rate for e in flown), -sum(e.collision_rate for e in flown),
+                flown[0].flights_trained)
+
+    return paths[max(range(len(paths)), key=score)], [e for row in validated for e in row]
 
 
 def curve(spec: SweepSpec, seed: int) -> list[Evaluation]:
@@ -281,10 +296,16 @@ def summarise(spec: SweepSpec, records: list[dict[str, Any]],
         "over_seeds": over,
         "median_seed": records[median]["seed"],
         "median_rule": f"median collision rate on the {first} split",
-        "selection": (f"the most successes in {spec.select} validation flights on the "
-                      f"{VALIDATION_SPLIT} split" if spec.select else "the final checkpoint"),
+        "selection": (f"the most successes in {spec.select} validation flights on "
+                      f"{_splits(spec.select_splits)}" if spec.select
+                      else "the final checkpoint"),
         **({"curves": _curve_figures(first, curves)} if curves else {}),
     }
+
+
+def _splits(splits: tuple[str, ...]) -> str:
+    names = " and ".join(splits)
+    return f"the {names} split" + ("s each" if len(splits) > 1 else "")
 
 
 def _curve_figures(split: str, curves: list[list[Evaluation]]) -> dict[str, Any]:
@@ -357,7 +378,8 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
         if validated:
             record = {**record, "tested": str(chosen.relative_to(seed_dir(spec, seed))),
                       "validation": [
-                {"checkpoint": e.checkpoint, "flights_trained": e.flights_trained,
+                {"checkpoint": e.checkpoint, "split": e.split,
+                 "flights_trained": e.flights_trained,
                  **{k: getattr(e, k) for k in RATES}} for e in validated]}
         records.append(record)
         if spec.curves:
@@ -377,7 +399,8 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
 def main(args: argparse.Namespace) -> int:
     spec = SweepSpec(args.preset, args.seeds, args.out, args.config, args.flights,
                      tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
-                     args.precision, args.select or 0, args.curves, args.keep_replay)
+                     args.precision, args.select or 0,
+                     tuple(args.select_splits or ("train",)), args.curves, args.keep_replay)
     try:
         spec.cfg  # noqa: B018  (loads and checks it, once)
     except ValueError as e:

@@ -98,27 +98,36 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
 
 
 def test_sweep_select_tests_the_checkpoint_with_the_most_validation_successes(tmp_path):
-    """... and `--curves` tests every periodic checkpoint too, and draws them."""
+    """... over both training splits, and `--curves` tests every periodic checkpoint too,
+    and draws them."""
     out = tmp_path / "sweep"
-    done = sweep(out, "--seeds", "1", "--split", "test", "--select", "4", "--curves",
-                 "--keep-replay", fields="checkpoint_every = 3\n")
+    done = sweep(out, "--seeds", "1", "--split", "test", "--select", "4", "--select-split",
+                 "train", "--select-split", "train-hard", "--curves", "--keep-replay",
+                 fields="checkpoint_every = 3\n")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     (record,) = json.loads((out / "sweep.json").read_text())["seeds"]
     saved = sorted(str(p.resolve()) for p in (out / "seed-0" / "checkpoints").glob("*.pt"))
-    validation = json.loads((out / "seed-0" / "eval-validation" / "report.json").read_text())
-    flown = validation["evaluations"]
-    assert sorted(e["checkpoint"] for e in flown) == saved and len(saved) >= 2
     assert [p.name for p in (out / "seed-0" / "replay").iterdir()] == ["flights-000006.pt"]
-    assert {(e["split"], e["seed"], e["flights"]) for e in flown} == {("train", 1, 4)}
-    best = max(flown, key=lambda e: (e["success_rate"], -e["collision_rate"],
-                                     e["flights_trained"]))
+    score: dict[str, list[float]] = {}
+    for split, folder in (("train", "eval-validation"),
+                          ("train-hard", "eval-validation-train-hard")):
+        flown = json.loads((out / "seed-0" / folder / "report.json").read_text())["evaluations"]
+        assert sorted(e["checkpoint"] for e in flown) == saved and len(saved) >= 2
+        assert {(e["split"], e["seed"], e["flights"]) for e in flown} == {(split, 1, 4)}
+        for e in flown:
+            was = score.setdefault(e["checkpoint"], [0.0, 0.0, e["flights_trained"]])
+            was[0] += e["success_rate"]
+            was[1] -= e["collision_rate"]
+    best = {"checkpoint": max(score, key=lambda path: tuple(score[path]))}
     assert record["tested"] == f"checkpoints/{Path(best['checkpoint']).name}"
+    assert {v["split"] for v in record["validation"]} == {"train", "train-hard"}
     tests = json.loads((out / "seed-0" / "eval-test" / "report.json").read_text())["evaluations"]
     by_name = {Path(e["checkpoint"]).name: e for e in tests}
     tested = by_name[Path(best["checkpoint"]).name]
     assert (tested["checkpoint"], tested["seed"], tested["flights"]) == (best["checkpoint"], 0, 6)
     assert record["test"]["collision_rate"] == tested["collision_rate"]
-    assert "most successes in 4 validation flights" in (out / "sweep.md").read_text()
+    assert ("most successes in 4 validation flights on the train and train-hard splits each"
+            in (out / "sweep.md").read_text())
     # the curves: the checkpoints of flights 3 and 6, each flown once, in the tests' report
     assert {"flights-000003.pt", "flights-000006.pt"} <= set(by_name)
     assert len(by_name) == len(tests) and {e["flights"] for e in tests} == {6}
