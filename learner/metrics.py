@@ -1,5 +1,6 @@
 """The learner's Prometheus metrics (`--metrics-port`, `common.metrics`): its figures of now,
-the same counts `learner_stats.json` holds, under `quadnav_*` names."""
+the same counts and recent training flights' rates `learner_stats.json` holds, under
+`quadnav_*` names."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 from common.metrics import Metric, counter, gauge
+from learner.stats import RECENT_FLIGHTS
 
 __all__ = ["Metric", "learner_metrics"]
 
@@ -27,6 +29,14 @@ _GAUGES = (
     ("epsilon", "The exploration rate of the schedule now."),
 )
 
+_RECENT = (
+    ("recent_collision_rate", f"The share of the last {RECENT_FLIGHTS} training flights "
+     "(exploration included) that collided."),
+    ("recent_success_rate", f"The share of the last {RECENT_FLIGHTS} training flights that "
+     "reached the goal."),
+    ("episode_return_mean", f"The mean return of the last {RECENT_FLIGHTS} training flights."),
+)
+
 
 def learner_metrics(figures: dict[str, Any], lag: Callable[[int], tuple[int, float]],
                     update_every: int) -> list[Metric]:
@@ -44,6 +54,8 @@ def learner_metrics(figures: dict[str, Any], lag: Callable[[int], tuple[int, flo
                      "asks for.", 1.0 / update_every))
     if figures["loss"] is not None:
         out.append(gauge("loss", "The last update's loss.", figures["loss"]))
+    out += [gauge(name, doc, figures[name]) for name, doc in _RECENT
+            if figures.get(name) is not None]  # none before the first flight
     alive = {str(a) for a in figures["actors_alive_ids"]}
     lags = {actor: lag(track["flying_version"]) for actor, track in figures["actors"].items()
             if actor in alive}

@@ -377,7 +377,8 @@ class Learner:
 
     def metrics(self) -> list[Metric]:
         """`--metrics-port`'s figures (`common.metrics`), from the same counts as the stats."""
-        return learner_metrics(self.figures(), self.weights.lag, self.cfg.update_every)
+        return learner_metrics({**self.figures(), **self.stats_out.recent()}, self.weights.lag,
+                               self.cfg.update_every)
 
     def health(self) -> str | None:
         """Unhealthy when actors have sent in the last `health_timeout` s, updates are due,

@@ -88,9 +88,11 @@ class LearnerStats:
         self._rates: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=64)
         self._flights: collections.deque[wire.EpisodeSummary] = collections.deque(
             maxlen=RECENT_FLIGHTS)
+        self._flights_lock = threading.Lock()  # the metrics server reads them from its thread
 
     def on_episode(self, summary: wire.EpisodeSummary, env_steps: int) -> None:
-        self._flights.append(summary)
+        with self._flights_lock:
+            self._flights.append(summary)
         self.scalars.add("actor/episode_return", summary.episode_return, env_steps)
         self.scalars.add("actor/episode_steps", summary.steps, env_steps)
         self.scalars.add("actor/steps_per_s", summary.steps_per_s, env_steps)
@@ -108,6 +110,15 @@ class LearnerStats:
             if name in report.metrics:
                 self.scalars.add(f"eval/{name}", report.metrics[name], report.flights_trained)
 
+    def recent(self) -> dict[str, float | None]:
+        """The last `RECENT_FLIGHTS` training flights' mean return and the share of them that
+        collided and that reached the goal (None before the first flight)."""
+        with self._flights_lock:
+            flights = list(self._flights)
+        return {"episode_return_mean": _mean(f.episode_return for f in flights),
+                "recent_collision_rate": _mean(f.collided for f in flights),
+                "recent_success_rate": _mean(f.reached_goal for f in flights)}
+
     def compose(self, ledger: dict[str, Any], **learner: Any) -> dict[str, Any]:
         """The stats: the ledger's snapshot, the learner's other figures (`learner`: updates,
         weights_version, replay_size, epsilon, loss, finished, ...) and recent rates."""
@@ -118,12 +129,8 @@ class LearnerStats:
             self._rates.popleft()
         t0, steps0, updates0 = self._rates[0]
         span = now - t0
-        flights = list(self._flights)
         stats.update(
-            loss=_finite(stats.get("loss")), q_mean=_finite(stats.get("q_mean")),
-            episode_return_mean=_mean(f.episode_return for f in flights),
-            recent_collision_rate=_mean(f.collided for f in flights),
-            recent_success_rate=_mean(f.reached_goal for f in flights),
+            loss=_finite(stats.get("loss")), q_mean=_finite(stats.get("q_mean")), **self.recent(),
             env_steps_per_s=round((stats["env_steps"] - steps0) / span, 2) if span else 0.0,
             updates_per_s=round((stats["updates"] - updates0) / span, 3) if span else 0.0,
             uptime_s=round(now - self._started_at, 1), pid=os.getpid(), time=time.time())

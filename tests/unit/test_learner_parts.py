@@ -394,6 +394,7 @@ def test_learner_health_fails_only_when_due_updates_stall_while_actors_send(cfg,
             names = {m.name for m in learner.metrics()}
             assert {"quadnav_env_steps", "quadnav_replay_ratio", "quadnav_messages_rejected",
                     "quadnav_actor_policy_lag_seconds"} <= names
+            assert "quadnav_recent_collision_rate" not in names  # no training flight yet
         finally:
             learner.weights.close()
             learner._dir_lock.close()

@@ -11,6 +11,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 from actors.actor import Actor
 from common.config import load_config
 from common.metrics import PREFIX
+from common.protocol import wire
 from common.transport.memory import InMemoryBus, InMemoryTransport
 from evaluator.evaluate import EvalOptions
 from evaluator.follow import Follower
@@ -21,11 +22,14 @@ from learner.service import Learner
 DASHBOARD = Path(__file__).resolve().parents[2] / "deploy" / "grafana" / "quadnav-dashboard.json"
 
 
-def served(role) -> set[str]:
+def scrape(role) -> str:
     registry = CollectorRegistry(auto_describe=False)
     registry.register(type("C", (), {"collect": lambda self: role.metrics()})())
-    text = generate_latest(registry).decode()
-    return {line.split("{")[0].split(" ")[0] for line in text.splitlines()
+    return generate_latest(registry).decode()
+
+
+def served(role) -> set[str]:
+    return {line.split("{")[0].split(" ")[0] for line in scrape(role).splitlines()
             if line and not line.startswith("#")}
 
 
@@ -38,6 +42,10 @@ def test_every_metric_on_the_dashboard_is_served_and_named_quadnav(tmp_path):
         learner.ledger.join(4)
         learner.ledger.actors[4] = ActorTrack(flying_version=1)
         learner.ledger.reject("garbage")
+        learner.stats_out.on_episode(wire.EpisodeSummary(
+            actor=4, episode=0, steps=20, episode_return=-3.0, collided=True, reached_goal=False,
+            truncated=False, transitions_sent=20, weights_version=1, epsilon=0.5,
+            steps_per_s=50.0), env_steps=20)
         actor = Actor(cfg, t2, 4)
         follower = Follower(tmp_path / "run", tmp_path / "eval", EvalOptions(flights=1), t3)
         follower._last = Evaluation(
@@ -46,6 +54,7 @@ def test_every_metric_on_the_dashboard_is_served_and_named_quadnav(tmp_path):
             reward_per_step_stderr=0.0, steps_mean=30.0)
         try:
             names = served(learner) | served(actor) | served(follower)
+            learned = scrape(learner).splitlines()
         finally:
             learner.weights.close()
             learner._dir_lock.close()
@@ -55,7 +64,11 @@ def test_every_metric_on_the_dashboard_is_served_and_named_quadnav(tmp_path):
             "quadnav_transitions_received_total", "quadnav_transitions_lost_total",
             "quadnav_messages_rejected_total", "quadnav_replay_size", "quadnav_weights_version",
             "quadnav_actors_alive", "quadnav_replay_ratio", "quadnav_actor_policy_lag_versions",
-            "quadnav_actor_policy_lag_seconds"} <= names
+            "quadnav_actor_policy_lag_seconds", "quadnav_recent_collision_rate",
+            "quadnav_recent_success_rate", "quadnav_episode_return_mean"} <= names
+    # the one training flight so far collided
+    assert {"quadnav_recent_collision_rate 1.0", "quadnav_recent_success_rate 0.0",
+            "quadnav_episode_return_mean -3.0"} <= set(learned)
     panels = json.loads(DASHBOARD.read_text())["panels"]
     shown = {m for p in panels for t in p["targets"]
              for m in re.findall(r"quadnav_[a-z_]+", t["expr"])}
