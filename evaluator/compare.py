@@ -13,6 +13,10 @@ a band (`evaluator.intervals`); a figure draws only the checkpoints every run of
 `--baseline LABEL=DIR` adds a horizontal line. With several labels, a second table gives
 each label's mean collision and success rates minus the first label's, with the 95 %
 bootstrap interval of the difference (each label's runs resampled apart).
+With `--tested`, a sweep directory's runs are the checkpoints its sweep tested, one point
+each: every seed its `sweep.json` names, with the checkpoint `--select` chose for it (or its
+final one), at its run's training flights. Sweeps of one flight budget then compare whichever
+checkpoint each seed's rule picked.
 Only evaluations with the same protocol (flights, split or scene, seed, ε) are compared; a
 mismatch is an error, not a silent mix. Writes `compare_collision.png` and
 `compare_reward_per_step.png` to `--out` and prints a Markdown table.
@@ -21,6 +25,8 @@ mismatch is an error, not a silent mix. Writes `compare_collision.png` and
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import statistics
 import sys
 from collections import defaultdict
@@ -56,10 +62,33 @@ def run_dirs(path: Path, split: str = "test") -> list[Path]:
     return sorted(seeds, key=lambda d: int(d.parent.name[5:])) or [path]
 
 
-def load_series(pairs: list[tuple[str, Path]], split: str = "test") -> Series:
-    """label -> one list of evaluations (by training flights) per run directory given."""
+def tested_runs(sweep: Path, split: str = "test") -> list[list[Evaluation]]:
+    """A sweep directory's tested checkpoints on `split`, one run of one evaluation per seed
+    of its `sweep.json`, each at its run's training flights (`--tested`)."""
+    try:
+        records = json.loads((sweep / "sweep.json").read_text())["seeds"]
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{sweep}: not a finished sweep's directory ({e})") from None
+    runs = []
+    for record in records:
+        name = Path(record.get("tested", record["checkpoint"])).name
+        out = sweep / f"seed-{record['seed']}" / f"eval-{split}"
+        flown = [e for e in load_evaluations(out) if Path(e.checkpoint).name == name]
+        if not flown:
+            raise ValueError(f"{out}: no evaluation of {name}, the checkpoint the sweep tested")
+        runs.append([dataclasses.replace(flown[0], flights_trained=int(record["flights"]))])
+    return runs
+
+
+def load_series(pairs: list[tuple[str, Path]], split: str = "test",
+                tested: bool = False) -> Series:
+    """label -> one list of evaluations (by training flights) per run directory given; with
+    `tested`, each sweep's tested checkpoints (`tested_runs`)."""
     series: Series = defaultdict(list)
     for label, given in pairs:
+        if tested:
+            series[label] += tested_runs(given, split)
+            continue
         for path in run_dirs(given, split):
             evaluations = load_evaluations(path)
             if not evaluations:
@@ -198,10 +227,14 @@ def main(argv: list[str] | None = None) -> int:
                         metavar="LABEL=DIR", help="a baseline's output directory (repeatable)")
     parser.add_argument("--split", choices=SPLITS, default="test",
                         help="a sweep directory's evaluations on this split (default test)")
+    parser.add_argument("--tested", action="store_true",
+                        help="each --run is a sweep directory: compare the checkpoint its "
+                             "sweep tested for each seed (chosen by --select, or the final "
+                             "one), at the run's training flights")
     parser.add_argument("--out", type=Path, default=Path("."), help="where the PNGs go")
     args = parser.parse_args(argv)
     try:
-        series = load_series(args.run, args.split)
+        series = load_series(args.run, args.split, args.tested)
         baselines = load_series(args.baseline, args.split)
         protocol = check_protocol(series, baselines)
     except (OSError, ValueError) as e:

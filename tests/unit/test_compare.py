@@ -80,3 +80,34 @@ def test_a_sweep_directory_is_its_seeds_and_labels_are_compared_with_the_first(t
     assert "| sweep | 300 | 3 | 20.0 [10.0, 30.0] |" in out
     # one run against three: the difference's interval is the three's resampled mean's
     assert "| other − sweep | 300 | -15.0 [-25.0, -5.0] |" in out
+
+
+def test_tested_compares_the_checkpoint_each_seed_of_a_sweep_was_tested_with(tmp_path, capsys):
+    """`--select` chose 200 for seed 0; seed 1 was tested at its final 300: both are the
+    sweep's 300-flight runs, against a sweep of final checkpoints."""
+    import json
+
+    for name, seeds in (("select", {0: (200, 0.1), 1: (300, 0.3)}),
+                        ("final", {0: (300, 0.4), 1: (300, 0.6)})):
+        records = []
+        for seed, (tested, rate) in seeds.items():
+            # every seed flew both of its checkpoints; only the tested one counts
+            write_report(tmp_path / name / f"seed-{seed}" / "eval-test",
+                         [evaluation(200, rate if tested == 200 else 0.9),
+                          evaluation(300, rate if tested == 300 else 0.9)])
+            records.append({"seed": seed, "flights": 300,
+                            "checkpoint": "checkpoints/flights-000300.pt",
+                            **({"tested": "checkpoints/flights-000200.pt"} if tested == 200
+                               else {})})
+        (tmp_path / name / "sweep.json").write_text(json.dumps({"seeds": records}))
+    runs = compare.tested_runs(tmp_path / "select")
+    assert [(r[0].flights_trained, r[0].collision_rate) for r in runs] == [(300, 0.1), (300, 0.3)]
+    code = compare.main(["--tested", "--run", f"final={tmp_path / 'final'}", "--run",
+                         f"select={tmp_path / 'select'}", "--out", str(tmp_path / "fig")])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "| select | 300 | 2 | 20.0 [10.0, 30.0] |" in out
+    assert "| select − final | 300 | -30.0" in out
+    # a directory that is no finished sweep is an error, not a traceback
+    assert compare.main(["--tested", "--run", f"x={tmp_path / 'select' / 'seed-0'}"]) == 2
+    assert "not a finished sweep's directory" in capsys.readouterr().err
