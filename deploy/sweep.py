@@ -397,6 +397,9 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.select_splits and not args.select:
+        print("quadnav sweep: error: --select-split needs --select N", file=sys.stderr)
+        return 2
     spec = SweepSpec(args.preset, args.seeds, args.out, args.config, args.flights,
                      tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
                      args.precision, args.select or 0,
