@@ -118,13 +118,13 @@ def test_sweep_select_tests_the_checkpoint_with_the_most_validation_successes(tm
             was = score.setdefault(e["checkpoint"], [0.0, 0.0, e["flights_trained"]])
             was[0] += e["success_rate"]
             was[1] -= e["collision_rate"]
-    best = {"checkpoint": max(score, key=lambda path: tuple(score[path]))}
-    assert record["tested"] == f"checkpoints/{Path(best['checkpoint']).name}"
+    best = max(score, key=lambda path: tuple(score[path]))
+    assert record["tested"] == f"checkpoints/{Path(best).name}"
     assert {v["split"] for v in record["validation"]} == {"train", "train-hard"}
     tests = json.loads((out / "seed-0" / "eval-test" / "report.json").read_text())["evaluations"]
     by_name = {Path(e["checkpoint"]).name: e for e in tests}
-    tested = by_name[Path(best["checkpoint"]).name]
-    assert (tested["checkpoint"], tested["seed"], tested["flights"]) == (best["checkpoint"], 0, 6)
+    tested = by_name[Path(best).name]
+    assert (tested["checkpoint"], tested["seed"], tested["flights"]) == (best, 0, 6)
     assert record["test"]["collision_rate"] == tested["collision_rate"]
     assert ("most successes in 4 validation flights on the train and train-hard splits each"
             in (out / "sweep.md").read_text())

@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from support.episodes import an_episode
 from support.waits import wait_for
 
 from common.config import load_config
@@ -338,10 +339,7 @@ def test_stats_give_the_recent_training_flights_outcomes(tmp_path):
     from learner.stats import RECENT_FLIGHTS
 
     def flight(i, collided, reached):
-        return wire.EpisodeSummary(actor=0, episode=i, steps=20, episode_return=float(i),
-                                   collided=collided, reached_goal=reached, truncated=False,
-                                   transitions_sent=20, weights_version=1, epsilon=0.1,
-                                   steps_per_s=50.0)
+        return an_episode(i, collided=collided, reached_goal=reached, episode_return=float(i))
 
     stats = LearnerStats(tmp_path)
     try:

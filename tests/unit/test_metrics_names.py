@@ -7,11 +7,11 @@ import re
 from pathlib import Path
 
 from prometheus_client import CollectorRegistry, generate_latest
+from support.episodes import an_episode
 
 from actors.actor import Actor
 from common.config import load_config
 from common.metrics import PREFIX
-from common.protocol import wire
 from common.transport.memory import InMemoryBus, InMemoryTransport
 from evaluator.evaluate import EvalOptions
 from evaluator.follow import Follower
@@ -42,10 +42,8 @@ def test_every_metric_on_the_dashboard_is_served_and_named_quadnav(tmp_path):
         learner.ledger.join(4)
         learner.ledger.actors[4] = ActorTrack(flying_version=1)
         learner.ledger.reject("garbage")
-        learner.stats_out.on_episode(wire.EpisodeSummary(
-            actor=4, episode=0, steps=20, episode_return=-3.0, collided=True, reached_goal=False,
-            truncated=False, transitions_sent=20, weights_version=1, epsilon=0.5,
-            steps_per_s=50.0), env_steps=20)
+        learner.stats_out.on_episode(an_episode(actor=4, collided=True, episode_return=-3.0),
+                                     env_steps=20)
         actor = Actor(cfg, t2, 4)
         follower = Follower(tmp_path / "run", tmp_path / "eval", EvalOptions(flights=1), t3)
         follower._last = Evaluation(
