@@ -24,7 +24,8 @@ that run further with `quadnav up --resume`.
 With `--curves`, every checkpoint written each `checkpoint_every` flights is tested too, on
 the first split (the paper's protocol: Fig. 3 and Fig. 4 over training), and the sweep draws
 them with their mean and 95 % bootstrap band over the seeds (`evaluator.compare`):
-OUT/compare_collision.png and OUT/compare_reward_per_step.png.
+OUT/compare_collision.png and OUT/compare_reward_per_step.png, and each seed's final
+checkpoint as a dot (OUT/compare_runs.png).
 
 Writes OUT/sweep.json and OUT/sweep.md: each seed's training time and rates, and over the
 seeds each rate's mean with its 95 % bootstrap interval and its interquartile mean

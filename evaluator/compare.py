@@ -19,7 +19,10 @@ final one), at its run's training flights. Sweeps of one flight budget then comp
 checkpoint each seed's rule picked.
 Only evaluations with the same protocol (flights, split or scene, seed, ε) are compared; a
 mismatch is an error, not a silent mix. Writes `compare_collision.png` and
-`compare_reward_per_step.png` to `--out` and prints a Markdown table.
+`compare_reward_per_step.png` to `--out`, and, where a label has several runs,
+`compare_runs.png`: each run's collision and success rates as a dot, at the last checkpoint
+every run of its label has, beside the mean and its interval (how far apart the seeds end).
+Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -126,6 +129,16 @@ def by_flights(runs: list[list[Evaluation]], key: str,
     return {f: v for f, v in sorted(out.items()) if not complete or len(v) == len(runs)}
 
 
+def last_common(runs: list[list[Evaluation]], key: str) -> tuple[int, list[float]]:
+    """The last training-flights point every run has, and each run's value of `key` there
+    (`ValueError` when the runs share none)."""
+    common = by_flights(runs, key, complete=True)
+    if not common:
+        raise ValueError("the runs have no checkpoint in common")
+    flights = max(common)
+    return flights, common[flights]
+
+
 COLUMNS = ("configuration", "flights trained", "runs", "collision %", "success %",
            "timeout %", "reward/step ± SE", "mean steps")
 
@@ -215,7 +228,47 @@ def plot(series: Series, baselines: Series, protocol: dict[str, Any],
         fig.savefig(path, dpi=100)
         plt.close(fig)
         written.append(path)
+    if any(len(runs) > 1 for runs in series.values()):
+        written.append(_plot_runs(plt, series, protocol, out / "compare_runs.png"))
     return written
+
+
+def _plot_runs(plt: Any, series: Series, protocol: dict[str, Any], path: Path) -> Path:
+    """Each label's runs as dots at their last common checkpoint, with the mean and its 95 %
+    bootstrap interval: one panel for the collision rate, one for the success rate."""
+    fig, axes = plt.subplots(1, 2, figsize=(2 * max(3.5, 1.0 + 0.9 * len(series)), 4.4))
+    for ax, key, ylabel in zip(axes, ("collision_rate", "success_rate"),
+                               ("collision %", "success %"), strict=True):
+        names = []
+        for x, ((label, runs), color) in enumerate(zip(series.items(), COLORS * 4,
+                                                       strict=False)):
+            try:
+                flights, values = last_common(runs, key)
+            except ValueError as e:
+                raise ValueError(f"{label}: {e}") from None
+            # the dots spread sideways by their rank, so that equal values stay apart
+            order = sorted(range(len(values)), key=values.__getitem__)
+            offsets = [0.0] * len(values)
+            for rank, i in enumerate(order):
+                offsets[i] = 0.25 * (rank / max(len(values) - 1, 1) - 0.5)
+            ax.scatter([x + o for o in offsets], [v * 100 for v in values], s=18, color=color,
+                       alpha=0.8, zorder=3)
+            mean = bootstrap(values)
+            ax.errorbar([x + 0.32], [mean.value * 100],
+                        yerr=[[(mean.value - mean.low) * 100], [(mean.high - mean.value) * 100]],
+                        fmt="s", color="0.2", capsize=4, markersize=5, zorder=4)
+            names.append(f"{label}\n{len(runs)} run{'s' if len(runs) > 1 else ''}, "
+                         f"{flights} flights")
+        ax.set_xticks(range(len(names)), names, fontsize=7)
+        ax.set(ylabel=ylabel, ylim=(-3, 103))
+        ax.grid(True, axis="y", alpha=0.3)
+    note = (f"each dot a run on {protocol['flights']} flights of the {protocol['split']} split; "
+            "squares: the mean over runs and its 95 % bootstrap interval")
+    fig.text(0.99, 0.01, note, ha="right", va="bottom", fontsize=7, color="0.4")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -244,7 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     if len(series) > 1:
         print()
         print(difference_table(series))
-    for path in plot(series, baselines, protocol, args.out):
+    try:
+        written = plot(series, baselines, protocol, args.out)
+    except (OSError, ValueError) as e:
+        print(f"compare: error: {e}", file=sys.stderr)
+        return 2
+    for path in written:
         print(f"wrote {path}")
     return 0
 

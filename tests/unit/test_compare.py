@@ -30,8 +30,23 @@ def test_two_seeds_give_mean_and_interval_and_baselines_a_line(tmp_path, capsys)
     assert "| improved | 100 | 2 | 40.0 [30.0, 50.0] |" in out
     assert "| improved | 200 | 2 | 15.0 [10.0, 20.0] |" in out
     assert "| navigator | 0 | 1 | 100.0 |" in out
-    for name in ("compare_collision.png", "compare_reward_per_step.png"):
+    for name in ("compare_collision.png", "compare_reward_per_step.png", "compare_runs.png"):
         assert (tmp_path / "fig" / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_runs_figure_takes_each_run_at_the_last_checkpoint_all_have(tmp_path, capsys):
+    runs = [[evaluation(100, 0.5), evaluation(200, 0.2), evaluation(201, 0.1)],
+            [evaluation(100, 0.3), evaluation(200, 0.1)]]
+    assert compare.last_common(runs, "collision_rate") == (200, [0.2, 0.1])
+    # one run per label: no runs figure
+    write_report(tmp_path / "a", [evaluation(100, 0.5)])
+    assert compare.main(["--run", f"a={tmp_path / 'a'}", "--out", str(tmp_path / "one")]) == 0
+    assert not (tmp_path / "one" / "compare_runs.png").exists()
+    # runs of one label that share no checkpoint: a clear error, not a traceback
+    write_report(tmp_path / "b", [evaluation(200, 0.5)])
+    assert compare.main(["--run", f"x={tmp_path / 'a'}", "--run", f"x={tmp_path / 'b'}",
+                         "--out", str(tmp_path / "two")]) == 2
+    assert "x: the runs have no checkpoint in common" in capsys.readouterr().err
 
 
 def test_different_protocols_are_refused(tmp_path, capsys):
