@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import statistics
 import sys
@@ -46,7 +47,8 @@ COMPARED = tuple(k for k in PROTOCOL_KEYS
 """The report's protocol, less what each checkpoint flies with from its own training."""
 Series = dict[str, list[list[Evaluation]]]
 """label -> one list of evaluations (by training flights) per run."""
-COLORS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
+COLORS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown",
+          "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 
 
 def _labelled(text: str) -> tuple[str, Path]:
@@ -199,7 +201,7 @@ def plot(series: Series, baselines: Series, protocol: dict[str, Any],
             ("reward_per_step_mean", "compare_reward_per_step.png",
              "reward per step (paper Fig. 4)", 1.0)):
         fig, ax = plt.subplots(figsize=(7.0, 4.4))
-        for (label, runs), color in zip(series.items(), COLORS, strict=False):
+        for (label, runs), color in zip(series.items(), itertools.cycle(COLORS)):
             values = by_flights(runs, key, complete=True)  # a band of all the runs
             xs = list(values)
             means = [statistics.fmean(v) * scale for v in values.values()]
@@ -240,8 +242,8 @@ def _plot_runs(plt: Any, series: Series, protocol: dict[str, Any], path: Path) -
     for ax, key, ylabel in zip(axes, ("collision_rate", "success_rate"),
                                ("collision %", "success %"), strict=True):
         names = []
-        for x, ((label, runs), color) in enumerate(zip(series.items(), COLORS * 4,
-                                                       strict=False)):
+        for x, ((label, runs), color) in enumerate(zip(series.items(),
+                                                       itertools.cycle(COLORS))):
             try:
                 flights, values = last_common(runs, key)
             except ValueError as e:
@@ -257,7 +259,7 @@ def _plot_runs(plt: Any, series: Series, protocol: dict[str, Any], path: Path) -
             ax.errorbar([x + 0.32], [mean.value * 100],
                         yerr=[[(mean.value - mean.low) * 100], [(mean.high - mean.value) * 100]],
                         fmt="s", color="0.2", capsize=4, markersize=5, zorder=4)
-            names.append(f"{label}\n{len(runs)} run{'s' if len(runs) > 1 else ''}, "
+            names.append(f"{label}\n{len(runs)} run{'s' if len(runs) > 1 else ''}\n"
                          f"{flights} flights")
         ax.set_xticks(range(len(names)), names, fontsize=7)
         ax.set(ylabel=ylabel, ylim=(-3, 103))
