@@ -239,11 +239,9 @@ def _plot_runs(plt: Any, series: Series, protocol: dict[str, Any], path: Path) -
     """Each label's runs as dots at their last common checkpoint, with the mean and its 95 %
     bootstrap interval: one panel for the collision rate, one for the success rate."""
     fig, axes = plt.subplots(1, 2, figsize=(2 * max(3.5, 1.0 + 0.9 * len(series)), 4.4))
-    for ax, key, ylabel in zip(axes, ("collision_rate", "success_rate"),
-                               ("collision %", "success %"), strict=True):
-        names = []
-        for x, ((label, runs), color) in enumerate(zip(series.items(),
-                                                       itertools.cycle(COLORS))):
+    names = []
+    for x, ((label, runs), color) in enumerate(zip(series.items(), itertools.cycle(COLORS))):
+        for ax, key in zip(axes, ("collision_rate", "success_rate"), strict=True):
             try:
                 flights, values = last_common(runs, key)
             except ValueError as e:
@@ -259,8 +257,9 @@ def _plot_runs(plt: Any, series: Series, protocol: dict[str, Any], path: Path) -
             ax.errorbar([x + 0.32], [mean.value * 100],
                         yerr=[[(mean.value - mean.low) * 100], [(mean.high - mean.value) * 100]],
                         fmt="s", color="0.2", capsize=4, markersize=5, zorder=4)
-            names.append(f"{label}\n{len(runs)} run{'s' if len(runs) > 1 else ''}\n"
-                         f"{flights} flights")
+        names.append(f"{label}\n{len(runs)} run{'s' if len(runs) > 1 else ''}\n"
+                     f"{flights} flights")
+    for ax, ylabel in zip(axes, ("collision %", "success %"), strict=True):
         ax.set_xticks(range(len(names)), names, fontsize=7)
         ax.set(ylabel=ylabel, ylim=(-3, 103))
         ax.grid(True, axis="y", alpha=0.3)
