@@ -96,6 +96,12 @@ class TrainConfig:
     PyTorch's defaults, under which the features start small; "orthogonal", orthogonal
     hidden layers that keep the input's scale and a small output layer, biases 0. Our
     choice."""
+    reset_every: int = 0
+    """With > 0, BBF's resets (Schwarzer et al. 2023; `learner.trainer.Trainer.reset`): at
+    every this many training flights before the run's last, the fully connected layers are
+    drawn anew and the convolutions move halfway to a fresh draw (shrink and perturb); the
+    target network takes the same weights, Adam starts over, and the replay is kept. 0 (the
+    paper) never resets. Our choice."""
     augment_shift: int = 0
     """DrQ random shift of the learner's batches, in pixels (`learner.augment`; DrQ: 4 for
     84x84 frames); 0 (the paper) trains on the frames as they are."""
@@ -172,7 +178,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.lr <= 0 or self.lr_end < 0 or self.adam_eps <= 0:
             raise ValueError("need lr > 0, lr_end >= 0 and adam_eps > 0")
-        for name in ("augment_shift", "keep_checkpoints"):
+        for name in ("augment_shift", "keep_checkpoints", "reset_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:

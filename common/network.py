@@ -200,6 +200,27 @@ def initialise(net: QNetwork, scheme: str) -> QNetwork:
     return net
 
 
+RESET_SHRINK = 0.5
+"""BBF's shrink factor: a reset keeps this share of each convolution's weights."""
+
+ENCODER = ("conv1", "conv2", "conv3")
+"""The layers a reset shrinks and perturbs; every later one it draws anew."""
+
+
+def shrink_perturb(net: QNetwork, fresh: QNetwork, shrink: float = RESET_SHRINK) -> None:
+    """BBF's reset of `net` in place from a fresh draw `fresh` of the same shape: each
+    convolution's tensors become shrink * theta + (1 - shrink) * phi, the fully connected
+    layers' (and the layer norm's, the dueling head's) phi."""
+    fresh_tensors = fresh.state_dict()
+    with torch.no_grad():
+        for name, tensor in net.state_dict().items():
+            new = fresh_tensors[name].to(tensor.device, tensor.dtype)
+            if name.split(".")[0] in ENCODER:
+                tensor.lerp_(new, 1.0 - shrink)
+            else:
+                tensor.copy_(new)
+
+
 def named_arrays(model: nn.Module) -> dict[str, np.ndarray]:
     """The state_dict as contiguous float32 numpy copies: what the wire carries."""
     return {

@@ -27,6 +27,11 @@ with uniformly random flights, not with what one untrained network happens to pr
 **Learning rate.** Constant (`lr`), or, with `lr_end` > 0, linear from `lr` at the first
 flight to `lr_end` at the last (`learning_rate`): smaller steps as the run ends, so the
 final checkpoint is not caught mid-swing.
+
+**Resets.** With `reset_every`, the learner resets its networks (`resets_due`) at every
+`reset_every` training flights before the last, as BBF does every so many updates: what it
+learnt from its first flights stops steering what it learns from the rest, while the replay
+keeps all of them.
 """
 
 from __future__ import annotations
@@ -57,6 +62,14 @@ def actor_epsilon(epsilon: float, rank: int, cluster_size: int, per_actor: bool)
     if not per_actor or cluster_size <= 1:
         return epsilon
     return epsilon ** (1 + 7 * rank / (cluster_size - 1))
+
+
+def resets_due(cfg: TrainConfig, flights: int) -> int:
+    """The resets a run has made by `flights` training flights: one at each multiple of
+    `reset_every` before its last flight (none for 0)."""
+    if cfg.reset_every <= 0:
+        return 0
+    return min(flights, cfg.flights - 1) // cfg.reset_every
 
 
 def learning_rate(cfg: TrainConfig, flights: int) -> float:

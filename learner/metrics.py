@@ -20,6 +20,7 @@ _COUNTERS = (
     ("transitions_lost", "Transitions an actor sent that never arrived (sequence gaps)."),
     ("transitions_dropped", "Transitions received whose episode could not be rebuilt."),
     ("target_syncs", "Copies of the value network into the target network."),
+    ("resets", "Resets of the networks (reset_every)."),
 )
 _GAUGES = (
     ("replay_size", "Transitions in the replay buffer."),

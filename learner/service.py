@@ -39,7 +39,7 @@ from common.contracts import Closeable, Transport
 from common.protocol import checkpoint as ckpt
 from common.protocol import routes, wire
 from common.runtime import DirectoryLock, RateLimitedLog
-from common.schedule import ReplayRatio, cluster_epsilon, learning_rate
+from common.schedule import ReplayRatio, cluster_epsilon, learning_rate, resets_due
 from learner import state
 from learner.ledger import Ledger
 from learner.metrics import Metric, learner_metrics
@@ -296,8 +296,13 @@ class Learner:
                                                        self.cfg.transition_batch):
             self._log.warning("behind", "training is %d updates behind the replay ratio "
                               "(1 per %d env steps)", due, self.cfg.update_every)
+        flights = self.ledger.counters.flights
         if self.cfg.lr_end > 0:
-            self.trainer.set_lr(learning_rate(self.cfg, self.ledger.counters.flights))
+            self.trainer.set_lr(learning_rate(self.cfg, flights))
+        if self.trainer.resets < resets_due(self.cfg, flights):
+            self.trainer.reset()
+            log.info("reset %d of the networks at %d training flights (%d updates)",
+                     self.trainer.resets, flights, self.trainer.updates)
         batch, out = self.trainer.step(self._sample)
         if "td_errors" in out:  # prioritized replay: the batch's new priorities
             self.replay.update_priorities(batch.indices, out["td_errors"], batch.stamps)
@@ -365,7 +370,8 @@ class Learner:
         (what the stats and the metrics are made of)."""
         books, updates = self.ledger.snapshot(), self.trainer.updates
         return {**books, "updates": updates, "weights_version": self.weights.version,
-                "target_syncs": self.trainer.target_syncs, "replay_size": len(self.replay),
+                "target_syncs": self.trainer.target_syncs, "resets": self.trainer.resets,
+                "replay_size": len(self.replay),
                 "updates_behind": max(0, self.ratio.updates_due(books["trainable_steps"],
                                                                 updates)),
                 "epsilon": self.epsilon(), "loss": self.trainer.loss,

@@ -28,7 +28,7 @@ from learner.trainer import Trainer
 
 log = logging.getLogger("quadnav.learner")
 
-_TRAINER_COUNTS = ("updates", "target_syncs")
+_TRAINER_COUNTS = ("updates", "target_syncs", "resets")
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from common.config import TrainConfig
-from common.network import PRECISIONS, QNetwork, initialise, named_arrays
+from common.network import PRECISIONS, QNetwork, initialise, named_arrays, shrink_perturb
 from learner.augment import random_shift
 from learner.losses import NextQ, next_q_values, train_step
 from learner.replay import Batch, TorchBatch
@@ -114,7 +114,8 @@ class Trainer:
         if precision not in ("fp32", "bf16", "fp16"):
             raise ValueError(f"precision must be fp32, bf16 or fp16, not {precision!r}")
         self.precision = precision
-        torch.manual_seed(seed if cfg.init_seed < 0 else cfg.init_seed)  # the first weights
+        self._init_seed = seed if cfg.init_seed < 0 else cfg.init_seed
+        torch.manual_seed(self._init_seed)  # the first weights
         self._rng = np.random.default_rng([seed, 1])  # the augmentation's draws
         self.online = initialise(QNetwork.of(cfg), cfg.weight_init).to(self.device)
         self.target = QNetwork.of(cfg).to(self.device)
@@ -133,6 +134,7 @@ class Trainer:
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=precision == "fp16")
         self.updates = 0
         self.target_syncs = 0
+        self.resets = 0
         self.loss = math.nan
         self.q_mean = math.nan
         self.lock = threading.Lock()
@@ -254,6 +256,24 @@ class Trainer:
             self._target_version += 1
         return True
 
+    def reset(self) -> None:
+        """BBF's reset (`reset_every`): the value network shrinks and perturbs towards a fresh
+        draw (`common.network.shrink_perturb`), the target network (and the averaged policy)
+        takes its weights, and Adam's moments start over. The fresh draw is the run's own:
+        seeded by the networks' seed and the reset's number."""
+        seed = int(np.random.SeedSequence([self._init_seed, 2, self.resets]).generate_state(1)[0])
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            fresh = initialise(QNetwork.of(self.cfg), self.cfg.weight_init)
+        with self.lock, self._target_lock:
+            shrink_perturb(self.online, fresh)
+            self.target.load_state_dict(self.online.state_dict())
+            self._target_version += 1
+            if self.ema is not None:
+                self.ema.load_state_dict(self.online.state_dict())
+            self.optimizer.state.clear()
+            self.resets += 1
+
     def weights(self) -> dict[str, np.ndarray]:
         """The value network's tensors as the wire carries them (float32, OIHW convs)."""
         with self.lock:
@@ -269,7 +289,8 @@ class Trainer:
                     **({"ema": _copy(self.ema.state_dict())} if self.ema is not None else {}),
                     "optimizer": _copy(self.optimizer.state_dict()),
                     **({"scaler": self.scaler.state_dict()} if self.scaler.is_enabled() else {}),
-                    "updates": self.updates, "target_syncs": self.target_syncs}
+                    "updates": self.updates, "target_syncs": self.target_syncs,
+                    "resets": self.resets}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Raises `RuntimeError`, `ValueError` or `KeyError` when `state` does not fit."""
@@ -284,6 +305,7 @@ class Trainer:
                 self.scaler.load_state_dict(state["scaler"])
             self.updates = int(state.get("updates", 0))
             self.target_syncs = int(state.get("target_syncs", 0))
+            self.resets = int(state.get("resets", 0))
 
 
 class _Ready(NamedTuple):

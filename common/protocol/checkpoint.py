@@ -9,7 +9,7 @@ pickle of arbitrary objects ever runs.
 - `online`, `target`: state dicts of the value and target networks (`common.network.QNetwork`;
   the tensors of the wire's weights message); `optimizer`: Adam's;
 - `counters`: the learner's counters (env_steps, flights, updates, weights_version,
-  transitions_received, _lost, _dropped, messages_rejected, trainable_steps, target_syncs);
+  transitions_received, _lost, _dropped, messages_rejected, trainable_steps, target_syncs, resets);
   `actor_seq`: the next transition number expected from each actor (str id -> int);
 - `config`: the `TrainConfig` as a dict;
 - `replay` (optional): ``{"file": "replay/flights-NNNNNN.pt", "id": str}``, the replay buffer

@@ -94,6 +94,16 @@ def test_a_flight_state_cluster_trains_and_its_policy_flies_with_the_flight_stat
     assert len(flights) == 2
 
 
+def test_a_resetting_cluster_resets_once_before_its_last_flight_and_counts_it(tmp_path):
+    cfg = dataclasses.replace(load_config("smoke"), reset_every=3)  # of its 6 flights
+    learner, team, _ = run_cluster(tmp_path, cfg)
+    assert learner.finished and learner.trainer.resets == 1  # at 3; none at the last, 6
+    assert learner.stats()["resets"] == 1
+    last = ckpt.load_checkpoint(ckpt.list_checkpoints(tmp_path)[-1])
+    assert last["counters"]["resets"] == 1
+    assert all(a.stats.weights_version == learner.weights.version for a in team)
+
+
 def tensorboard_tags(log_dir) -> set[str]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 

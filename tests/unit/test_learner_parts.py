@@ -158,6 +158,50 @@ def test_a_policy_ema_moves_after_every_update_and_is_what_a_checkpoint_flies(cf
         dataclasses.replace(cfg, policy_ema=-0.1)
 
 
+def test_a_reset_shrinks_the_convolutions_draws_the_rest_anew_and_keeps_the_count(cfg, tmp_path):
+    """BBF's reset: each convolution's tensors go halfway to a fresh draw, the fully connected
+    layers take the fresh draw, the target takes the value network's weights, Adam starts
+    over; the count goes into the checkpoint and comes back on a resume."""
+    from common.network import QNetwork, shrink_perturb
+
+    net, fresh = QNetwork(), QNetwork()
+    old = {k: v.clone() for k, v in net.state_dict().items()}
+    shrink_perturb(net, fresh)
+    now, drawn = net.state_dict(), fresh.state_dict()
+    for name in ("conv1.weight", "conv2.bias", "conv3.weight"):
+        torch.testing.assert_close(now[name], 0.5 * old[name] + 0.5 * drawn[name])
+    for name in ("fc1.weight", "fc1.bias", "fc2.weight", "fc2.bias"):
+        assert torch.equal(now[name], drawn[name])
+
+    resetting = dataclasses.replace(cfg, reset_every=10, policy_ema=0.25)
+    trainer = Trainer(resetting, seed=0)
+    trainer.update(a_batch())
+    trained = {k: v.clone() for k, v in trainer.online.state_dict().items()}
+    assert trainer.optimizer.state
+    trainer.reset()
+    assert trainer.resets == 1 and not trainer.optimizer.state
+    online = trainer.online.state_dict()
+    assert not torch.equal(online["fc2.bias"], trained["fc2.bias"])
+    assert not torch.equal(online["conv1.weight"], trained["conv1.weight"])
+    for other in (trainer.target, trainer.ema):
+        assert all(torch.equal(v, online[k]) for k, v in other.state_dict().items())
+    # the same run draws the same reset; another seed another one
+    again = Trainer(resetting, seed=0)
+    again.update(a_batch())
+    again.reset()
+    assert torch.equal(again.online.state_dict()["fc2.bias"], online["fc2.bias"])
+    other_seed = Trainer(resetting, seed=1)
+    other_seed.reset()
+    assert not torch.equal(other_seed.online.state_dict()["fc2.bias"], online["fc2.bias"])
+    assert np.isfinite(trainer.update(a_batch())["loss"])  # Adam starts over
+    state.save(tmp_path, 10, trainer, Ledger(cfg.checkpoint_every), 2, resetting)
+    resumed = Trainer(resetting, seed=0)
+    state.restore(tmp_path, resumed, Ledger(cfg.checkpoint_every))
+    assert resumed.resets == 1
+    with pytest.raises(ValueError, match="reset_every"):
+        dataclasses.replace(cfg, reset_every=-1)
+
+
 def test_a_checkpoint_trained_with_a_navigator_climb_flies_with_it(cfg, tmp_path):
     from evaluator.evaluate import EvalOptions
     from evaluator.policy import from_checkpoint

@@ -14,6 +14,7 @@ from common.schedule import (
     actor_epsilon,
     cluster_epsilon,
     learning_rate,
+    resets_due,
 )
 from learner.trainer import Trainer
 
@@ -37,6 +38,15 @@ def test_random_warmup_explores_fully_until_learning_starts_then_follows_the_sch
     # every rank explores fully during the warm-up, Ape-X's ranks apart after it
     assert {actor_epsilon(cluster_epsilon(on, 0), r, 4, per_actor=True) for r in range(4)} == {1.0}
     assert actor_epsilon(cluster_epsilon(on, 500), 3, 4, per_actor=True) < 0.01
+
+
+def test_resets_fall_at_each_multiple_of_reset_every_before_the_last_flight():
+    cfg = dataclasses.replace(load_config("improved"), flights=300)
+    assert [resets_due(cfg, f) for f in (0, 150, 299, 300)] == [0, 0, 0, 0]
+    every_150 = dataclasses.replace(cfg, reset_every=150)
+    assert [resets_due(every_150, f) for f in (0, 149, 150, 299, 300, 400)] == [0, 0, 1, 1, 1, 1]
+    every_100 = dataclasses.replace(cfg, reset_every=100)
+    assert [resets_due(every_100, f) for f in (99, 100, 199, 200, 300)] == [0, 1, 1, 2, 2]
 
 
 def test_learning_rate_constant_or_linear_over_the_flights():
