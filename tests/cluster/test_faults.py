@@ -233,8 +233,10 @@ def test_actor_killed_learner_trains_on_and_restarted_actor_rejoins(processes, t
 
 def test_learner_killed_repeatedly_resumes_and_checkpoints_stay_readable(processes, tmp_path):
     """kill -9 the learner 10 times at random moments while it checkpoints after every flight;
-    each --resume continues from the last checkpoint; the actors carry on without restart."""
-    c = Cluster(processes, tmp_path, checkpoint_every=1, keep_checkpoints=0)
+    each --resume continues from the last checkpoint; the actors carry on without restart.
+    The latest 12 checkpoints are kept (all of them would be about 1 GB), so the deletion of
+    older ones is killed into as well."""
+    c = Cluster(processes, tmp_path, checkpoint_every=1, keep_checkpoints=12)
     wait_for(lambda: len(ckpt.list_checkpoints(c.run_dir)) >= 2, 120, "the first checkpoints")
     rng = random.Random(0)
     before = None
