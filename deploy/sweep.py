@@ -144,11 +144,11 @@ def _seeds(text: str) -> list[int]:
 
 
 def seed_dir(spec: SweepSpec, seed: int) -> Path:
-    return spec.out / f"seed-{seed}"
+    return compare.seed_dir(spec.out, seed)
 
 
 def eval_dir(spec: SweepSpec, seed: int, split: str) -> Path:
-    return seed_dir(spec, seed) / f"eval-{split}"
+    return compare.eval_dir(spec.out, seed, split)
 
 
 def validation_dir(spec: SweepSpec, seed: int, split: str) -> Path:
@@ -335,7 +335,7 @@ def markdown(summary: dict[str, Any]) -> str:
     for r in summary["seeds"]:
         minutes, seconds = divmod(round(r["train_s"]), 60)
         rows.append((str(r["seed"]), f"{minutes} min {seconds:02d} s", str(r["flights"]),
-                     Path(r.get("tested", r["checkpoint"])).name,
+                     compare.tested_name(r),
                      f"{r['env_steps']:,}", f"{r['updates']:,}",
                      *(f"{r[s]['collision_rate'] * 100:.1f}" for s in splits),
                      *(f"{r[s]['success_rate'] * 100:.1f}" for s in splits)))

@@ -58,13 +58,29 @@ def _labelled(text: str) -> tuple[str, Path]:
     return label, Path(path)
 
 
+def seed_dir(sweep: Path, seed: int) -> Path:
+    """Where a `quadnav sweep` directory keeps seed `seed`'s run: SWEEP/seed-N."""
+    return sweep / f"seed-{seed}"
+
+
+def eval_dir(sweep: Path, seed: int, split: str) -> Path:
+    """Where it keeps that seed's test flights on `split`: SWEEP/seed-N/eval-SPLIT."""
+    return seed_dir(sweep, seed) / f"eval-{split}"
+
+
+def tested_name(record: dict[str, Any]) -> str:
+    """The file name of the checkpoint a sweep's seed record tested: the one its selection
+    chose (`tested`), else its last."""
+    return Path(record.get("tested", record["checkpoint"])).name
+
+
 def run_dirs(path: Path, split: str = "test") -> list[Path]:
     """The evaluator output directories `path` stands for: itself, or, for a sweep's
     directory, each seed's evaluation on `split` (in seed order)."""
     if (path / "report.json").is_file():
         return [path]
-    seeds = [d for d in path.glob(f"seed-*/eval-{split}") if d.parent.name[5:].isdigit()]
-    return sorted(seeds, key=lambda d: int(d.parent.name[5:])) or [path]
+    seeds = sorted(int(d.name[5:]) for d in path.glob("seed-*") if d.name[5:].isdigit())
+    return [eval_dir(path, s, split) for s in seeds if eval_dir(path, s, split).is_dir()] or [path]
 
 
 def tested_runs(sweep: Path, split: str = "test") -> list[list[Evaluation]]:
@@ -76,8 +92,7 @@ def tested_runs(sweep: Path, split: str = "test") -> list[list[Evaluation]]:
         raise ValueError(f"{sweep}: not a finished sweep's directory ({e})") from None
     runs = []
     for record in records:
-        name = Path(record.get("tested", record["checkpoint"])).name
-        out = sweep / f"seed-{record['seed']}" / f"eval-{split}"
+        name, out = tested_name(record), eval_dir(sweep, record["seed"], split)
         flown = [e for e in load_evaluations(out) if Path(e.checkpoint).name == name]
         if not flown:
             raise ValueError(f"{out}: no evaluation of {name}, the checkpoint the sweep tested")
