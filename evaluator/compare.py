@@ -80,7 +80,7 @@ def run_dirs(path: Path, split: str = "test") -> list[Path]:
     if (path / "report.json").is_file():
         return [path]
     seeds = sorted(int(d.name[5:]) for d in path.glob("seed-*") if d.name[5:].isdigit())
-    return [eval_dir(path, s, split) for s in seeds if eval_dir(path, s, split).is_dir()] or [path]
+    return [d for s in seeds if (d := eval_dir(path, s, split)).is_dir()] or [path]
 
 
 def tested_runs(sweep: Path, split: str = "test") -> list[list[Evaluation]]:
