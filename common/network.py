@@ -164,6 +164,24 @@ class QNetwork(nn.Module):
                    layer_norm="norm.weight" in tensors)
 
 
+
+class QEnsemble(nn.Module):
+    """Several Q-networks acting as one: Q(s, .) is the mean of theirs (e.g. a run's last few
+    checkpoints, so that the greedy action does not hang on where the last update left one
+    network). They must all take the flight state, or none."""
+
+    def __init__(self, members: list[QNetwork]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("an ensemble needs at least one network")
+        if len({m.flight_state for m in members}) > 1:
+            raise ValueError("an ensemble's networks must all take the flight state, or none")
+        self.members = nn.ModuleList(members)
+
+    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        return torch.stack([m(x, state) for m in self.members]).mean(dim=0)
+
+
 def takes_flight_state(tensors: Mapping[str, Any]) -> bool:
     """Whether these named tensors' first FC layer takes more than the 1600 features."""
     fc1 = tensors.get("fc1.weight")

@@ -12,7 +12,10 @@ a band (`evaluator.intervals`); a figure draws only the checkpoints every run of
 (a run's extra final checkpoint, a flight past the others', is in the table alone).
 `--baseline LABEL=DIR` adds a horizontal line. With several labels, a second table gives
 each label's mean collision and success rates minus the first label's, with the 95 %
-bootstrap interval of the difference (each label's runs resampled apart).
+bootstrap interval of the difference (each label's runs resampled apart). With `--paired`,
+the i-th run of every label is the same training run (e.g. one seed's final checkpoint and
+an ensemble of its last few, `evaluator --ensemble`): the difference is then the mean of the
+per-run differences, pairs resampled together, so the spread between runs cancels.
 With `--tested`, a sweep directory's runs are the checkpoints its sweep tested, one point
 each: every seed its `sweep.json` names, with the checkpoint `--select` chose for it (or its
 final one), at its run's training flights. Sweeps of one flight budget then compare whichever
@@ -38,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from common.sim.scene import SPLITS
-from evaluator.intervals import bootstrap, bootstrap_difference
+from evaluator.intervals import bootstrap, bootstrap_difference, bootstrap_paired_difference
 from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
 from evaluator.report import load_evaluations, markdown_table
 
@@ -182,17 +185,23 @@ def comparison_table(series: Series, baselines: Series) -> str:
     return "\n".join(markdown_table(COLUMNS, rows))
 
 
-def difference_table(series: Series) -> str:
+def difference_table(series: Series, paired: bool = False) -> str:
     """Each label after the first, minus the first: the difference of the mean collision and
-    success rates over runs, at each training-flights point both have every run of."""
+    success rates over runs, at each training-flights point both have every run of; with
+    `paired`, the i-th runs of the two labels are one training run (`ValueError` unless the
+    labels have as many runs)."""
     keys = ("collision_rate", "success_rate")
     (first, reference), *others = series.items()
     theirs = {k: by_flights(reference, k, complete=True) for k in keys}
+    difference = bootstrap_paired_difference if paired else bootstrap_difference
     rows = []
     for label, runs in others:
+        if paired and len(runs) != len(reference):
+            raise ValueError(f"--paired: {label} has {len(runs)} runs, {first} "
+                             f"{len(reference)}; the i-th runs must be one training run")
         ours = {k: by_flights(runs, k, complete=True) for k in keys}
         rows += [(f"{label} − {first}", str(flights),
-                  *(bootstrap_difference(ours[k][flights], theirs[k][flights]).format(
+                  *(difference(ours[k][flights], theirs[k][flights]).format(
                       100.0, "+.1f") for k in keys))
                  for flights in ours[keys[0]] if flights in theirs[keys[0]]]
     return "\n".join(markdown_table(("difference", "flights trained", "collision points",
@@ -300,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="each --run is a sweep directory: compare the checkpoint its "
                              "sweep tested for each seed (chosen by --select, or the final "
                              "one), at the run's training flights")
+    parser.add_argument("--paired", action="store_true",
+                        help="the i-th run of every label is the same training run (given "
+                             "in the same order): differences are of paired runs")
     parser.add_argument("--out", type=Path, default=Path("."), help="where the PNGs go")
     args = parser.parse_args(argv)
     try:
@@ -309,10 +321,15 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as e:
         print(f"compare: error: {e}", file=sys.stderr)
         return 2
+    try:
+        differences = difference_table(series, args.paired) if len(series) > 1 else ""
+    except ValueError as e:
+        print(f"compare: error: {e}", file=sys.stderr)
+        return 2
     print(comparison_table(series, baselines))
-    if len(series) > 1:
+    if differences:
         print()
-        print(difference_table(series))
+        print(differences)
     try:
         written = plot(series, baselines, protocol, args.out)
     except (OSError, ValueError) as e:

@@ -82,6 +82,17 @@ def bootstrap_difference(a: Sequence[float], b: Sequence[float], *, seed: int = 
     return Interval(float(x.mean() - y.mean()), float(low), float(high), int(x.size + y.size))
 
 
+def bootstrap_paired_difference(a: Sequence[float], b: Sequence[float], *, seed: int = 0,
+                                resamples: int = RESAMPLES) -> Interval:
+    """mean(a − b) with its 95 % percentile-bootstrap interval, each pair (a[i], b[i])
+    resampled together: two policies taken from the same runs (a seed's last checkpoint and
+    an ensemble of its last few, say), whose run-to-run spread then cancels."""
+    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"paired runs must match one to one, got {x.size} and {y.size}")
+    return bootstrap(x - y, seed=seed, resamples=resamples)
+
+
 def median_index(values: Sequence[float]) -> int:
     """Index of the median run (the lower of the two middle ones for an even count; ties
     go to the earlier run)."""

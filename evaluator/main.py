@@ -2,15 +2,18 @@
 
     evaluator --ckpt RUN_DIR/checkpoints/flights-000100.pt   # one checkpoint
     evaluator --ckpt RUN_DIR                                 # all of RUN_DIR's checkpoints
+    evaluator --ckpt RUN_DIR/checkpoints/flights-000300.pt --ensemble 4  # it and the 3 before
     evaluator --baseline navigator                           # or: untrained
     evaluator --follow --run-dir RUN_DIR --connect tcp/LEARNER:7447
     evaluator --policy-service tcp/127.0.0.1:7447            # actions from quadnav serve
 
 Each checkpoint flies --flights test flights (paper §IV-A: 1000) on places never used in
 training, greedy (ε = 0), with the camera, step limit and navigator climb it was trained
-with. Writes report.json (with why flights failed: what collisions hit, where timeouts
-ended), report.md, fig3_collision.png and fig4_reward_per_step.png to --out (default
-RUN_DIR/eval; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
+with. With --ensemble K, each checkpoint flies together with the K-1 before it in its run,
+as one network: the argmax of the mean of their Q-values. Writes report.json (with why
+flights failed: what collisions hit, where timeouts ended), report.md, fig3_collision.png
+and fig4_reward_per_step.png to --out (default RUN_DIR/eval, RUN_DIR/eval-ensembleK for an
+ensemble; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
 baseline; ./eval/policy-service for a service) and prints a table. A missing, corrupt or
 mismatched checkpoint exits 2 with one line.
 """
@@ -33,7 +36,7 @@ from common.spec import CAMERA_MODES, MAX_STEPS, check_sensor
 from evaluator import report
 from evaluator.evaluate import EvalOptions, evaluate
 from evaluator.metrics import Evaluation
-from evaluator.policy import BASELINES, baseline, from_checkpoint, from_service
+from evaluator.policy import BASELINES, baseline, ensemble, from_checkpoint, from_service
 from evaluator.protocol import EvaluationInterrupted
 
 log = logging.getLogger("quadnav.evaluator")
@@ -53,6 +56,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                       help="fly with every action from the policy service (quadnav serve) at "
                            "this Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--run-dir", type=Path, metavar="DIR", help="the run to --follow")
+    parser.add_argument("--ensemble", type=cli.positive_int, default=1, metavar="K",
+                        help="with --ckpt: fly each checkpoint with the K-1 before it in its "
+                             "run as one network, the mean of their Q-values (a run "
+                             "directory: each checkpoint that has K-1 before it; default 1: "
+                             "each alone)")
     parser.add_argument("--flights", type=cli.positive_int, default=1000,
                         help="test flights per checkpoint (default 1000, paper §IV-A)")
     parser.add_argument("--workers", type=cli.positive_int, default=len(os.sched_getaffinity(0)),
@@ -92,6 +100,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--follow needs --run-dir DIR")
     if args.run_dir is not None and not args.follow:
         parser.error("--run-dir goes with --follow (to evaluate a run once: --ckpt DIR)")
+    if args.ensemble > 1 and args.ckpt is None:
+        parser.error("--ensemble goes with --ckpt")
     if args.poll_interval <= 0:
         parser.error("--poll-interval must be > 0")
     try:
@@ -110,7 +120,8 @@ def default_out(args: argparse.Namespace) -> Path:
                       f"-eps{args.epsilon:g}" if args.epsilon > 0 else "",
                       f"-noise{args.depth_noise:g}" if args.depth_noise > 0 else "",
                       f"-dropout{args.dropout:g}" if args.dropout > 0 else "",
-                      f"-{Path(args.scene).stem}" if args.scene else ""])
+                      f"-{Path(args.scene).stem}" if args.scene else "",
+                      f"-ensemble{args.ensemble}" if args.ensemble > 1 else ""])
     if args.baseline:
         return Path("eval") / f"baseline-{args.baseline}{suffix}"
     if args.policy_service:
@@ -134,6 +145,30 @@ def checkpoint_files(path: Path) -> list[Path]:
         raise cli.UserError(f"no checkpoints in {path} (looked for "
                             f"{checkpoint_dir(_run_dir_of(path))}/flights-*.pt)")
     return found
+
+
+def ensemble_files(path: Path, k: int) -> list[list[Path]]:
+    """The checkpoints each policy of `--ckpt path --ensemble k` is made of: the checkpoint
+    file `path` and the k-1 before it in its run, or, for a run directory, every checkpoint
+    that has k-1 before it, each with them (k = 1: each checkpoint alone)."""
+    if k == 1:
+        return [[p] for p in checkpoint_files(path)]
+    run = _run_dir_of(path)
+    if run is None:
+        raise cli.UserError(f"--ensemble: {path} is not in a run's checkpoints folder, so it "
+                            "has no checkpoints before it")
+    found = checkpoint_files(run)
+    if path.is_dir():
+        last = list(range(k - 1, len(found)))
+    else:
+        names = [p.name for p in found]
+        if path.name not in names:
+            raise cli.UserError(f"no checkpoint {path}")
+        last = [i for i in [names.index(path.name)] if i >= k - 1]
+    if not last:
+        raise cli.UserError(f"--ensemble {k}: {run} has no checkpoint with {k - 1} before it "
+                            f"({len(found)} checkpoints in all)")
+    return [found[i - k + 1:i + 1] for i in last]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -171,9 +206,11 @@ def main(argv: list[str] | None = None) -> None:
             except (ConnectionError, ValueError) as e:
                 raise cli.UserError(str(e)) from None
         else:
+            groups = ensemble_files(args.ckpt, args.ensemble)
             try:  # every checkpoint checked before hours of flights are spent on the first
-                policies = [from_checkpoint(p) for p in checkpoint_files(args.ckpt)]
-            except CheckpointError as e:
+                loaded = {p: from_checkpoint(p) for group in groups for p in group}
+                policies = [ensemble([loaded[p] for p in group]) for group in groups]
+            except (CheckpointError, ValueError) as e:
                 raise cli.UserError(str(e)) from None
         _make_folder(out)  # only now: a refused checkpoint leaves nothing behind
         evaluations: list[Evaluation] = []

@@ -7,6 +7,10 @@ would trip on later -- readable file, a state dict that fits `QNetwork` exactly,
 weights, a sane camera and step limit -- so a bad file fails once, up front, with one line
 naming it, instead of as a traceback from a worker.
 
+An ensemble (`ensemble`) is several checkpoints of one run flying as one network: each action
+is the argmax of the mean of their Q-values (`common.network.QEnsemble`); it keeps the last
+checkpoint's name, with ``#ensemble-K``, and its training counts.
+
 Baselines (docs/design.md §4): `navigator` takes action 12 ("go forward": DQN turn 0, level)
 at every step, i.e. the navigator alone; `untrained` is a freshly initialised `QNetwork`
 (seeded, so every worker and every run flies the same untrained network).
@@ -14,14 +18,22 @@ at every step, i.e. the navigator alone; `untrained` is a freshly initialised `Q
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 import torch
+from torch import nn
 
-from common.network import QNetwork, greedy_actions, load_named_arrays, named_arrays
+from common.network import (
+    QEnsemble,
+    QNetwork,
+    greedy_actions,
+    load_named_arrays,
+    named_arrays,
+    takes_flight_state,
+)
 from common.protocol import routes
 from common.protocol.checkpoint import load_policy
 from common.spec import DEFAULT_CAMERA, FORWARD, MAX_STEPS
@@ -51,14 +63,21 @@ class Policy:
     """The Zenoh endpoint of a policy service (`quadnav serve`) that chooses the actions."""
     namespace: str = routes.DEFAULT_NAMESPACE
     """The service's namespace."""
+    ensemble_with: tuple[dict[str, np.ndarray], ...] = ()
+    """Further networks whose Q-values are averaged with `weights`'s (`ensemble`); empty:
+    `weights` alone."""
 
-    def network(self) -> QNetwork | None:
-        """A `QNetwork` in eval mode holding the weights; None without weights."""
+    def network(self) -> nn.Module | None:
+        """A `QNetwork` (a `QEnsemble` of them for an ensemble) in eval mode holding the
+        weights; None without weights."""
         if self.weights is None:
             return None
-        model = QNetwork.like(self.weights).eval()
-        load_named_arrays(model, self.weights)
-        return model
+        nets = []
+        for weights in (*self.ensemble_with, self.weights):
+            net = QNetwork.like(weights).eval()
+            load_named_arrays(net, weights)
+            nets.append(net)
+        return nets[0] if len(nets) == 1 else QEnsemble(nets).eval()
 
     def pilot(self, device: str = "cpu") -> Pilot:
         """What chooses the actions, in this process; a network computes on `device`."""
@@ -96,7 +115,8 @@ class NavigatorPilot:
 class NetworkPilot:
     """The network's greedy action (paper §III-C)."""
 
-    model: QNetwork
+    model: nn.Module
+    """A `QNetwork` or a `QEnsemble`."""
 
     def act(self, obs: np.ndarray, navigator_turn_deg: float, flight_state: np.ndarray,
             new_flight: bool) -> int:
@@ -144,3 +164,27 @@ def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Po
                   max_steps=card["max_steps"], weights_version=card["weights_version"],
                   navigator_climb=float(card.get("navigator_climb_m_s", 0.0)),
                   service=endpoint, namespace=namespace)
+
+
+def ensemble(policies: list[Policy]) -> Policy:
+    """`policies` (checkpoints in training order) flying as one: the mean of their Q-values
+    (`common.network.QEnsemble`), with the last one's name (plus ``#ensemble-K``), counts and
+    training settings. `ValueError` if they were not trained to fly alike (camera, step
+    limit, navigator climb, the flight state) or one is not a network."""
+    if not policies:
+        raise ValueError("an ensemble needs at least one checkpoint")
+    if len(policies) == 1:
+        return policies[0]
+    for p in policies:
+        if p.weights is None or p.service is not None:
+            raise ValueError(f"{p.name}: only checkpoints can be in an ensemble")
+    last = policies[-1]
+    ours = (last.camera, last.max_steps, last.navigator_climb, takes_flight_state(last.weights))
+    for p in policies:
+        theirs = (p.camera, p.max_steps, p.navigator_climb, takes_flight_state(p.weights))
+        if theirs != ours:
+            raise ValueError(f"{p.name} was trained with camera, step limit, navigator climb "
+                             f"and flight state {theirs}, {last.name} with {ours}: they cannot "
+                             "fly as one")
+    return replace(last, name=f"{last.name}#ensemble-{len(policies)}",
+                   ensemble_with=tuple(p.weights for p in policies[:-1]))

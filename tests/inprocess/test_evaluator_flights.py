@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import json
 import threading
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 from support.evaluations import REPORT_KEYS, bad_checkpoints
 
-from common.protocol.checkpoint import CheckpointError
+from common.cli import UserError
+from common.protocol.checkpoint import CheckpointError, list_checkpoints
 from evaluator import main as cli_main
-from evaluator.policy import baseline, from_checkpoint
+from evaluator.policy import baseline, ensemble, from_checkpoint
 from evaluator.protocol import (
     EvaluationInterrupted,
     FlightSettings,
@@ -149,3 +151,37 @@ def test_baseline_report(tmp_path):
     assert data["max_steps"] == 150 and data["camera"] == "fast"
     assert sum(data["collision_by_hit"].values()) == pytest.approx(data["collision_rate"])
     assert "Why flights failed" in (tmp_path / "report.md").read_text()
+
+
+def test_an_ensemble_is_a_checkpoint_and_those_before_it_flying_as_one(smoke_run_dir,
+                                                                        tmp_path):
+    first, last = list_checkpoints(smoke_run_dir)[-2:]
+    assert cli_main.ensemble_files(last, 2) == [[first, last]]
+    assert cli_main.ensemble_files(smoke_run_dir, 2)[-1] == [first, last]
+    assert cli_main.ensemble_files(last, 1) == [[last]]
+    too_few = len(list_checkpoints(smoke_run_dir)) + 1
+    for path, k in [(smoke_run_dir, too_few), (tmp_path / "x.pt", 2),
+                    (smoke_run_dir / "checkpoints" / "flights-999999.pt", 2)]:
+        with pytest.raises(UserError):
+            cli_main.ensemble_files(path, k)
+
+    a, b = from_checkpoint(first), from_checkpoint(last)
+    both = ensemble([a, b])
+    assert both.name == f"{b.name}#ensemble-2"
+    assert (both.flights_trained, both.weights_version) == (b.flights_trained, b.weights_version)
+    x = torch.rand(3, 4, 80, 80)
+    with torch.no_grad():
+        torch.testing.assert_close(both.network()(x), (a.network()(x) + b.network()(x)) / 2)
+    with pytest.raises(ValueError, match="cannot fly as one"):
+        ensemble([replace(a, camera="default"), b])
+    for members in ([baseline("navigator"), b], [b, baseline("navigator")]):
+        with pytest.raises(ValueError, match="only checkpoints"):
+            ensemble(members)
+
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main.main(["--ckpt", str(last), "--ensemble", "2", "--flights", "3", "--workers",
+                       "1", "--out", str(tmp_path / "out"), "--no-progress"])
+    assert exit_info.value.code == 0
+    data = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert data["checkpoint"] == both.name and data["flights"] == 3
+    assert data["flights_trained"] == b.flights_trained and data["camera"] == "fast"

@@ -97,6 +97,25 @@ def test_a_sweep_directory_is_its_seeds_and_labels_are_compared_with_the_first(t
     assert "| other − sweep | 300 | -15.0 [-25.0, -5.0] |" in out
 
 
+def test_paired_runs_are_compared_run_by_run(tmp_path, capsys):
+    args = []
+    for seed, rate in enumerate((0.05, 0.40, 0.20)):
+        write_report(tmp_path / f"final-{seed}", [evaluation(300, rate)])
+        write_report(tmp_path / f"ensemble-{seed}", [evaluation(300, rate - 0.02)])
+        args += ["--run", f"final={tmp_path / f'final-{seed}'}"]
+    ensembles = [f"ensemble={tmp_path / f'ensemble-{s}'}" for s in range(3)]
+    out = tmp_path / "fig"
+    assert compare.main([*args, *(a for e in ensembles for a in ("--run", e)), "--paired",
+                         "--out", str(out)]) == 0
+    assert "| ensemble − final | 300 | -2.0 [-2.0, -2.0] |" in capsys.readouterr().out
+    # unpaired, the same runs give an interval as wide as the runs are apart
+    assert compare.main([*args, *(a for e in ensembles for a in ("--run", e)),
+                         "--out", str(out)]) == 0
+    assert "| ensemble − final | 300 | -2.0 [-2.0, -2.0] |" not in capsys.readouterr().out
+    assert compare.main([*args, "--run", ensembles[0], "--paired", "--out", str(out)]) == 2
+    assert "--paired: ensemble has 1 runs, final 3" in capsys.readouterr().err
+
+
 def test_tested_compares_the_checkpoint_each_seed_of_a_sweep_was_tested_with(tmp_path, capsys):
     """`--select` chose 200 for seed 0; seed 1 was tested at its final 300: both are the
     sweep's 300-flight runs, against a sweep of final checkpoints."""

@@ -73,7 +73,9 @@ def test_flight_seeds_depend_on_seed_and_index_only():
                                   ["--seed", "-1", "--baseline", "navigator"],
                                   ["--baseline", "random"], ["--follow"], [],
                                   ["--ckpt", "x", "--baseline", "navigator"],
-                                  ["--ckpt", "x", "--run-dir", "y"]])
+                                  ["--ckpt", "x", "--run-dir", "y"],
+                                  ["--baseline", "navigator", "--ensemble", "2"],
+                                  ["--ckpt", "x", "--ensemble", "0"]])
 def test_bad_flags_exit_2(argv):
     with pytest.raises(SystemExit) as exit_info:
         cli_main.parse_args(argv)
@@ -89,6 +91,7 @@ def test_default_out_dirs(tmp_path):
     ckpt = str(run / "checkpoints" / "flights-000100.pt")
     assert out(cli_main.parse_args(["--ckpt", ckpt])) == run / "eval"
     assert out(cli_main.parse_args(["--ckpt", ckpt, "--epsilon", "0.001"])) == run / "eval-eps0.001"
+    assert out(cli_main.parse_args(["--ckpt", ckpt, "--ensemble", "4"])) == run / "eval-ensemble4"
     assert out(cli_main.parse_args(["--ckpt", "x.pt"])).as_posix() == "eval"
     assert out(cli_main.parse_args(["--baseline", "navigator"])).as_posix() == \
         "eval/baseline-navigator"

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluator.intervals import Interval, bootstrap, bootstrap_difference, iqm, median_index
+from evaluator.intervals import (
+    Interval,
+    bootstrap,
+    bootstrap_difference,
+    bootstrap_paired_difference,
+    iqm,
+    median_index,
+)
 
 
 def test_iqm_is_the_mean_of_the_middle_half() -> None:
@@ -54,3 +61,14 @@ def test_bootstrap_difference_resamples_each_configuration_apart():
     assert spread.value == pytest.approx(0.0) and spread.low == -0.5 and spread.high == 0.5
     with pytest.raises(ValueError):
         bootstrap_difference([], [0.1])
+
+
+def test_a_paired_difference_cancels_the_spread_between_runs():
+    runs = [0.02, 0.30, 0.10, 0.50]
+    better = [r - 0.01 for r in runs]  # each run 1 point lower
+    paired = bootstrap_paired_difference(better, runs)
+    assert (paired.value, paired.low, paired.high) == pytest.approx((-0.01, -0.01, -0.01))
+    apart = bootstrap_difference(better, runs)
+    assert apart.low < -0.1 and apart.high > 0.1  # the same numbers, taken as unpaired
+    with pytest.raises(ValueError, match="one to one"):
+        bootstrap_paired_difference([0.1, 0.2], [0.1])

@@ -11,6 +11,7 @@ import torch
 from common.network import (
     FLAT_FEATURES,
     NUM_ACTIONS,
+    QEnsemble,
     QNetwork,
     greedy_actions,
     load_named_arrays,
@@ -253,3 +254,26 @@ def test_the_layer_norm_normalises_fc1_before_its_relu_and_travels_with_the_tens
     other = QNetwork.like(arrays)
     load_named_arrays(other, arrays)
     assert torch.equal(other(x), net(x))
+
+
+def test_an_ensemble_acts_on_the_mean_of_its_networks_q_values() -> None:
+    torch.manual_seed(0)
+    a, b = QNetwork().eval(), QNetwork().eval()
+    x = torch.rand(5, 4, 80, 80)
+    with torch.no_grad():
+        torch.testing.assert_close(QEnsemble([a]).eval()(x), a(x))
+        both = QEnsemble([a, b]).eval()(x)
+        torch.testing.assert_close(both, (a(x) + b(x)) / 2)
+    obs = (np.random.default_rng(0).random((5, 4, 80, 80)) * 255).astype(np.uint8)
+    np.testing.assert_array_equal(greedy_actions(QEnsemble([a, b]), obs),
+                                  greedy_actions_of_mean(a, b, obs))
+    with pytest.raises(ValueError, match="flight state"):
+        QEnsemble([a, QNetwork(flight_state=True)])
+    with pytest.raises(ValueError, match="at least one"):
+        QEnsemble([])
+
+
+def greedy_actions_of_mean(a: QNetwork, b: QNetwork, obs: np.ndarray) -> np.ndarray:
+    with torch.no_grad():
+        x = torch.from_numpy(obs)
+        return ((a(x) + b(x)) / 2).argmax(dim=1).numpy()
