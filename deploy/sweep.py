@@ -21,6 +21,10 @@ A seed's replay buffer (about 390 MB for `improved`) is deleted once its trainin
 recorded: the sweep never trains a finished seed again. `--keep-replay` keeps it, to train
 that run further with `quadnav up --resume`.
 
+With `--ensemble K`, each seed's final checkpoint is tested together with the K-1 before it,
+as one network (`evaluator --ensemble`: the argmax of the mean of their Q-values); a
+configuration with a short `checkpoint_every` makes them the run's last few flights.
+
 With `--curves`, every checkpoint written each `checkpoint_every` flights is tested too, on
 the first split (the paper's protocol: Fig. 3 and Fig. 4 over training), and the sweep draws
 them with their mean and 95 % bootstrap band over the seeds (`evaluator.compare`):
@@ -80,6 +84,8 @@ class SweepSpec:
     """Test every periodic checkpoint on the first split too, and draw the curves."""
     keep_replay: bool = False
     """Keep each seed's replay buffer after its training (by default it is deleted)."""
+    ensemble: int = 1
+    """Test each seed's final checkpoint with the `ensemble` - 1 before it as one network."""
 
     @cached_property
     def cfg(self) -> TrainConfig:
@@ -117,6 +123,9 @@ def add_sweep_args(parser: argparse.ArgumentParser) -> None:
                         dest="select_splits",
                         help="a training split the --select flights fly on (repeatable; "
                              "default train)")
+    parser.add_argument("--ensemble", type=positive_int, default=1, metavar="K",
+                        help="test each seed's final checkpoint with the K-1 before it as one "
+                             "network, the mean of their Q-values (default 1: alone)")
     parser.add_argument("--curves", action="store_true",
                         help="also test every checkpoint written each checkpoint_every "
                              "flights on the first split, and draw the curves over training "
@@ -219,9 +228,17 @@ def _differences(was: dict[str, Any], now: dict[str, Any]) -> str:
 
 
 def test(spec: SweepSpec, seed: int, checkpoint: Path, split: str) -> Evaluation:
-    """The checkpoint's evaluation on `split` (flown unless it is there already)."""
+    """The checkpoint's evaluation on `split`, with the ones before it for an ensemble
+    (flown unless it is there already)."""
     return _evaluation(spec, seed, checkpoint, eval_dir(spec, seed, split), split,
-                       spec.flights, 0)
+                       spec.flights, 0, spec.ensemble)
+
+
+def tested_as(checkpoint: Path, ensemble: int) -> Path:
+    """How the evaluator names `checkpoint` flown with the `ensemble` - 1 before it
+    (`evaluator.policy.ensemble`): itself, or ``NAME#ensemble-K``."""
+    return checkpoint if ensemble == 1 else checkpoint.with_name(
+        f"{checkpoint.name}#ensemble-{ensemble}")
 
 
 def select(spec: SweepSpec, seed: int, record: dict[str, Any]) -> tuple[Path, list[Evaluation]]:
@@ -253,15 +270,18 @@ def curve(spec: SweepSpec, seed: int) -> list[Evaluation]:
 
 
 def _evaluation(spec: SweepSpec, seed: int, checkpoint: Path, out: Path, split: str,
-                flights: int, flight_seed: int) -> Evaluation:
+                flights: int, flight_seed: int, ensemble: int = 1) -> Evaluation:
     # `out` holds the evaluations of this seed's checkpoints only, so the file name names one
     # (the path they were flown from may be another, if the sweep has moved since)
+    name = tested_as(checkpoint, ensemble).name
+
     def flown() -> list[Evaluation]:
-        return [e for e in load_evaluations(out) if Path(e.checkpoint).name == checkpoint.name]
+        return [e for e in load_evaluations(out) if Path(e.checkpoint).name == name]
 
     found = flown()
     if not found:
         subprocess.run([sys.executable, "-m", "evaluator.main", "--ckpt", str(checkpoint),
+                        "--ensemble", str(ensemble),
                         "--flights", str(flights), "--workers", str(spec.workers),
                         "--split", split, "--seed", str(flight_seed), "--out", str(out)],
                        check=True)
@@ -299,7 +319,8 @@ def summarise(spec: SweepSpec, records: list[dict[str, Any]],
         "median_rule": f"median collision rate on the {first} split",
         "selection": (f"the most successes in {spec.select} validation flights on "
                       f"{_splits(spec.select_splits)}" if spec.select
-                      else "the final checkpoint"),
+                      else f"the final checkpoint with the {spec.ensemble - 1} before it, as "
+                      "one network" if spec.ensemble > 1 else "the final checkpoint"),
         **({"curves": _curve_figures(first, curves)} if curves else {}),
     }
 
@@ -376,6 +397,9 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
         print(f"sweep: seed {seed} ({n}/{len(spec.seeds)})", flush=True)
         record = train(spec, seed)
         chosen, validated = select(spec, seed, record)
+        if spec.ensemble > 1:
+            record = {**record, "tested": str(tested_as(chosen, spec.ensemble).relative_to(
+                seed_dir(spec, seed)))}
         if validated:
             record = {**record, "tested": str(chosen.relative_to(seed_dir(spec, seed))),
                       "validation": [
@@ -401,10 +425,15 @@ def main(args: argparse.Namespace) -> int:
     if args.select_splits and not args.select:
         print("quadnav sweep: error: --select-split needs --select N", file=sys.stderr)
         return 2
+    if args.select and args.ensemble > 1:
+        print("quadnav sweep: error: --ensemble tests the final checkpoints; it does not go "
+              "with --select", file=sys.stderr)
+        return 2
     spec = SweepSpec(args.preset, args.seeds, args.out, args.config, args.flights,
                      tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
                      args.precision, args.select or 0,
-                     tuple(args.select_splits or ("train",)), args.curves, args.keep_replay)
+                     tuple(args.select_splits or ("train",)), args.curves, args.keep_replay,
+                     args.ensemble)
     try:
         spec.cfg  # noqa: B018  (loads and checks it, once)
     except ValueError as e:
