@@ -164,7 +164,10 @@ def ensemble_files(path: Path, k: int) -> list[list[Path]]:
         names = [p.name for p in found]
         if path.name not in names:
             raise cli.UserError(f"no checkpoint {path}")
-        last = [i for i in [names.index(path.name)] if i >= k - 1]
+        last = [names.index(path.name)]
+        if last[0] < k - 1:
+            raise cli.UserError(f"--ensemble {k}: {path.name} has {last[0]} checkpoint(s) "
+                                f"before it in {run}, not {k - 1}")
     if not last:
         raise cli.UserError(f"--ensemble {k}: {run} has no checkpoint with {k - 1} before it "
                             f"({len(found)} checkpoints in all)")

@@ -160,6 +160,9 @@ def test_an_ensemble_is_a_checkpoint_and_those_before_it_flying_as_one(smoke_run
     assert cli_main.ensemble_files(smoke_run_dir, 2)[-1] == [first, last]
     assert cli_main.ensemble_files(last, 1) == [[last]]
     too_few = len(list_checkpoints(smoke_run_dir)) + 1
+    before_first = too_few - 3  # `first` is the second to last
+    with pytest.raises(UserError, match=f"{first.name} has {before_first} checkpoint"):
+        cli_main.ensemble_files(first, too_few)
     for path, k in [(smoke_run_dir, too_few), (tmp_path / "x.pt", 2),
                     (smoke_run_dir / "checkpoints" / "flights-999999.pt", 2)]:
         with pytest.raises(UserError):
