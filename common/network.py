@@ -164,7 +164,6 @@ class QNetwork(nn.Module):
                    layer_norm="norm.weight" in tensors)
 
 
-
 class QEnsemble(nn.Module):
     """Several Q-networks acting as one: Q(s, .) is the mean of theirs (e.g. a run's last few
     checkpoints, so that the greedy action does not hang on where the last update left one

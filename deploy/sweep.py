@@ -58,6 +58,7 @@ from deploy import cluster
 from evaluator import compare
 from evaluator.intervals import bootstrap, median_index
 from evaluator.metrics import Evaluation
+from evaluator.policy import ensemble_name
 from evaluator.report import load_evaluations, markdown_table
 
 RATES = ("collision_rate", "success_rate", "timeout_rate")
@@ -237,8 +238,7 @@ def test(spec: SweepSpec, seed: int, checkpoint: Path, split: str) -> Evaluation
 def tested_as(checkpoint: Path, ensemble: int) -> Path:
     """How the evaluator names `checkpoint` flown with the `ensemble` - 1 before it
     (`evaluator.policy.ensemble`): itself, or ``NAME#ensemble-K``."""
-    return checkpoint if ensemble == 1 else checkpoint.with_name(
-        f"{checkpoint.name}#ensemble-{ensemble}")
+    return checkpoint.with_name(ensemble_name(checkpoint.name, ensemble))
 
 
 def select(spec: SweepSpec, seed: int, record: dict[str, Any]) -> tuple[Path, list[Evaluation]]:
@@ -317,12 +317,19 @@ def summarise(spec: SweepSpec, records: list[dict[str, Any]],
         "over_seeds": over,
         "median_seed": records[median]["seed"],
         "median_rule": f"median collision rate on the {first} split",
-        "selection": (f"the most successes in {spec.select} validation flights on "
-                      f"{_splits(spec.select_splits)}" if spec.select
-                      else f"the final checkpoint with the {spec.ensemble - 1} before it, as "
-                      "one network" if spec.ensemble > 1 else "the final checkpoint"),
+        "selection": _selection(spec),
         **({"curves": _curve_figures(first, curves)} if curves else {}),
     }
+
+
+def _selection(spec: SweepSpec) -> str:
+    """Which of a seed's checkpoints is tested, in words."""
+    if spec.select:
+        return (f"the most successes in {spec.select} validation flights on "
+                f"{_splits(spec.select_splits)}")
+    if spec.ensemble > 1:
+        return f"the final checkpoint with the {spec.ensemble - 1} before it, as one network"
+    return "the final checkpoint"
 
 
 def _splits(splits: tuple[str, ...]) -> str:

@@ -186,5 +186,11 @@ def ensemble(policies: list[Policy]) -> Policy:
             raise ValueError(f"{p.name} was trained with camera, step limit, navigator climb "
                              f"and flight state {theirs}, {last.name} with {ours}: they cannot "
                              "fly as one")
-    return replace(last, name=f"{last.name}#ensemble-{len(policies)}",
+    return replace(last, name=ensemble_name(last.name, len(policies)),
                    ensemble_with=tuple(p.weights for p in policies[:-1]))
+
+
+def ensemble_name(name: str, k: int) -> str:
+    """What an ensemble of `k` checkpoints ending with `name` is called: ``NAME#ensemble-K``
+    (`name` itself for one)."""
+    return name if k == 1 else f"{name}#ensemble-{k}"
