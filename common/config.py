@@ -130,6 +130,10 @@ class TrainConfig:
     keep_checkpoints: int = 0
     """Keep only the latest this many checkpoints, deleting older ones as new ones are
     written; 0 keeps every one (the learning curves test them all). Our choice."""
+    policy_every: int = 0
+    """Also write a policy snapshot (the flying networks alone, no optimizer or replay:
+    milliseconds) to `RUN_DIR/policies/` every this many training flights, between the
+    checkpoints, for `evaluator --ensemble`; 0 writes none. Our choice."""
     publish_every: int = 10
     """Publish the weights every this many updates. Our choice."""
     transition_batch: int = 16
@@ -178,7 +182,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.lr <= 0 or self.lr_end < 0 or self.adam_eps <= 0:
             raise ValueError("need lr > 0, lr_end >= 0 and adam_eps > 0")
-        for name in ("augment_shift", "keep_checkpoints", "reset_every"):
+        for name in ("augment_shift", "keep_checkpoints", "reset_every", "policy_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:

@@ -9,8 +9,9 @@
 
 Each checkpoint flies --flights test flights (paper §IV-A: 1000) on places never used in
 training, greedy (ε = 0), with the camera, step limit and navigator climb it was trained
-with. With --ensemble K, each checkpoint flies together with the K-1 before it in its run,
-as one network: the argmax of the mean of their Q-values. Writes report.json (with why
+with. With --ensemble K, each checkpoint flies together with the K-1 networks saved before it
+in its run (checkpoints, and the policy snapshots of `policy_every`), as one network: the
+argmax of the mean of their Q-values. Writes report.json (with why
 flights failed: what collisions hit, where timeouts ended), report.md, fig3_collision.png
 and fig4_reward_per_step.png to --out (default RUN_DIR/eval, RUN_DIR/eval-ensembleK for an
 ensemble; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
@@ -30,7 +31,12 @@ from pathlib import Path
 from common import cli
 from common.contracts import run_role
 from common.network import DEVICES, resolve_device
-from common.protocol.checkpoint import CheckpointError, checkpoint_dir, list_checkpoints
+from common.protocol.checkpoint import (
+    CheckpointError,
+    checkpoint_dir,
+    list_checkpoints,
+    list_networks,
+)
 from common.sim.scene import SPLITS, load_scene
 from common.spec import CAMERA_MODES, MAX_STEPS, check_sensor
 from evaluator import report
@@ -57,8 +63,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                            "this Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--run-dir", type=Path, metavar="DIR", help="the run to --follow")
     parser.add_argument("--ensemble", type=cli.positive_int, default=1, metavar="K",
-                        help="with --ckpt: fly each checkpoint with the K-1 before it in its "
-                             "run as one network, the mean of their Q-values (a run "
+                        help="with --ckpt: fly each checkpoint with the K-1 networks saved "
+                             "before it in its run (checkpoints and policy snapshots) as one "
+                             "network, the mean of their Q-values (a run "
                              "directory: each checkpoint that has K-1 before it; default 1: "
                              "each alone)")
     parser.add_argument("--flights", type=cli.positive_int, default=1000,
@@ -132,8 +139,8 @@ def default_out(args: argparse.Namespace) -> Path:
 
 def _run_dir_of(path: Path) -> Path | None:
     if path.is_dir():
-        return path.parent if path.name == "checkpoints" else path
-    return path.parent.parent if path.parent.name == "checkpoints" else None
+        return path.parent if path.name in ("checkpoints", "policies") else path
+    return path.parent.parent if path.parent.name in ("checkpoints", "policies") else None
 
 
 def checkpoint_files(path: Path) -> list[Path]:
@@ -148,29 +155,31 @@ def checkpoint_files(path: Path) -> list[Path]:
 
 
 def ensemble_files(path: Path, k: int) -> list[list[Path]]:
-    """The checkpoints each policy of `--ckpt path --ensemble k` is made of: the checkpoint
-    file `path` and the k-1 before it in its run, or, for a run directory, every checkpoint
-    that has k-1 before it, each with them (k = 1: each checkpoint alone)."""
+    """The networks each policy of `--ckpt path --ensemble k` is made of: the checkpoint (or
+    policy snapshot) `path` and the k-1 saved before it in its run, checkpoints and policy
+    snapshots alike (`policy_every`); or, for a run directory, every checkpoint that has k-1
+    before it, each with them (k = 1: each checkpoint alone)."""
     if k == 1:
         return [[p] for p in checkpoint_files(path)]
     run = _run_dir_of(path)
     if run is None:
-        raise cli.UserError(f"--ensemble: {path} is not in a run's checkpoints folder, so it "
-                            "has no checkpoints before it")
-    found = checkpoint_files(run)
+        raise cli.UserError(f"--ensemble: {path} is not in a run's checkpoints or policies "
+                            "folder, so it has no checkpoints before it")
+    found = list_networks(run)
     if path.is_dir():
-        last = list(range(k - 1, len(found)))
+        heads = set(list_checkpoints(run))
+        last = [i for i, p in enumerate(found) if p in heads and i >= k - 1]
     else:
-        names = [p.name for p in found]
-        if path.name not in names:
+        resolved = [p.resolve() for p in found]
+        if path.resolve() not in resolved:
             raise cli.UserError(f"no checkpoint {path}")
-        last = [names.index(path.name)]
+        last = [resolved.index(path.resolve())]
         if last[0] < k - 1:
             raise cli.UserError(f"--ensemble {k}: {path.name} has {last[0]} checkpoint(s) "
-                                f"before it in {run}, not {k - 1}")
+                                f"or policy snapshot(s) before it in {run}, not {k - 1}")
     if not last:
         raise cli.UserError(f"--ensemble {k}: {run} has no checkpoint with {k - 1} before it "
-                            f"({len(found)} checkpoints in all)")
+                            f"({len(found)} checkpoints and policy snapshots in all)")
     return [found[i - k + 1:i + 1] for i in last]
 
 

@@ -74,6 +74,8 @@ class Verdict:
     """The actor numbered from 0 again: its process restarted."""
     milestone: int | None
     """The flight count, when this batch ended a flight that completes `checkpoint_every`."""
+    flight: int | None = None
+    """The flight count, when this batch ended a flight."""
 
 
 class Ledger:
@@ -106,16 +108,17 @@ class Ledger:
             track.received += n
             c.transitions_received += n
             c.env_steps += n
-            milestone = None
+            milestone = flight = None
             if batch.done:
-                c.flights += 1
+                c.flights = flight = c.flights + 1
                 if c.flights % self.checkpoint_every == 0:
                     milestone = c.flights
             usable = batch.first_frame is not None or (
                 track.chain_open and track.episode == batch.episode)
             if usable:
                 track.episode, track.chain_open = batch.episode, not batch.done
-        return Verdict(usable=usable, lost=gap, restarted=restarted, milestone=milestone)
+        return Verdict(usable=usable, lost=gap, restarted=restarted, milestone=milestone,
+                       flight=flight)
 
     def drop(self, actor: int, n: int) -> None:
         """`n` received transitions of `actor` could not be stored; its episode is broken."""

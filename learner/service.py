@@ -9,10 +9,12 @@ target network (`learner.trainer`) and publishes weights (`learner.publisher`).
 
 Checkpoints (`learner.state`) are written every `checkpoint_every` training flights by the
 ingest thread, at the flight that completes them (so none is skipped however fast flights
-end), and once more by `close`. A finished run's last checkpoint is the one of its `flights`,
-written by `close` only: the state training ended with, named by the flights the run trained
-for even when another actor's flight ended before the learner stopped (the ledger still
-counts that flight's transitions, which no update used). Stats and curves are `learner.stats`.
+end), and once more by `close`; policy snapshots (the flying networks alone) every
+`policy_every` flights between them, by the same thread. A finished run's last checkpoint
+is the one of its `flights`, written by `close` only: the state training ended with, named
+by the flights the run trained for even when another actor's flight ended before the learner
+stopped (the ledger still counts that flight's transitions, which no update used). Stats and
+curves are `learner.stats`.
 
 The learner tracks which actors are alive (their liveliness tokens): every weights version
 carries their ids, which give each actor its rank and the cluster's size, and a join or a
@@ -245,9 +247,12 @@ class Learner:
         if verdict.lost:
             self._log.warning(f"gap {actor}", "actor %d: %d transitions lost (got seq %d)",
                               actor, verdict.lost, batch.seq)
-        if (verdict.milestone is not None and verdict.milestone < self.cfg.flights
+        if (verdict.flight is not None and verdict.flight < self.cfg.flights
                 and not self._closing.is_set()):
-            self.save_checkpoint(verdict.milestone)  # every checkpoint_every flights
+            if verdict.milestone is not None:
+                self.save_checkpoint(verdict.milestone)  # every checkpoint_every flights
+            elif self.cfg.policy_every and verdict.flight % self.cfg.policy_every == 0:
+                self.save_policy(verdict.flight)
         if not verdict.usable:
             self.replay.discard_episode(actor)
             self.ledger.drop(actor, n)
@@ -351,6 +356,15 @@ class Learner:
                 weights_version=saved.weights_version))
         except Exception as e:  # the transport may already be closed at shutdown
             log.debug("checkpoint announcement not sent: %s", e)
+        return saved.path
+
+    def save_policy(self, flights: int) -> Path:
+        """Write the policy snapshot `policies/flights-NNNNNN.pt` (`policy_every`)."""
+        saved = state.save_policy(self.run_dir, flights, self.trainer,
+                                  self.ledger.counters.env_steps, self.weights.version,
+                                  self.cfg)
+        log.info("policy snapshot %s (%d env steps, weights v%d; %.3f s)", saved.path,
+                 saved.env_steps, saved.weights_version, saved.seconds)
         return saved.path
 
     def _restore(self) -> int:

@@ -79,6 +79,18 @@ def save(run_dir: Path, flights: int, trainer: Trainer, ledger: Ledger,
                  time.monotonic() - began)
 
 
+def save_policy(run_dir: Path, flights: int, trainer: Trainer, env_steps: int,
+                weights_version: int, cfg: TrainConfig) -> Saved:
+    """Write the policy snapshot `RUN_DIR/policies/flights-NNNNNN.pt`: what a policy file
+    holds (`common.protocol.checkpoint.export_policy`), copied between two updates; no
+    optimizer and no replay, so it takes milliseconds, not a checkpoint's seconds."""
+    began = time.monotonic()
+    path = ckpt.save_checkpoint(ckpt.policy_path(run_dir, flights), {
+        "flights": flights, "env_steps": env_steps, "weights_version": weights_version,
+        **trainer.policy_state_dict(), "config": cfg.to_dict()})
+    return Saved(path, flights, env_steps, weights_version, seconds=time.monotonic() - began)
+
+
 def restore(run_dir: Path, trainer: Trainer, ledger: Ledger,
             replay: ReplayBuffer | None = None) -> tuple[Path, int] | None:
     """Load the run's latest checkpoint into `trainer` and `ledger` (and, given `replay`, the

@@ -292,6 +292,12 @@ class Trainer:
                     "updates": self.updates, "target_syncs": self.target_syncs,
                     "resets": self.resets}
 
+    def policy_state_dict(self) -> dict[str, Any]:
+        """Copies of the networks a policy file holds (`online`, and `ema` where kept)."""
+        with self.lock:
+            return {"online": _copy(self.online.state_dict()),
+                    **({"ema": _copy(self.ema.state_dict())} if self.ema is not None else {})}
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Raises `RuntimeError`, `ValueError` or `KeyError` when `state` does not fit."""
         with self.lock, self._target_lock:

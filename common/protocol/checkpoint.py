@@ -20,7 +20,9 @@ pickle of arbitrary objects ever runs.
 
 A *policy* file (`export_policy`; `python -m learner.checkpoint export SRC DST`) keeps only
 what the evaluator needs -- `online`, `config` and the counts, about 3.6 MB instead of ~11 --
-and cannot resume training (`resume_state` says so).
+and cannot resume training (`resume_state` says so). The learner writes such files itself
+every `policy_every` training flights, to `RUN_DIR/policies/flights-NNNNNN.pt` (the
+snapshots `evaluator --ensemble` flies with a checkpoint; `list_networks`).
 
 Written to a temporary file in the same directory, fsynced, then renamed over the final name
 (`common.runtime.atomic_write`): a reader, or a learner killed mid-write, never sees half a file.
@@ -69,9 +71,30 @@ def checkpoint_path(run_dir: str | Path, flights: int) -> Path:
 
 def list_checkpoints(run_dir: str | Path) -> list[Path]:
     """The run's checkpoints in training order (by flights)."""
-    found = [(int(m.group(1)), p) for p in checkpoint_dir(run_dir).glob("flights-*.pt")
+    return [p for _, p in _by_flights(checkpoint_dir(run_dir))]
+
+
+def policy_dir(run_dir: str | Path) -> Path:
+    """Where the learner's policy snapshots go (`policy_every`)."""
+    return Path(run_dir) / "policies"
+
+
+def policy_path(run_dir: str | Path, flights: int) -> Path:
+    return policy_dir(run_dir) / f"flights-{flights:06d}.pt"
+
+
+def list_networks(run_dir: str | Path) -> list[Path]:
+    """The run's checkpoints and policy snapshots together, in training order; where both
+    exist for one flight count, the checkpoint."""
+    found = dict(_by_flights(policy_dir(run_dir)))
+    found.update(_by_flights(checkpoint_dir(run_dir)))
+    return [found[flights] for flights in sorted(found)]
+
+
+def _by_flights(folder: Path) -> list[tuple[int, Path]]:
+    found = [(int(m.group(1)), p) for p in folder.glob("flights-*.pt")
              if (m := _NAME.match(p.name))]
-    return [p for _, p in sorted(found)]
+    return sorted(found)
 
 
 def replay_dir(run_dir: str | Path) -> Path:
