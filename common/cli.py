@@ -12,6 +12,7 @@ import argparse
 import atexit
 import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
@@ -226,14 +227,19 @@ def setup_logging(level: str, name: str) -> None:
 
 
 def run_main(prog: str, body: Callable[[], int]) -> NoReturn:
-    """Run a process's main: a `UserError` (or `ValueError` from a config) exits 2."""
+    """Run a process's main: a `UserError` (or `ValueError` from a config) exits 2; output
+    read only in part (`... | head`) exits 1 without a traceback."""
     reuse_large_buffers()
     try:
         code = body()
+        sys.stdout.flush()
     except UserError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         code = 2
     except Stopped as e:
         print(f"{prog}: {e}", file=sys.stderr)
         code = 0
+    except BrokenPipeError:  # the reader has gone: what is still buffered goes nowhere
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        code = 1
     sys.exit(code)

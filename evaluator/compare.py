@@ -40,6 +40,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from common.cli import run_main
 from common.sim.scene import SPLITS
 from evaluator.intervals import bootstrap, bootstrap_difference, bootstrap_paired_difference
 from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
@@ -341,4 +342,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main("compare", main)

@@ -1,9 +1,11 @@
 """Process plumbing: the run directory's lock, endpoint checks, ranks from the learner's
-list of actors."""
+list of actors, a main whose output is read only in part."""
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 import pytest
 
@@ -41,3 +43,19 @@ def test_ranks_are_the_ids_order_with_the_actor_itself_counted():
     eps = 0.4
     assert actor_epsilon(eps, *rank_of(7, (7, 12)), per_actor=True) == eps
     assert actor_epsilon(eps, *rank_of(12, (7, 12)), per_actor=True) == pytest.approx(eps ** 8)
+
+
+def test_a_main_whose_reader_goes_away_exits_1_without_a_traceback():
+    """`evaluator.compare ... | head`: the rest of the table goes nowhere, quietly."""
+    body = "lambda: print('a line of the table\\n' * 100_000) or 0"
+    child = subprocess.Popen(
+        [sys.executable, "-c", f"from common.cli import run_main; run_main('x', {body})"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        assert child.stdout.readline() == b"a line of the table\n"
+        child.stdout.close()  # more than a pipe holds is still to come
+        assert child.wait(timeout=60) == 1
+        assert b"Traceback" not in child.stderr.read()
+    finally:
+        child.kill()
+        child.wait()
