@@ -177,8 +177,23 @@ class QEnsemble(nn.Module):
             raise ValueError("an ensemble's networks must all take the flight state, or none")
         self.members = nn.ModuleList(members)
 
+    @property
+    def flight_state(self) -> bool:
+        return self.members[0].flight_state
+
     def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
         return torch.stack([m(x, state) for m in self.members]).mean(dim=0)
+
+
+def flying(*weights: Mapping[str, np.ndarray]) -> QNetwork | QEnsemble:
+    """A `QNetwork` in eval mode holding these named arrays; for several, a `QEnsemble` of
+    them (in the order given)."""
+    nets = []
+    for w in weights:
+        net = QNetwork.like(w).eval()
+        load_named_arrays(net, dict(w))
+        nets.append(net)
+    return nets[0] if len(nets) == 1 else QEnsemble(nets).eval()
 
 
 def takes_flight_state(tensors: Mapping[str, Any]) -> bool:
@@ -326,7 +341,7 @@ def greedy_actions(model: nn.Module, obs: np.ndarray,
         return q.argmax(dim=1).cpu().numpy().astype(np.int64)
 
 
-def export_onnx(model: QNetwork, path: str | Path) -> Path:
+def export_onnx(model: QNetwork | QEnsemble, path: str | Path) -> Path:
     """Write `model` to `path` as ONNX (opset 20, PyTorch's torch.export-based exporter): input
     ``obs`` uint8 (N, 4, 80, 80) (and, for a network with the flight state, ``flight_state``
     float32 (N, 3) in metres), output ``q_values`` float32 (N, 13), N dynamic. The /255 and

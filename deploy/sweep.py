@@ -23,7 +23,7 @@ that run further with `quadnav up --resume`.
 
 With `--ensemble K`, each seed's final checkpoint is tested together with the K-1 before it,
 as one network (`evaluator --ensemble`: the argmax of the mean of their Q-values); a
-configuration with a short `checkpoint_every` makes them the run's last few flights.
+configuration with `policy_every` makes them the run's last few flights' policy snapshots.
 
 With `--curves`, every checkpoint written each `checkpoint_every` flights is tested too, on
 the first split (the paper's protocol: Fig. 3 and Fig. 4 over training), and the sweep draws
@@ -237,7 +237,7 @@ def test(spec: SweepSpec, seed: int, checkpoint: Path, split: str) -> Evaluation
 
 def tested_as(checkpoint: Path, ensemble: int) -> Path:
     """How the evaluator names `checkpoint` flown with the `ensemble` - 1 before it
-    (`evaluator.policy.ensemble`): itself, or ``NAME#ensemble-K``."""
+    (`evaluator.policy.from_checkpoint` of several): itself, or ``NAME#ensemble-K``."""
     return checkpoint.with_name(ensemble_name(checkpoint.name, ensemble))
 
 

@@ -34,6 +34,7 @@ from common.network import DEVICES, resolve_device
 from common.protocol.checkpoint import (
     CheckpointError,
     checkpoint_dir,
+    ensemble_members,
     list_checkpoints,
     list_networks,
 )
@@ -42,7 +43,7 @@ from common.spec import CAMERA_MODES, MAX_STEPS, check_sensor
 from evaluator import report
 from evaluator.evaluate import EvalOptions, evaluate
 from evaluator.metrics import Evaluation
-from evaluator.policy import BASELINES, baseline, ensemble, from_checkpoint, from_service
+from evaluator.policy import BASELINES, baseline, from_checkpoint, from_service
 from evaluator.protocol import EvaluationInterrupted
 
 log = logging.getLogger("quadnav.evaluator")
@@ -157,26 +158,19 @@ def checkpoint_files(path: Path) -> list[Path]:
 def ensemble_files(path: Path, k: int) -> list[list[Path]]:
     """The networks each policy of `--ckpt path --ensemble k` is made of: the checkpoint (or
     policy snapshot) `path` and the k-1 saved before it in its run, checkpoints and policy
-    snapshots alike (`policy_every`); or, for a run directory, every checkpoint that has k-1
-    before it, each with them (k = 1: each checkpoint alone)."""
+    snapshots alike (`ensemble_members`); or, for a run directory, every checkpoint that has
+    k-1 before it, each with them (k = 1: each checkpoint alone)."""
     if k == 1:
         return [[p] for p in checkpoint_files(path)]
+    if not path.is_dir():
+        try:
+            return [ensemble_members(path, k)]
+        except CheckpointError as e:
+            raise cli.UserError(str(e)) from None
     run = _run_dir_of(path)
-    if run is None:
-        raise cli.UserError(f"--ensemble: {path} is not in a run's checkpoints or policies "
-                            "folder, so it has no checkpoints before it")
     found = list_networks(run)
-    if path.is_dir():
-        heads = set(list_checkpoints(run))
-        last = [i for i, p in enumerate(found) if p in heads and i >= k - 1]
-    else:
-        resolved = [p.resolve() for p in found]
-        if path.resolve() not in resolved:
-            raise cli.UserError(f"no checkpoint {path}")
-        last = [resolved.index(path.resolve())]
-        if last[0] < k - 1:
-            raise cli.UserError(f"--ensemble {k}: {path.name} has {last[0]} checkpoint(s) "
-                                f"or policy snapshot(s) before it in {run}, not {k - 1}")
+    heads = set(list_checkpoints(run))
+    last = [i for i, p in enumerate(found) if p in heads and i >= k - 1]
     if not last:
         raise cli.UserError(f"--ensemble {k}: {run} has no checkpoint with {k - 1} before it "
                             f"({len(found)} checkpoints and policy snapshots in all)")
@@ -220,8 +214,7 @@ def main(argv: list[str] | None = None) -> None:
         else:
             groups = ensemble_files(args.ckpt, args.ensemble)
             try:  # every checkpoint checked before hours of flights are spent on the first
-                loaded = {p: from_checkpoint(p) for group in groups for p in group}
-                policies = [ensemble([loaded[p] for p in group]) for group in groups]
+                policies = [from_checkpoint(*group) for group in groups]
             except (CheckpointError, ValueError) as e:
                 raise cli.UserError(str(e)) from None
         _make_folder(out)  # only now: a refused checkpoint leaves nothing behind

@@ -7,9 +7,10 @@ would trip on later -- readable file, a state dict that fits `QNetwork` exactly,
 weights, a sane camera and step limit -- so a bad file fails once, up front, with one line
 naming it, instead of as a traceback from a worker.
 
-An ensemble (`ensemble`) is several checkpoints of one run flying as one network: each action
-is the argmax of the mean of their Q-values (`common.network.QEnsemble`); it keeps the last
-checkpoint's name, with ``#ensemble-K``, and its training counts.
+An ensemble (`from_checkpoint` of several files, or a policy file of several networks) is
+networks of one run flying as one: each action is the argmax of the mean of their Q-values
+(`common.network.QEnsemble`); it keeps the last checkpoint's name, with ``#ensemble-K`` when
+it is made here, and its training counts.
 
 Baselines (docs/design.md §4): `navigator` takes action 12 ("go forward": DQN turn 0, level)
 at every step, i.e. the navigator alone; `untrained` is a freshly initialised `QNetwork`
@@ -18,7 +19,7 @@ at every step, i.e. the navigator alone; `untrained` is a freshly initialised `Q
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -27,15 +28,13 @@ import torch
 from torch import nn
 
 from common.network import (
-    QEnsemble,
     QNetwork,
+    flying,
     greedy_actions,
-    load_named_arrays,
     named_arrays,
-    takes_flight_state,
 )
 from common.protocol import routes
-from common.protocol.checkpoint import load_policy
+from common.protocol.checkpoint import combine, load_policy
 from common.spec import DEFAULT_CAMERA, FORWARD, MAX_STEPS
 
 BASELINES = ("navigator", "untrained")
@@ -70,14 +69,7 @@ class Policy:
     def network(self) -> nn.Module | None:
         """A `QNetwork` (a `QEnsemble` of them for an ensemble) in eval mode holding the
         weights; None without weights."""
-        if self.weights is None:
-            return None
-        nets = []
-        for weights in (*self.ensemble_with, self.weights):
-            net = QNetwork.like(weights).eval()
-            load_named_arrays(net, weights)
-            nets.append(net)
-        return nets[0] if len(nets) == 1 else QEnsemble(nets).eval()
+        return None if self.weights is None else flying(*self.ensemble_with, self.weights)
 
     def pilot(self, device: str = "cpu") -> Pilot:
         """What chooses the actions, in this process; a network computes on `device`."""
@@ -140,14 +132,17 @@ def baseline(name: str, seed: int = 0) -> Policy:
                   camera=DEFAULT_CAMERA, max_steps=MAX_STEPS)
 
 
-def from_checkpoint(path: str | Path) -> Policy:
-    """The value network (`online`) of a learner checkpoint, checked (`load_policy`);
-    `CheckpointError` naming the file when it cannot fly."""
-    c = load_policy(path)
-    return Policy(name=str(c.path.resolve()), weights=c.weights,
+def from_checkpoint(*paths: str | Path) -> Policy:
+    """The network that flies of a learner checkpoint or policy file, checked
+    (`load_policy`); of several, in training order, those networks flying as one
+    (`common.protocol.checkpoint.combine`), named by the last (``NAME#ensemble-K``).
+    `CheckpointError` naming the file when one cannot fly; `ValueError` when they were not
+    trained to fly alike."""
+    c = combine([load_policy(p) for p in paths])
+    return Policy(name=ensemble_name(str(c.path.resolve()), len(paths)), weights=c.weights,
                   flights_trained=c.flights_trained, camera=c.camera, max_steps=c.max_steps,
                   weights_version=c.weights_version, env_steps=c.env_steps,
-                  navigator_climb=c.navigator_climb)
+                  navigator_climb=c.navigator_climb, ensemble_with=c.ensemble_with)
 
 
 def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Policy:
@@ -164,30 +159,6 @@ def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Po
                   max_steps=card["max_steps"], weights_version=card["weights_version"],
                   navigator_climb=float(card.get("navigator_climb_m_s", 0.0)),
                   service=endpoint, namespace=namespace)
-
-
-def ensemble(policies: list[Policy]) -> Policy:
-    """`policies` (checkpoints in training order) flying as one: the mean of their Q-values
-    (`common.network.QEnsemble`), with the last one's name (plus ``#ensemble-K``), counts and
-    training settings. `ValueError` if they were not trained to fly alike (camera, step
-    limit, navigator climb, the flight state) or one is not a network."""
-    if not policies:
-        raise ValueError("an ensemble needs at least one checkpoint")
-    if len(policies) == 1:
-        return policies[0]
-    for p in policies:
-        if p.weights is None or p.service is not None:
-            raise ValueError(f"{p.name}: only checkpoints can be in an ensemble")
-    last = policies[-1]
-    ours = (last.camera, last.max_steps, last.navigator_climb, takes_flight_state(last.weights))
-    for p in policies:
-        theirs = (p.camera, p.max_steps, p.navigator_climb, takes_flight_state(p.weights))
-        if theirs != ours:
-            raise ValueError(f"{p.name} was trained with camera, step limit, navigator climb "
-                             f"and flight state {theirs}, {last.name} with {ours}: they cannot "
-                             "fly as one")
-    return replace(last, name=ensemble_name(last.name, len(policies)),
-                   ensemble_with=tuple(p.weights for p in policies[:-1]))
 
 
 def ensemble_name(name: str, k: int) -> str:

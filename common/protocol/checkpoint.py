@@ -32,14 +32,15 @@ from __future__ import annotations
 
 import io
 import re
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from common.network import QNetwork, load_named_arrays, named_arrays, takes_flight_state
+from common.network import QEnsemble, QNetwork, flying, named_arrays, takes_flight_state
 from common.runtime import atomic_file, atomic_write
 from common.spec import (
     DEFAULT_CAMERA,
@@ -190,17 +191,25 @@ class PolicyCheckpoint:
     env_steps: int
     navigator_climb: float = 0.0
     """The navigator climb it was trained with (m/s; 0: the altitude is the DQN's alone)."""
+    ensemble_with: tuple[dict[str, np.ndarray], ...] = ()
+    """Earlier networks of its run flying with `weights` as one, oldest first: each action is
+    the argmax of the mean of their Q-values (`combine`; a file of `export_ensemble`);
+    empty: `weights` alone."""
 
     @property
     def flight_state(self) -> bool:
         """Whether its network takes the flight state beside the frames."""
         return takes_flight_state(self.weights)
 
-    def network(self) -> QNetwork:
-        """A `QNetwork` in eval mode holding the weights."""
-        model = QNetwork.like(self.weights).eval()
-        load_named_arrays(model, self.weights)
-        return model
+    @property
+    def networks(self) -> int:
+        """How many networks fly as one (1: a single network)."""
+        return 1 + len(self.ensemble_with)
+
+    def network(self) -> QNetwork | QEnsemble:
+        """A `QNetwork` in eval mode holding the weights; a `QEnsemble` of them all for an
+        ensemble."""
+        return flying(*self.ensemble_with, self.weights)
 
     def card(self) -> dict[str, Any]:
         """How to fly it elsewhere (`common.spec.policy_card`) and where it came from."""
@@ -208,7 +217,61 @@ class PolicyCheckpoint:
                               self.flight_state),
                 "checkpoint": self.path.name,
                 "flights_trained": self.flights_trained,
-                "weights_version": self.weights_version}
+                "weights_version": self.weights_version,
+                "networks": self.networks}
+
+
+def combine(members: Sequence[PolicyCheckpoint]) -> PolicyCheckpoint:
+    """`members` (in training order) flying as one: the last one's path, counts and training
+    settings, with every earlier network in `ensemble_with`. `ValueError` if they were not
+    trained to fly alike (camera, step limit, navigator climb, the flight state)."""
+    if not members:
+        raise ValueError("an ensemble needs at least one network")
+    last = members[-1]
+    ours = (last.camera, last.max_steps, last.navigator_climb, last.flight_state)
+    for m in members:
+        theirs = (m.camera, m.max_steps, m.navigator_climb, m.flight_state)
+        if theirs != ours:
+            raise ValueError(f"{m.path.name} was trained with camera, step limit, navigator "
+                             f"climb and flight state {theirs}, {last.path.name} with {ours}: "
+                             "they cannot fly as one")
+    earlier = tuple(w for m in members[:-1] for w in (*m.ensemble_with, m.weights))
+    return replace(last, ensemble_with=earlier + last.ensemble_with)
+
+
+def ensemble_members(path: str | Path, k: int) -> list[Path]:
+    """Checkpoint (or policy snapshot) `path` and the k-1 networks saved before it in its
+    run (`list_networks`), in training order; `CheckpointError` when it is not in a run's
+    `checkpoints` or `policies` folder or has fewer before it."""
+    path = Path(path)
+    if k == 1:
+        return [path]
+    if path.parent.name not in ("checkpoints", "policies"):
+        raise CheckpointError(f"{path} is not in a run's checkpoints or policies folder, so "
+                              "it has no checkpoints before it")
+    run = path.parent.parent
+    found = list_networks(run)
+    resolved = [p.resolve() for p in found]
+    if path.resolve() not in resolved:
+        raise CheckpointError(f"no checkpoint {path}")
+    i = resolved.index(path.resolve())
+    if i < k - 1:
+        raise CheckpointError(f"an ensemble of {k} needs {k - 1} networks saved before "
+                              f"{path.name} in {run}; it has {i}")
+    return found[i - k + 1:i + 1]
+
+
+def export_ensemble(members: Sequence[str | Path], dst: str | Path) -> Path:
+    """Write the policy file of `members` (checkpoints in training order) flying as one
+    (`combine`): the last one's policy file (`export_policy`) plus `ensemble_with`, the
+    earlier flying networks, oldest first. `load_policy` reads it back as that ensemble."""
+    combined = combine([load_policy(p) for p in members])
+    state = load_checkpoint(members[-1])
+    keep = POLICY_KEYS | {"env_steps", "weights_version", "ema"}
+    return save_checkpoint(dst, {
+        **{k: v for k, v in state.items() if k in keep},
+        "ensemble_with": [{name: torch.from_numpy(a) for name, a in w.items()}
+                          for w in combined.ensemble_with]})
 
 
 def load_policy(path: str | Path) -> PolicyCheckpoint:
@@ -219,7 +282,24 @@ def load_policy(path: str | Path) -> PolicyCheckpoint:
     path = Path(path)
     state = load_checkpoint(path)
     key = "ema" if "ema" in state else "online"
-    flies = state[key]
+    weights = _flying(path, key, state[key])
+    earlier = state.get("ensemble_with", [])
+    if not isinstance(earlier, list):
+        raise CheckpointError(f"{path}: ensemble_with is a {type(earlier).__name__}, not a list")
+    ensemble_with = tuple(_flying(path, f"ensemble_with[{i}]", w) for i, w in enumerate(earlier))
+    if any(takes_flight_state(w) != takes_flight_state(weights) for w in ensemble_with):
+        raise CheckpointError(f"{path}: its networks must all take the flight state, or none")
+    camera, max_steps, navigator_climb = _trained_env(path, state.get("config"))
+    return PolicyCheckpoint(path=path, weights=weights, camera=camera, max_steps=max_steps,
+                            navigator_climb=navigator_climb,
+                            flights_trained=_count(path, state, "flights"),
+                            weights_version=_count(path, state, "weights_version"),
+                            env_steps=_count(path, state, "env_steps"),
+                            ensemble_with=ensemble_with)
+
+
+def _flying(path: Path, key: str, flies: Any) -> dict[str, np.ndarray]:
+    """A state dict that fits `QNetwork`, with finite weights, as named float32 arrays."""
     try:
         if not isinstance(flies, dict):
             raise TypeError(f"{key!r} is a {type(flies).__name__}, not a state dict")
@@ -233,12 +313,7 @@ def load_policy(path: str | Path) -> PolicyCheckpoint:
     bad = [name for name, a in weights.items() if not np.isfinite(a).all()]
     if bad:
         raise CheckpointError(f"{path}: non-finite weights in {', '.join(bad)}")
-    camera, max_steps, navigator_climb = _trained_env(path, state.get("config"))
-    return PolicyCheckpoint(path=path, weights=weights, camera=camera, max_steps=max_steps,
-                            navigator_climb=navigator_climb,
-                            flights_trained=_count(path, state, "flights"),
-                            weights_version=_count(path, state, "weights_version"),
-                            env_steps=_count(path, state, "env_steps"))
+    return weights
 
 
 def _count(path: Path, state: dict[str, Any], key: str) -> int:

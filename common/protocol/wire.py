@@ -140,7 +140,8 @@ names a stream per flight; the service forgets the least recently used beyond 1,
 
 ``"policy_info"`` (<= 64 KiB): ``card`` str, a JSON object: the input, output, camera, action
 table, speeds, decision period and step limit the policy needs (the sidecar file of an exported
-network, docs/policy.md), plus ``checkpoint``, ``flights_trained``, ``weights_version``.
+network, docs/policy.md), plus ``checkpoint``, ``flights_trained``, ``weights_version`` and
+``networks`` (how many fly as one: 1, or an ensemble's K).
 
 The weights queryable ``ns/weights/latest`` answers with the learner's newest weights message,
 byte for byte. A learner publishes its first version before it declares the queryable, so it

@@ -13,9 +13,18 @@ import torch
 from support.evaluations import REPORT_KEYS, bad_checkpoints
 
 from common.cli import UserError
-from common.protocol.checkpoint import CheckpointError, list_checkpoints
+from common.config import load_config
+from common.protocol.checkpoint import (
+    CheckpointError,
+    checkpoint_path,
+    combine,
+    list_checkpoints,
+    load_policy,
+    policy_path,
+)
+from deploy.inprocess import run_in_process
 from evaluator import main as cli_main
-from evaluator.policy import baseline, ensemble, from_checkpoint
+from evaluator.policy import baseline, from_checkpoint
 from evaluator.protocol import (
     EvaluationInterrupted,
     FlightSettings,
@@ -161,25 +170,22 @@ def test_an_ensemble_is_a_checkpoint_and_those_before_it_flying_as_one(smoke_run
     assert cli_main.ensemble_files(last, 1) == [[last]]
     too_few = len(list_checkpoints(smoke_run_dir)) + 1
     before_first = too_few - 3  # `first` is the second to last
-    with pytest.raises(UserError, match=f"{first.name} has {before_first} checkpoint"):
+    with pytest.raises(UserError, match=f"saved before {first.name} in .*; it has {before_first}"):
         cli_main.ensemble_files(first, too_few)
     for path, k in [(smoke_run_dir, too_few), (tmp_path / "x.pt", 2),
                     (smoke_run_dir / "checkpoints" / "flights-999999.pt", 2)]:
         with pytest.raises(UserError):
             cli_main.ensemble_files(path, k)
 
-    a, b = from_checkpoint(first), from_checkpoint(last)
-    both = ensemble([a, b])
+    a, b, both = from_checkpoint(first), from_checkpoint(last), from_checkpoint(first, last)
     assert both.name == f"{b.name}#ensemble-2"
     assert (both.flights_trained, both.weights_version) == (b.flights_trained, b.weights_version)
     x = torch.rand(3, 4, 80, 80)
     with torch.no_grad():
         torch.testing.assert_close(both.network()(x), (a.network()(x) + b.network()(x)) / 2)
+    one, other = load_policy(first), load_policy(last)
     with pytest.raises(ValueError, match="cannot fly as one"):
-        ensemble([replace(a, camera="default"), b])
-    for members in ([baseline("navigator"), b], [b, baseline("navigator")]):
-        with pytest.raises(ValueError, match="only checkpoints"):
-            ensemble(members)
+        combine([replace(one, camera="default"), other])
 
     with pytest.raises(SystemExit) as exit_info:
         cli_main.main(["--ckpt", str(last), "--ensemble", "2", "--flights", "3", "--workers",
@@ -188,3 +194,29 @@ def test_an_ensemble_is_a_checkpoint_and_those_before_it_flying_as_one(smoke_run
     data = json.loads((tmp_path / "out" / "report.json").read_text())
     assert data["checkpoint"] == both.name and data["flights"] == 3
     assert data["flights_trained"] == b.flights_trained and data["camera"] == "fast"
+
+
+def test_an_ensemble_takes_the_policy_snapshots_before_its_checkpoint(tmp_path):
+    """With `policy_every`, a checkpoint's ensemble is made of it and the networks saved just
+    before it, snapshots or checkpoints, in training order."""
+    run_dir = tmp_path / "run"
+    run = run_in_process(replace(load_config("smoke"), policy_every=1), run_dir, actors=1,
+                         namespace="snapshots", timeout=120)
+    assert run.finished
+    policies = [policy_path(run_dir, n) for n in (1, 2, 4, 5)]
+    third, last = checkpoint_path(run_dir, 3), checkpoint_path(run_dir, 6)
+    assert all(p.is_file() for p in policies) and list_checkpoints(run_dir) == [third, last]
+    assert cli_main.ensemble_files(last, 3) == [[policies[2], policies[3], last]]
+    assert cli_main.ensemble_files(last, 4) == [[third, policies[2], policies[3], last]]
+    assert cli_main.ensemble_files(run_dir, 3) == [[*policies[:2], third],
+                                                   [*policies[2:], last]]
+    assert cli_main.ensemble_files(policies[1], 2) == [policies[:2]]
+    with pytest.raises(UserError, match="an ensemble of 3 needs 2 networks saved before"):
+        cli_main.ensemble_files(policies[1], 3)
+
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main.main(["--ckpt", str(last), "--ensemble", "3", "--flights", "2", "--workers",
+                       "1", "--no-progress"])
+    assert exit_info.value.code == 0
+    data = json.loads((run_dir / "eval-ensemble3" / "report.json").read_text())
+    assert data["checkpoint"] == f"{last.resolve()}#ensemble-3" and data["flights"] == 2

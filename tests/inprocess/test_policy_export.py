@@ -1,5 +1,6 @@
 """The network exported to ONNX (`python -m learner.checkpoint export-onnx`) acts as the
-checkpoint does on recorded observations, and its sidecar says how to fly it."""
+checkpoint does on recorded observations, and its sidecar says how to fly it; a policy file of
+several networks (`export --ensemble`) flies as their mean everywhere."""
 
 from __future__ import annotations
 
@@ -90,6 +91,36 @@ def test_a_layer_norm_checkpoint_exports_and_both_backends_agree(tmp_path):
         want = trainer.online(torch.from_numpy(obs)).numpy()
     np.testing.assert_allclose(torch_q_values(policy)(obs, None), want, **TOLERANCE)
     np.testing.assert_allclose(onnx_q_values(policy)(obs, None), want, **TOLERANCE)
+
+
+def test_an_ensemble_file_flies_serves_and_exports_as_the_mean_of_its_networks(tmp_path,
+                                                                             capsys):
+    """`export --ensemble 3`: a checkpoint and the two networks saved before it (a policy
+    snapshot among them) in one policy file, whose every backend gives the mean Q-values."""
+    cfg, run = load_config("smoke"), tmp_path / "run"
+    trainers = [Trainer(cfg, seed=n) for n in range(3)]  # three different networks
+    state_io.save(run, 1, trainers[0], Ledger(1), 1, cfg)
+    state_io.save_policy(run, 2, trainers[1], 20, 2, cfg)
+    last = state_io.save(run, 3, trainers[2], Ledger(1), 3, cfg).path
+    out = tmp_path / "ensemble.pt"
+    assert checkpoint_tool(["export", "--ensemble", "3", str(last), str(out)]) == 0
+    policy = load_policy(out)
+    assert policy.networks == 3 and policy.card()["networks"] == 3
+    assert policy.flights_trained == 3
+    obs = np.random.default_rng(0).integers(0, 256, (5, 4, 80, 80), dtype=np.uint8)
+    with torch.inference_mode():
+        want = torch.stack([t.online(torch.from_numpy(obs)) for t in trainers]).mean(0).numpy()
+    np.testing.assert_allclose(torch_q_values(policy)(obs, None), want, **TOLERANCE)
+    np.testing.assert_allclose(onnx_q_values(policy)(obs, None), want, **TOLERANCE)
+    assert load_policy(last).networks == 1
+
+    assert checkpoint_tool(["export", "--ensemble", "4", str(last), str(out)]) == 2
+    other = dataclasses.replace(cfg, camera="default")
+    odd = state_io.save(run, 4, Trainer(other), Ledger(1), 4, other).path
+    assert checkpoint_tool(["export", "--ensemble", "2", str(odd), str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "needs 3 networks" in err[0] and "cannot fly as one" in err[1]
+    assert load_policy(out).networks == 3  # the refused exports left the file alone
 
 
 def test_a_bad_checkpoint_is_refused_in_one_line(tmp_path, capsys):

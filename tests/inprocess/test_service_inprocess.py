@@ -188,6 +188,38 @@ def test_presets_load(preset):
         assert (cfg.update_every, cfg.n_step, cfg.pace_actors) == (2, 3, True)
 
 
+def test_policy_snapshots_fall_between_the_checkpoints(tmp_path):
+    """Every `policy_every` flights the learner writes the flying network alone, except at a
+    checkpoint's flight and the run's last: a policy file that flies, and cannot resume."""
+    cfg = dataclasses.replace(load_config("smoke"), flights=7, checkpoint_every=3,
+                              policy_every=2)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="p")
+    learner.start()
+    sender = InMemoryTransport(bus)
+    try:
+        for seq in range(7):  # seven one-step flights
+            flight = dataclasses.replace(_batch(n=1, seq=seq), episode=seq,
+                                         first_frame=np.zeros((80, 80), np.uint8),
+                                         terminated=np.ones(1, bool))
+            sender.publish(routes.TRANSITIONS.key("p", 1), wire.encode(flight))
+        wait_for(lambda: learner.stats()["flights"] == 7, 10, "the seven flights counted")
+        learner.run(threading.Event())  # done at once
+        learner.close()
+    finally:
+        sender.close()
+    assert [f"{p.parent.name}/{p.name}" for p in ckpt.list_networks(tmp_path)] == [
+        "policies/flights-000002.pt", "checkpoints/flights-000003.pt",
+        "policies/flights-000004.pt", "checkpoints/flights-000006.pt",
+        "checkpoints/flights-000007.pt"]
+    snapshot = ckpt.policy_path(tmp_path, 4)
+    flies = ckpt.load_policy(snapshot)
+    assert (flies.flights_trained, flies.env_steps) == (4, 4)
+    assert set(ckpt.load_checkpoint(snapshot)) >= {"online", "config", "weights_version"}
+    with pytest.raises(ckpt.CheckpointError, match="cannot resume"):
+        ckpt.resume_state(snapshot)
+
+
 def test_stopping_behind_a_backlog_ingests_it_and_saves_once(tmp_path, monkeypatch):
     """Stopped while 40 flights wait behind a checkpoint in progress (every flight is a
     milestone), the learner ingests them all, saves no checkpoint per flight, and writes one

@@ -51,6 +51,13 @@ def test_milestones_fall_exactly_every_checkpoint_every_flights():
     assert milestones == [None, 2, None, 4, None]
 
 
+def test_a_verdict_names_the_flight_its_batch_ended():
+    ledger = Ledger(checkpoint_every=100)
+    flights = [ledger.accept(batch(3 * i, first=i % 2 == 0, episode=i // 2,
+                                   done=i % 2 == 1)).flight for i in range(4)]
+    assert flights == [None, 1, None, 2]
+
+
 def test_actors_are_tracked_apart():
     ledger = Ledger(checkpoint_every=100)
     ledger.accept(batch(0, actor=1, first=True))
