@@ -24,6 +24,9 @@ that run further with `quadnav up --resume`.
 With `--ensemble K`, each seed's final checkpoint is tested together with the K-1 before it,
 as one network (`evaluator --ensemble`: the argmax of the mean of their Q-values); a
 configuration with `policy_every` makes them the run's last few flights' policy snapshots.
+Its summary is OUT/sweep-ensembleK.json and .md, beside the final checkpoints' (a sweep of
+the same OUT without it), and `evaluator.compare --tested --run LABEL=OUT/sweep-ensembleK.json`
+takes it.
 
 With `--curves`, every checkpoint written each `checkpoint_every` flights is tested too, on
 the first split (the paper's protocol: Fig. 3 and Fig. 4 over training), and the sweep draws
@@ -395,6 +398,12 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def summary_name(spec: SweepSpec) -> str:
+    """`sweep`, or `sweep-ensembleK` for `--ensemble K`: a directory's sweeps of its final
+    checkpoints and of their ensembles keep their summaries side by side."""
+    return "sweep" if spec.ensemble == 1 else f"sweep-ensemble{spec.ensemble}"
+
+
 def run_sweep(spec: SweepSpec) -> dict[str, Any]:
     """Train and test every seed (what is not done yet), then write the summary."""
     spec.out.mkdir(parents=True, exist_ok=True)
@@ -419,8 +428,8 @@ def run_sweep(spec: SweepSpec) -> dict[str, Any]:
         for split in spec.splits:
             evaluations[split].append(test(spec, seed, chosen, split))
     summary = summarise(spec, records, evaluations, curves)
-    (spec.out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
-    (spec.out / "sweep.md").write_text(markdown(summary))
+    (spec.out / f"{summary_name(spec)}.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (spec.out / f"{summary_name(spec)}.md").write_text(markdown(summary))
     if curves:
         label = spec.preset + (f" + {spec.config.stem}" if spec.config else "")
         series = {label: curves}
@@ -455,5 +464,5 @@ def main(args: argparse.Namespace) -> int:
         print("\nquadnav sweep: interrupted; run the same command again to go on")
         return 130
     print(markdown(summary))
-    print(f"wrote {spec.out / 'sweep.json'} and {spec.out / 'sweep.md'}")
+    print(f"wrote {spec.out / summary_name(spec)}.json and .md")
     return 0

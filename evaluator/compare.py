@@ -18,7 +18,8 @@ an ensemble of its last few, `evaluator --ensemble`): the difference is then the
 per-run differences, pairs resampled together, so the spread between runs cancels.
 With `--tested`, a sweep directory's runs are the checkpoints its sweep tested, one point
 each: every seed its `sweep.json` names, with the checkpoint `--select` chose for it (or its
-final one), at its run's training flights. Sweeps of one flight budget then compare whichever
+final one), at its run's training flights; `--run LABEL=DIR/sweep-ensembleK.json` takes the
+ensembles a `sweep --ensemble K` tested instead. Sweeps of one flight budget then compare whichever
 checkpoint each seed's rule picked.
 Only evaluations with the same protocol (flights, split or scene, seed, ε) are compared; a
 mismatch is an error, not a silent mix. Writes `compare_collision.png` and
@@ -89,11 +90,14 @@ def run_dirs(path: Path, split: str = "test") -> list[Path]:
 
 def tested_runs(sweep: Path, split: str = "test") -> list[list[Evaluation]]:
     """A sweep directory's tested checkpoints on `split`, one run of one evaluation per seed
-    of its `sweep.json`, each at its run's training flights (`--tested`)."""
+    of its `sweep.json` (or of the summary file `sweep` names, e.g. `sweep-ensemble4.json`),
+    each at its run's training flights (`--tested`)."""
+    summary = sweep if sweep.is_file() else sweep / "sweep.json"
+    sweep = summary.parent
     try:
-        records = json.loads((sweep / "sweep.json").read_text())["seeds"]
+        records = json.loads(summary.read_text())["seeds"]
     except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{sweep}: not a finished sweep's directory ({e})") from None
+        raise ValueError(f"{summary}: not a finished sweep's summary ({e})") from None
     runs = []
     for record in records:
         name, out = tested_name(record), eval_dir(sweep, record["seed"], split)

@@ -146,15 +146,17 @@ def test_sweep_ensemble_tests_each_final_checkpoint_with_the_ones_before_it(tmp_
     done = sweep(out, "--seeds", "1", "--split", "test", "--ensemble", "2",
                  fields="checkpoint_every = 3\n")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    (record,) = json.loads((out / "sweep.json").read_text())["seeds"]
+    assert not (out / "sweep.json").exists()  # a sweep of the finals keeps its own
+    (record,) = json.loads((out / "sweep-ensemble2.json").read_text())["seeds"]
     assert record["tested"] == "checkpoints/flights-000006.pt#ensemble-2"
     (flown,) = json.loads((out / "seed-0" / "eval-test" / "report.json").read_text())[
         "evaluations"]
     assert flown["checkpoint"] == str((out / "seed-0" / record["tested"]).resolve())
     assert record["test"]["collision_rate"] == flown["collision_rate"]
     assert "the final checkpoint with the 1 before it, as one network" in (
-        out / "sweep.md").read_text()
-    assert compare.main(["--run", f"e={out}", "--tested", "--out", str(tmp_path / "fig")]) == 0
+        out / "sweep-ensemble2.md").read_text()
+    assert compare.main(["--run", f"e={out / 'sweep-ensemble2.json'}", "--tested",
+                         "--out", str(tmp_path / "fig")]) == 0
     assert f"| e | {record['flights']} | 1 |" in capsys.readouterr().out
     refused = sweep(out, "--seeds", "1", "--split", "test", "--ensemble", "2", "--select", "2",
                     fields="checkpoint_every = 3\n")

@@ -136,6 +136,7 @@ def test_tested_compares_the_checkpoint_each_seed_of_a_sweep_was_tested_with(tmp
         (tmp_path / name / "sweep.json").write_text(json.dumps({"seeds": records}))
     runs = compare.tested_runs(tmp_path / "select")
     assert [(r[0].flights_trained, r[0].collision_rate) for r in runs] == [(300, 0.1), (300, 0.3)]
+    assert compare.tested_runs(tmp_path / "select" / "sweep.json") == runs  # a summary file
     code = compare.main(["--tested", "--run", f"final={tmp_path / 'final'}", "--run",
                          f"select={tmp_path / 'select'}", "--out", str(tmp_path / "fig")])
     assert code == 0
@@ -144,4 +145,4 @@ def test_tested_compares_the_checkpoint_each_seed_of_a_sweep_was_tested_with(tmp
     assert "| select − final | 300 | -30.0" in out
     # a directory that is no finished sweep is an error, not a traceback
     assert compare.main(["--tested", "--run", f"x={tmp_path / 'select' / 'seed-0'}"]) == 2
-    assert "not a finished sweep's directory" in capsys.readouterr().err
+    assert "not a finished sweep's summary" in capsys.readouterr().err
