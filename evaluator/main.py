@@ -37,13 +37,15 @@ from common.protocol.checkpoint import (
     ensemble_members,
     list_checkpoints,
     list_networks,
+    load_policy,
+    run_dir_of,
 )
 from common.sim.scene import SPLITS, load_scene
 from common.spec import CAMERA_MODES, MAX_STEPS, check_sensor
 from evaluator import report
 from evaluator.evaluate import EvalOptions, evaluate
 from evaluator.metrics import Evaluation
-from evaluator.policy import BASELINES, baseline, from_checkpoint, from_service
+from evaluator.policy import BASELINES, baseline, from_policy, from_service
 from evaluator.protocol import EvaluationInterrupted
 
 log = logging.getLogger("quadnav.evaluator")
@@ -141,7 +143,7 @@ def default_out(args: argparse.Namespace) -> Path:
 def _run_dir_of(path: Path) -> Path | None:
     if path.is_dir():
         return path.parent if path.name in ("checkpoints", "policies") else path
-    return path.parent.parent if path.parent.name in ("checkpoints", "policies") else None
+    return run_dir_of(path)
 
 
 def checkpoint_files(path: Path) -> list[Path]:
@@ -213,8 +215,9 @@ def main(argv: list[str] | None = None) -> None:
                 raise cli.UserError(str(e)) from None
         else:
             groups = ensemble_files(args.ckpt, args.ensemble)
-            try:  # every checkpoint checked before hours of flights are spent on the first
-                policies = [from_checkpoint(*group) for group in groups]
+            try:  # every checkpoint checked (once) before hours of flights are spent
+                loaded = {p: load_policy(p) for group in groups for p in group}
+                policies = [from_policy([loaded[p] for p in group]) for group in groups]
             except (CheckpointError, ValueError) as e:
                 raise cli.UserError(str(e)) from None
         _make_folder(out)  # only now: a refused checkpoint leaves nothing behind

@@ -34,7 +34,7 @@ from common.network import (
     named_arrays,
 )
 from common.protocol import routes
-from common.protocol.checkpoint import combine, load_policy
+from common.protocol.checkpoint import PolicyCheckpoint, combine, load_policy
 from common.spec import DEFAULT_CAMERA, FORWARD, MAX_STEPS
 
 BASELINES = ("navigator", "untrained")
@@ -135,11 +135,17 @@ def baseline(name: str, seed: int = 0) -> Policy:
 def from_checkpoint(*paths: str | Path) -> Policy:
     """The network that flies of a learner checkpoint or policy file, checked
     (`load_policy`); of several, in training order, those networks flying as one
-    (`common.protocol.checkpoint.combine`), named by the last (``NAME#ensemble-K``).
-    `CheckpointError` naming the file when one cannot fly; `ValueError` when they were not
-    trained to fly alike."""
-    c = combine([load_policy(p) for p in paths])
-    return Policy(name=ensemble_name(str(c.path.resolve()), len(paths)), weights=c.weights,
+    (`from_policy`). `CheckpointError` naming the file when one cannot fly; `ValueError` when
+    they were not trained to fly alike."""
+    return from_policy([load_policy(p) for p in paths])
+
+
+def from_policy(members: list[PolicyCheckpoint]) -> Policy:
+    """Loaded checkpoints (in training order) flying as one
+    (`common.protocol.checkpoint.combine`), named by the last (``NAME#ensemble-K`` for
+    several); `ValueError` when they were not trained to fly alike."""
+    c = combine(members)
+    return Policy(name=ensemble_name(str(c.path.resolve()), len(members)), weights=c.weights,
                   flights_trained=c.flights_trained, camera=c.camera, max_steps=c.max_steps,
                   weights_version=c.weights_version, env_steps=c.env_steps,
                   navigator_climb=c.navigator_climb, ensemble_with=c.ensemble_with)

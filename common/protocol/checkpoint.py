@@ -92,6 +92,12 @@ def list_networks(run_dir: str | Path) -> list[Path]:
     return [found[flights] for flights in sorted(found)]
 
 
+def run_dir_of(path: str | Path) -> Path | None:
+    """The run directory of a checkpoint or policy snapshot file; None for a file elsewhere."""
+    path = Path(path)
+    return path.parent.parent if path.parent.name in ("checkpoints", "policies") else None
+
+
 def _by_flights(folder: Path) -> list[tuple[int, Path]]:
     found = [(int(m.group(1)), p) for p in folder.glob("flights-*.pt")
              if (m := _NAME.match(p.name))]
@@ -170,9 +176,13 @@ def export_policy(src: str | Path, dst: str | Path, *, online: bool = False) -> 
     """Write the evaluation-only part of checkpoint `src` to `dst` (atomically). With
     `online`, the value network flies from it even where the run kept an average of it
     (`policy_ema`): the file leaves the average out, so the two can be tested apart."""
-    state = load_checkpoint(src)
+    return save_checkpoint(dst, _policy_part(load_checkpoint(src), online=online))
+
+
+def _policy_part(state: dict[str, Any], *, online: bool = False) -> dict[str, Any]:
+    """What of a checkpoint's `state` a policy file keeps (`ema` too unless `online`)."""
     keep = POLICY_KEYS | {"env_steps", "weights_version"} | (set() if online else {"ema"})
-    return save_checkpoint(dst, {k: v for k, v in state.items() if k in keep})
+    return {k: v for k, v in state.items() if k in keep}
 
 
 @dataclass(frozen=True, eq=False)
@@ -246,10 +256,10 @@ def ensemble_members(path: str | Path, k: int) -> list[Path]:
     path = Path(path)
     if k == 1:
         return [path]
-    if path.parent.name not in ("checkpoints", "policies"):
+    run = run_dir_of(path)
+    if run is None:
         raise CheckpointError(f"{path} is not in a run's checkpoints or policies folder, so "
                               "it has no checkpoints before it")
-    run = path.parent.parent
     found = list_networks(run)
     resolved = [p.resolve() for p in found]
     if path.resolve() not in resolved:
@@ -266,10 +276,8 @@ def export_ensemble(members: Sequence[str | Path], dst: str | Path) -> Path:
     (`combine`): the last one's policy file (`export_policy`) plus `ensemble_with`, the
     earlier flying networks, oldest first. `load_policy` reads it back as that ensemble."""
     combined = combine([load_policy(p) for p in members])
-    state = load_checkpoint(members[-1])
-    keep = POLICY_KEYS | {"env_steps", "weights_version", "ema"}
     return save_checkpoint(dst, {
-        **{k: v for k, v in state.items() if k in keep},
+        **_policy_part(load_checkpoint(members[-1])),
         "ensemble_with": [{name: torch.from_numpy(a) for name, a in w.items()}
                           for w in combined.ensemble_with]})
 
