@@ -1,13 +1,15 @@
 """The actor (docs/design.md §3.6): env + navigator + ε-greedy copy of the DQN.
 
 An actor flies training-split flights (a share `hard_fraction` of them, drawn per flight, on
-the `train-hard` layouts). Each env step's new 80x80 frame travels once, in small
-batches of one episode (`wire.TransitionBatch`) published with backpressure (the route's
-BLOCK), each transition numbered so the learner can count any loss. Weights arrive by push
-(`ns/weights`) and, at start and whenever no new version came for `max_weights_lag_s`, by
-pull (`ns/weights/latest`), like Acme's `VariableClient`. When the learner restarts, the
-actor keeps flying with the weights it has (what it sends meanwhile is counted lost by the new
-learner), and Zenoh reconnects by itself.
+the `train-hard` layouts), a share `demo_fraction` of them (drawn per flight) piloted by the
+planner that knows the layout instead of its network: demonstrations, sent like any flight.
+Each env step's new 80x80 frame travels once, in small batches of one episode
+(`wire.TransitionBatch`) published with backpressure (the route's BLOCK), each transition
+numbered so the learner can count any loss. Weights arrive by push (`ns/weights`) and, at start
+and whenever no new version came for `max_weights_lag_s`, by pull (`ns/weights/latest`), like
+Acme's `VariableClient`. When the learner restarts, the actor keeps flying with the weights it
+has (what it sends meanwhile is counted lost by the new learner), and Zenoh reconnects by
+itself.
 
 ε and pacing follow `common.schedule`: the actor flies with the ε the weights carry (or its
 Ape-X ε_i), and, with `pace_actors`, waits before a step that would take the cluster past the
@@ -40,6 +42,7 @@ from common.protocol import routes, wire
 from common.runtime import RateLimitedLog
 from common.schedule import Pacer, actor_epsilon, cluster_epsilon
 from common.sim.env import QuadNavEnv
+from common.sim.planner import PlannerPilot
 
 log = logging.getLogger("quadnav.actor")
 
@@ -51,6 +54,8 @@ class ActorStats:
     weights_version: int = -1
     weights_rejected: int = 0
     env_steps: int = 0
+    demo_flights: int = 0
+    """Flights flown to the end by the planner (`demo_fraction`)."""
     paused_s: float = 0.0
     """Seconds spent waiting for training to catch up (`pace_actors`)."""
     rank: int = 0
@@ -79,6 +84,9 @@ class Actor:
         self.model = QNetwork.of(cfg).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()
+        self.pilot = PlannerPilot(self.env) if cfg.demo_fraction > 0.0 else None
+        """Flies the demonstration flights (`demo_fraction`)."""
+        self._demo = False  # the planner flies this flight
         self.pacer = Pacer()
         self._rng = np.random.default_rng([seed, actor_id])
         self._env_seed = int(self._rng.integers(2**31))
@@ -125,7 +133,7 @@ class Actor:
                 self._weights_at = time.monotonic()  # try again after another period
             if self.cfg.pace_actors and not self._pace(stop):
                 break
-            action = self._act(obs, info["flight_state"])
+            action = self._act(obs, info)
             obs, reward, terminated, truncated, info = self.env.step(action)
             episode_return, steps = episode_return + reward, steps + 1
             self.stats.env_steps += 1
@@ -134,6 +142,7 @@ class Actor:
             if terminated or truncated or len(self._batch) >= self.cfg.transition_batch:
                 self._flush()
             if terminated or truncated:
+                self.stats.demo_flights += self._demo
                 self._summarise(steps, episode_return, info, truncated)
                 if self.max_episodes is not None and self.stats.episodes >= self.max_episodes:
                     break
@@ -173,6 +182,8 @@ class Actor:
         return [
             counter("env_steps", "Env steps this actor took.", s.env_steps),
             counter("flights", "Training flights this actor flew to the end.", s.episodes),
+            counter("demo_flights", "Training flights the planner flew (demo_fraction).",
+                    s.demo_flights),
             counter("transitions_sent", "Transitions this actor published.",
                     s.transitions_sent),
             counter("weights_rejected", "Malformed weights messages dropped.",
@@ -230,7 +241,11 @@ class Actor:
             self.stats.paused_s += time.monotonic() - began
         return True
 
-    def _act(self, obs: np.ndarray, flight_state: np.ndarray) -> int:
+    def _act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
+        flight_state = info["flight_state"]
+        if self._demo:
+            assert self.pilot is not None
+            return self.pilot.act(obs, info["navigator_turn_deg"], flight_state, False)
         if self._rng.random() < self.epsilon():
             return int(self._rng.integers(self.env.action_space.n))
         with self._model_lock:
@@ -246,6 +261,10 @@ class Actor:
         return {"split": "train-hard" if hard else "train"}
 
     def _begin_episode(self, obs: np.ndarray, info: dict[str, Any]) -> None:
+        """A new flight: its first observation, and who flies it (the planner for a share
+        `demo_fraction`; no draw without demonstrations, so the random stream stays as it
+        was)."""
+        self._demo = self.pilot is not None and self._rng.random() < self.cfg.demo_fraction
         self._first_frame, self._first_state = obs[-1], info["flight_state"]
         self._batch.clear()
 

@@ -165,6 +165,12 @@ class TrainConfig:
     hard_fraction: float = 0.0
     """Share of the training flights flown on the `train-hard` layouts instead of `train`
     (each flight drawn by its actor); 0 (the paper) flies `train` only. Our choice."""
+    demo_fraction: float = 0.0
+    """Share of the training flights an actor flies with the planner that knows the layout
+    (`common.sim.planner.PlannerPilot`) instead of its ε-greedy network, each flight drawn by
+    its actor; their transitions go to the replay like any other, as R2D3's demonstrations
+    do (Paine et al. 2019), here flown online. They count among `flights`. 0 (the paper)
+    flies none. Our choice."""
     clearance_penalty: float = 0.0
     """Reward the actors' flights lose per metre that a step ends nearer than
     `clearance_margin` to a solid (`common.sim.env.QuadNavEnv`); 0 (the paper) disables. The
@@ -193,8 +199,9 @@ class TrainConfig:
         if self.init_seed < -1:
             raise ValueError(f"init_seed must be -1 (the run's seed) or >= 0, got {self.init_seed}")
         check_weight_init(self.weight_init)
-        if not 0.0 <= self.hard_fraction <= 1.0:
-            raise ValueError(f"hard_fraction must be in [0, 1], got {self.hard_fraction}")
+        for name in ("hard_fraction", "demo_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         check_camera(self.camera)
         check_sensor(self.depth_noise, self.dropout)
         check_navigator_climb(self.navigator_climb)

@@ -359,6 +359,54 @@ def test_actor_mixes_hard_layouts_in_by_share(hard_fraction):
         actor.close()
 
 
+@pytest.mark.parametrize("demo_fraction", [0.0, 0.5, 1.0])
+def test_actor_lets_the_planner_fly_a_share_of_its_flights(demo_fraction):
+    """A demonstration flight is the planner's from the first step to the last, sent like any
+    other; without demonstrations there is no planner and no draw."""
+    cfg = dataclasses.replace(load_config("smoke"), demo_fraction=demo_fraction)
+    actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="d", max_episodes=2)
+    planned: list[int] = []
+    taken: list[int] = []
+    try:
+        if demo_fraction == 0.0:
+            assert actor.pilot is None
+        else:
+            state = actor._rng.bit_generator.state
+            obs, info = actor.env.reset(seed=0)
+            draws = []
+            for _ in range(400):
+                actor._begin_episode(obs, info)
+                draws.append(actor._demo)
+            assert np.mean(draws) == pytest.approx(demo_fraction, abs=0.07)
+            actor._rng.bit_generator.state = state
+            act = actor.pilot.act
+
+            def record_plan(*args):
+                planned.append(act(*args))
+                return planned[-1]
+
+            actor.pilot.act = record_plan
+        step = actor.env.step
+
+        def record_step(action):
+            taken.append(action)
+            return step(action)
+
+        actor.env.step = record_step
+        with InMemoryTransport(actor.transport.bus) as learner_side:
+            actor.start()
+            learner_side.publish(routes.WEIGHTS.key("d"), wire.encode(wire.Weights(
+                version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=0.1)))
+        actor.run(threading.Event())
+    finally:
+        actor.close()
+    assert actor.stats.episodes == 2 and actor.stats.transitions_sent == len(taken)
+    if demo_fraction == 1.0:  # every step of both flights was the planner's
+        assert planned == taken and actor.stats.demo_flights == 2
+    if demo_fraction == 0.0:
+        assert actor.stats.demo_flights == 0 and not planned
+
+
 def test_the_actors_env_takes_the_clearance_shaping_of_the_config():
     cfg = dataclasses.replace(load_config("smoke"), clearance_penalty=2.0, clearance_margin=0.8)
     actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="c", max_episodes=1)

@@ -63,3 +63,15 @@ def test_each_ablation_file_sets_known_fields_on_improved_and_is_documented(path
     docs = path.parents[1]
     pages = (docs / "results.md").read_text() + (docs / "results-history.md").read_text()
     assert f"`{path.stem}`" in pages or path.name in pages
+
+
+@pytest.mark.parametrize("name", ["hard_fraction", "demo_fraction"])
+def test_a_share_of_the_flights_is_off_by_default_and_within_0_and_1(tmp_path, name):
+    assert getattr(load_config("improved"), name) == 0.0
+    for value, ok in ((0.25, True), (1.0, True), (-0.1, False), (1.5, False)):
+        (tmp_path / "s.toml").write_text(f"{name} = {value}\n")
+        if ok:
+            assert getattr(load_config("improved", tmp_path / "s.toml"), name) == value
+        else:
+            with pytest.raises(ValueError, match=f"{name} must be in"):
+                load_config("improved", tmp_path / "s.toml")

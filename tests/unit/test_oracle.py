@@ -6,8 +6,10 @@ import json
 
 import numpy as np
 
+from common.sim import planner
 from common.sim.scene import Obstacle, Scene, Start
 from common.sim.solids import Solids
+from common.spec import FORWARD
 from evaluator import oracle
 
 START = (0.0, 0.0, 2.0)
@@ -19,7 +21,7 @@ def street(*obstacles: Obstacle) -> Scene:
 
 
 def test_an_empty_street_is_flown_straight_to_the_goal() -> None:
-    verdict = oracle.plan(street(), START)
+    verdict = planner.plan(street(), START)
     assert verdict.outcome == "flyable"
     assert verdict.steps == 18  # 1 m a step, the goal reached within 2 m of its 20 m
 
@@ -28,9 +30,9 @@ def test_a_wide_column_just_ahead_cannot_be_turned_around_within_15_degrees() ->
     # 1 m radius, 3 m ahead: passing it needs 1.25 m to the side by then, and 15° off the
     # goal's bearing gives 3 m * tan 15° = 0.8 m; the column reaches the ceiling
     near = street(Obstacle("column", (3.0, 0.0), radius=1.0))
-    assert oracle.plan(near, START).outcome == "unflyable"
+    assert planner.plan(near, START).outcome == "unflyable"
     far = street(Obstacle("column", (10.0, 0.0), radius=1.0))
-    verdict = oracle.plan(far, START)
+    verdict = planner.plan(far, START)
     assert verdict.outcome == "flyable" and verdict.steps > 18
 
 
@@ -38,8 +40,8 @@ def test_a_low_wall_is_flown_over_and_a_wall_to_the_ceiling_is_not() -> None:
     def wall(height: float) -> Obstacle:
         return Obstacle("wall", (8.0, 0.0), length=16.0, height=height, thickness=0.3)
 
-    assert oracle.plan(street(wall(1.5)), START).outcome == "flyable"
-    assert oracle.plan(street(wall(8.0)), START).outcome == "unflyable"
+    assert planner.plan(street(wall(1.5)), START).outcome == "flyable"
+    assert planner.plan(street(wall(8.0)), START).outcome == "unflyable"
 
 
 def test_the_drone_touches_what_is_within_its_radius_and_below_a_box_top() -> None:
@@ -53,7 +55,7 @@ def test_the_drone_touches_what_is_within_its_radius_and_below_a_box_top() -> No
 
 
 def test_a_budget_too_small_leaves_the_flight_undecided() -> None:
-    verdict = oracle.plan(street(Obstacle("column", (10.0, 0.0), radius=1.0)), START,
+    verdict = planner.plan(street(Obstacle("column", (10.0, 0.0), radius=1.0)), START,
                           expansions=3)
     assert verdict.outcome == "undecided" and verdict.expanded == 3
 
@@ -87,3 +89,27 @@ def test_the_command_line_writes_each_flights_outcome(tmp_path, capsys) -> None:
     record = json.loads(out.read_text())
     assert record["mode"] == "fly" and len(record["flights"]) == 2
     assert "the planner flying the drone" in capsys.readouterr().out
+
+
+def test_the_pilot_falls_back_to_its_inscribed_radius_where_the_careful_plan_has_no_path() -> None:
+    from common.sim.env import QuadNavEnv
+
+    # two walls to the ceiling 6 m ahead, 0.6 m apart 1.2 m to the left (reached only by
+    # turning left at once): the inscribed 0.25 m radius passes, the careful plan's 0.36 m not
+    def wall(y: float, length: float) -> Obstacle:
+        return Obstacle("wall", (6.0, y), length=length, height=8.0, thickness=0.3)
+
+    gap = street(wall(-3.55, 8.9), wall(4.75, 6.5))
+    assert planner.plan(gap, START, radius=planner.FLY_RADIUS).outcome == "unflyable"
+    loose = planner.plan(gap, START)
+    assert loose.outcome == "flyable"
+    env = QuadNavEnv(scene=gap, camera="fast")
+    try:
+        obs, info = env.reset(seed=0)
+        where = tuple(env.state.position)
+        pilot = planner.PlannerPilot(env)
+        action = pilot.act(obs, 0.0, info["flight_state"], True)
+    finally:
+        env.close()
+    assert action != FORWARD  # what the careful plan alone would take
+    assert action == planner.plan(gap, where).first_action
