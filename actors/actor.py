@@ -278,7 +278,7 @@ class Actor:
             first_state=self._first_state,
             frames=np.stack(frames), states=np.stack(states), actions=np.array(actions, np.uint8),
             rewards=np.array(rewards, np.float32), terminated=np.array(terminated),
-            truncated=np.array(truncated))
+            truncated=np.array(truncated), demo=self._demo)
         routes.TRANSITIONS.publish(self.transport, self.ns, batch)
         n = len(self._batch)
         self._seq += n

@@ -62,6 +62,12 @@ class TrainConfig:
     """Double DQN target (van Hasselt 2016). Off in the paper."""
     huber: bool = False
     """Huber (smooth L1) instead of the squared TD error of eq. (5). Off in the paper."""
+    demo_loss: float = 0.0
+    """With > 0, DQfD's large-margin loss on the transitions of demonstration flights
+    (`demo_fraction`; Hester et al. 2018, `learner.losses.margin_loss`), this many times it
+    added to the TD loss: max_a [Q(s, a) + 0.8 (a != a_E)] - Q(s, a_E), a_E the planner's
+    action, so that the planner's action stands 0.8 above every other; 0 adds none. Our
+    choice."""
     n_step: int = 1
     """n-step returns. 1 in the paper."""
     grad_clip: float = 0.0
@@ -188,7 +194,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.lr <= 0 or self.lr_end < 0 or self.adam_eps <= 0:
             raise ValueError("need lr > 0, lr_end >= 0 and adam_eps > 0")
-        for name in ("augment_shift", "keep_checkpoints", "reset_every", "policy_every"):
+        for name in ("augment_shift", "keep_checkpoints", "reset_every", "policy_every",
+                     "demo_loss"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:

@@ -17,14 +17,13 @@ observation as next_obs, so the learner bootstraps through the step limit (docs/
 Each frame is stored with the flight state that goes with it (`common.spec.FLIGHT_STATE`,
 3 float32), so a transition's obs and next_obs states are those of their newest frames.
 
-Memory, all allocated in `__init__` and never grown: a ring of
-`capacity + capacity // 4 + frame_slack` frames of 80 * 80 + 12 = 6412 bytes, plus 53 bytes of
-metadata per transition (2 x stack int32 slots, int64 sequence, int32 action, float32 reward,
-float32 discount, uint8 done) - about 8068 bytes per transition (for stack 4, 80x80), plus
-frame_slack * 6412 bytes. The transition ring evicts the oldest transition; when the frame
-ring overwrites a frame (short episodes use more than 1.25 frames per transition), every
-transition that used it stops being sampleable: validity is "oldest frame still in the ring".
-"""
+Memory, all allocated in `__init__` and never grown: a ring of `capacity + capacity // 4 +
+frame_slack` frames of 80 * 80 + 12 = 6412 bytes, plus 54 bytes of metadata per transition (2 x
+stack int32 slots, int64 sequence, int32 action, float32 reward, float32 discount, uint8 done,
+uint8 demonstration mark) - about 8069 bytes per transition (for stack 4, 80x80), plus
+frame_slack * 6412 bytes. The transition ring evicts the oldest transition; when the frame ring
+overwrites a frame (short episodes use more than 1.25 frames per transition), every transition
+that used it stops being sampleable: validity is "oldest frame still in the ring". """
 
 from __future__ import annotations
 
@@ -40,8 +39,10 @@ from common.spec import FLIGHT_STATE, FRAME_SHAPE, STACK
 from learner.priority import EPSILON, SumTree, importance_weights
 
 #: The preallocated arrays (attributes `_NAME`), as saved by `ReplayBuffer.state_dict`.
-_ARRAYS = tuple("frames states obs_slots next_slots first_seq actions rewards discounts dones"
-                .split())
+_ARRAYS = tuple("frames states obs_slots next_slots first_seq actions rewards discounts dones "
+                "demos".split())
+#: Arrays a snapshot from before them lacks: loaded as zeros (no flight state, no demonstrations).
+_LATER = ("states", "demos")
 #: What a snapshot must match to be loaded.
 _LAYOUT = ("capacity", "frame_capacity", "n_step", "gamma", "stack")
 
@@ -66,6 +67,8 @@ class Batch(NamedTuple):
     """float32 (B, 3) the flight state of `obs` (None: zeros, for a network without it)."""
     next_state: np.ndarray | None = None
     """float32 (B, 3) the flight state of `next_obs`."""
+    demos: np.ndarray | None = None
+    """float32 (B,) 1 for a transition of a demonstration flight (the planner's), else 0."""
 
     def to_torch(self, device: torch.device | str = "cpu") -> TorchBatch:
         """The same fields as tensors on `device`; obs stay uint8 (the network scales them).
@@ -92,6 +95,7 @@ class TorchBatch(NamedTuple):
     stamps: torch.Tensor | None = None
     obs_state: torch.Tensor | None = None
     next_state: torch.Tensor | None = None
+    demos: torch.Tensor | None = None
 
 
 class StaleEpisodeError(ValueError):
@@ -112,6 +116,7 @@ class _Episode:
     """One stream's open episode: its frame queue (slot, seq) and pending transitions."""
 
     window: deque[tuple[int, int]]
+    demo: bool = False  # a demonstration flight: every transition of it is marked
     pending: deque[_Pending] = field(default_factory=deque)
     rewards: deque[float] = field(default_factory=deque)  # rewards[i] belongs to pending[i]
 
@@ -154,6 +159,7 @@ class ReplayBuffer:
         self._rewards = np.zeros(capacity, np.float32)
         self._discounts = np.zeros(capacity, np.float32)
         self._dones = np.zeros(capacity, np.uint8)
+        self._demos = np.zeros(capacity, np.uint8)
         self._frames_written = 0  # global sequence number of the next frame
         self._next_index = 0  # transition ring write position
         self._size = 0  # transition slots filled (valid or not)
@@ -167,14 +173,16 @@ class ReplayBuffer:
     # --- ingest
 
     def start_episode(self, stream: int, first_frame: np.ndarray,
-                      first_state: np.ndarray | None = None) -> None:
+                      first_state: np.ndarray | None = None, *, demo: bool = False) -> None:
         """Open `stream`'s episode; an episode still open on it is discarded first.
-        `first_state`: the flight state at the reset (None: zeros)."""
+        `first_state`: the flight state at the reset (None: zeros); `demo`: the episode is a
+        demonstration, and its transitions are marked so (`Batch.demos`)."""
         self._check_frame(first_frame)
         with self._lock:
             self._episodes.pop(stream, None)
             slot, seq = self._write_frame(first_frame, first_state)
-            self._episodes[stream] = _Episode(window=deque([(slot, seq)] * self.stack))
+            self._episodes[stream] = _Episode(window=deque([(slot, seq)] * self.stack),
+                                              demo=bool(demo))
 
     def add(
         self,
@@ -247,6 +255,7 @@ class ReplayBuffer:
         self._rewards[i] = ret
         self._discounts[i] = self.gamma**k
         self._dones[i] = done
+        self._demos[i] = ep.demo
         if self._priorities is not None:
             self._priorities.set(i, self._max_priority ** self.priority_exponent)
         self._next_index = (i + 1) % self.capacity
@@ -298,6 +307,7 @@ class ReplayBuffer:
                 stamps=self._first_seq[idx].astype(np.int64),
                 obs_state=self._states[self._obs_slots[idx, -1]],
                 next_state=self._states[self._next_slots[idx, -1]],
+                demos=self._demos[idx].astype(np.float32),
             )
 
     def _draw_uniform(self, batch_size: int, live_from: int) -> np.ndarray:
@@ -389,8 +399,8 @@ class ReplayBuffer:
                 raise ValueError(f"replay snapshot frame_shape {state.get('frame_shape')!r}")
             for name in _ARRAYS:
                 mine = getattr(self, f"_{name}")
-                if name == "states" and name not in state:  # saved before flight states
-                    mine[...] = 0.0
+                if name in _LATER and name not in state:  # saved before they were kept
+                    mine[...] = 0
                     continue
                 theirs = state[name].numpy() if torch.is_tensor(state[name]) else state[name]
                 if theirs.shape != mine.shape or theirs.dtype != mine.dtype:

@@ -258,7 +258,8 @@ class Learner:
             self.ledger.drop(actor, n)
             return
         if batch.first_frame is not None:
-            self.replay.start_episode(actor, batch.first_frame, batch.first_state)
+            self.replay.start_episode(actor, batch.first_frame, batch.first_state,
+                                      demo=batch.demo)
         for i in range(n):
             try:
                 self.replay.add(actor, int(batch.actions[i]), float(batch.rewards[i]),

@@ -105,11 +105,14 @@ class TransitionBatch:
     `first_frame`; None there means zeros (a peer that knows no flight state)."""
     states: np.ndarray | None = None
     """float32 (n, 3): the flight state after each step; None means zeros."""
+    demo: bool = False
+    """The batch's flight is a demonstration: the planner that knows the layout flew it."""
 
     def __post_init__(self) -> None:
         put = object.__setattr__
         for name in ("actor", "seq", "episode"):
             put(self, name, check_int(name, getattr(self, name)))
+        put(self, "demo", check_bool("demo", self.demo))
         put(self, "weights_version", check_int("weights_version", self.weights_version, lo=-1))
         frames = np.asarray(self.frames)
         if frames.dtype != np.uint8:

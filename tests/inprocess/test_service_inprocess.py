@@ -360,11 +360,15 @@ def test_actor_mixes_hard_layouts_in_by_share(hard_fraction):
 
 
 @pytest.mark.parametrize("demo_fraction", [0.0, 0.5, 1.0])
-def test_actor_lets_the_planner_fly_a_share_of_its_flights(demo_fraction):
-    """A demonstration flight is the planner's from the first step to the last, sent like any
-    other; without demonstrations there is no planner and no draw."""
-    cfg = dataclasses.replace(load_config("smoke"), demo_fraction=demo_fraction)
-    actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="d", max_episodes=2)
+def test_actor_lets_the_planner_fly_a_share_of_its_flights(tmp_path, demo_fraction):
+    """A demonstration flight is the planner's from the first step to the last, and reaches
+    the learner's replay marked so; without demonstrations there is no planner and no draw."""
+    cfg = dataclasses.replace(load_config("smoke"), demo_fraction=demo_fraction,
+                              flights=10**6, learning_starts=10**6)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="d")
+    learner.start()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="d", max_episodes=2)
     planned: list[int] = []
     taken: list[int] = []
     try:
@@ -393,18 +397,19 @@ def test_actor_lets_the_planner_fly_a_share_of_its_flights(demo_fraction):
             return step(action)
 
         actor.env.step = record_step
-        with InMemoryTransport(actor.transport.bus) as learner_side:
-            actor.start()
-            learner_side.publish(routes.WEIGHTS.key("d"), wire.encode(wire.Weights(
-                version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=0.1)))
+        actor.start()
         actor.run(threading.Event())
+        wait_for(lambda: learner.ledger.counters.transitions_received == len(taken), 10,
+                 "the learner took every transition")
+        demos = learner.replay.sample(256).demos
     finally:
         actor.close()
-    assert actor.stats.episodes == 2 and actor.stats.transitions_sent == len(taken)
-    if demo_fraction == 1.0:  # every step of both flights was the planner's
-        assert planned == taken and actor.stats.demo_flights == 2
+        learner.close()
+    assert actor.stats.episodes == 2
+    if demo_fraction == 1.0:  # every step of both flights was the planner's, and marked so
+        assert planned == taken and actor.stats.demo_flights == 2 and demos.all()
     if demo_fraction == 0.0:
-        assert actor.stats.demo_flights == 0 and not planned
+        assert actor.stats.demo_flights == 0 and not planned and not demos.any()
 
 
 def test_the_actors_env_takes_the_clearance_shaping_of_the_config():

@@ -10,7 +10,7 @@ import torch
 
 from common.config import TrainConfig
 from common.network import QNetwork
-from learner.losses import td_loss, td_targets, train_step
+from learner.losses import margin_loss, td_loss, td_targets, train_step
 from learner.replay import Batch
 
 # Two samples, three actions.
@@ -73,6 +73,51 @@ def test_shape_mismatch_is_rejected() -> None:
         td_targets(REWARDS, DISCOUNTS[:1], NOT_DONE, NEXT_Q_TARGET)
     with pytest.raises(ValueError):
         td_loss(Q, ACTIONS, torch.zeros(3))
+
+
+def test_margin_loss_is_dqfds_on_the_demonstrations_alone() -> None:
+    # Q = [[1, 2, 3], [4, 5, 6]], the actions [2, 0]. Sample 0: its action leads by 1 > 0.8,
+    # so max_a [Q + 0.8 (a != 2)] = max(1.8, 2.8, 3) = 3 - Q(s, 2) = 0. Sample 1: max(4, 5.8,
+    # 6.8) - 4 = 2.8.
+    both = margin_loss(Q, ACTIONS, torch.tensor([1.0, 1.0]))
+    assert both.item() == pytest.approx((0.0 + 2.8) / 2)
+    assert margin_loss(Q, ACTIONS, torch.tensor([1.0, 0.0])).item() == pytest.approx(0.0)
+    assert margin_loss(Q, ACTIONS, torch.tensor([0.0, 1.0])).item() == pytest.approx(2.8)
+    assert margin_loss(Q, ACTIONS, torch.tensor([0.0, 0.0])).item() == 0.0  # no demonstration
+    q = Q.clone().requires_grad_()
+    margin_loss(q, ACTIONS, torch.tensor([0.0, 1.0])).backward()
+    # sample 1: d/dQ of Q(s, 2) + 0.8 - Q(s, 0): +1 on action 2, -1 on action 0
+    assert q.grad.tolist() == [[0.0, 0.0, 0.0], [-1.0, 0.0, 1.0]]
+    with pytest.raises(ValueError, match="demos"):
+        margin_loss(Q, ACTIONS, torch.zeros(3))
+
+
+class _Linear(torch.nn.Module):
+    """A network small enough to fit a batch in a few steps: Q = W frames + b."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.fc = torch.nn.Linear(4 * 80 * 80, 13)
+
+    def forward(self, obs: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        return self.fc(obs.float().flatten(1) / 255.0)
+
+
+def test_the_demo_loss_makes_the_demonstrators_actions_the_greedy_ones() -> None:
+    batch = _fixed_batch()._replace(demos=np.ones(8, np.float32))
+    greedy = {}
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        online = _Linear()
+        target = copy.deepcopy(online)
+        optimizer = torch.optim.Adam(online.parameters(), lr=1e-3)
+        cfg = TrainConfig(double_dqn=True, huber=True, demo_loss=weight)
+        for _ in range(100):
+            train_step(online, target, optimizer, batch, cfg)
+        with torch.no_grad():
+            greedy[weight] = online(torch.from_numpy(batch.obs)).argmax(1).numpy()
+    assert (greedy[1.0] == batch.actions).all()
+    assert (greedy[0.0] != batch.actions).any()  # the TD loss alone does not imitate
 
 
 def _fixed_batch(size: int = 8) -> Batch:

@@ -240,8 +240,9 @@ def test_stalled_stream_is_dropped_not_corrupted() -> None:
 
 def test_memory_is_preallocated_and_bounded() -> None:
     buf = ReplayBuffer(200, n_step=3, frame_slack=16)
-    # each frame with its flight state (3 float32), 53 metadata bytes per transition
-    fixed = buf.frame_capacity * (80 * 80 + 12) + 200 * 53
+    # each frame with its flight state (3 float32), 54 metadata bytes per transition (the
+    # demonstration mark one of them)
+    fixed = buf.frame_capacity * (80 * 80 + 12) + 200 * 54
     assert buf.frame_capacity == 200 + 50 + 16 and buf.nbytes == fixed
     frames = [make_frame(uid) for uid in range(1, 9)]
 
@@ -300,6 +301,26 @@ def test_each_stack_has_the_flight_state_of_its_newest_frame() -> None:
     restored = ReplayBuffer(20, n_step=1, frame_slack=4)
     restored.load_state_dict(old)
     assert len(restored) == 3 and not restored.sample(8).obs_state.any()
+
+
+def test_the_transitions_of_a_demonstration_flight_are_marked_so() -> None:
+    buf = ReplayBuffer(40, n_step=3, frame_slack=4)
+    uid = 1
+    for stream, demo in ((0, True), (1, False)):  # interleaved: one demonstration, one not
+        buf.start_episode(stream, make_frame(uid), demo=demo)
+        uid += 1
+    for k in range(4):
+        for stream in (0, 1):
+            buf.add(stream, stream, 1.0, make_frame(uid), k == 3, False)
+            uid += 1
+    batch = buf.sample(64)
+    np.testing.assert_array_equal(batch.demos, (batch.actions == 0).astype(np.float32))
+    assert 0 < batch.demos.mean() < 1
+    # a snapshot from before demonstrations loads, with none
+    old = {k: v for k, v in buf.state_dict().items() if k != "demos"}
+    restored = ReplayBuffer(40, n_step=3, frame_slack=4)
+    restored.load_state_dict(old)
+    assert len(restored) == 8 and not restored.sample(16).demos.any()
 
 
 def test_batch_to_torch() -> None:
