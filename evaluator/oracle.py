@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fly", action="store_true",
                         help="fly the planner on the real drone instead, planning again before "
                              f"each step ({FLY_RADIUS:g} m radius, {FLY_MARGIN:g} m margin, "
-                             f"{FLY_ABOVE:g} m over box tops; ~5 s a hard flight)")
+                             f"{FLY_ABOVE:g} m over box tops; 1-2 s a flight)")
     parser.add_argument("--expansions", type=cli.positive_int,
                         help="states searched per plan (default 20,000; 2,000 with --fly)")
     parser.add_argument("--radius", type=cli.positive_float, metavar="M",
