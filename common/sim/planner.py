@@ -44,7 +44,7 @@ SAMPLES = 10
 _STEP_3D = math.hypot(FORWARD_SPEED, VERTICAL_SPEED) * DECISION_PERIOD
 """The farthest one step goes, m: the search's heuristic divides by it (admissible)."""
 FLY_RADIUS, FLY_MARGIN, FLY_ABOVE = 0.36, 1.0, 0.5
-"""What `fly_planned` plans for, m: the body's half-diagonal (0.354 m), a margin of 1 m that
+"""What `PlannerPilot` plans for first, m: the body's half-diagonal (0.354 m), a margin of 1 m that
 it keeps from solids where it can, and 0.5 m over box tops, since the real drone turns and
 climbs later than the ideal one."""
 MARGIN_COST = 5.0

@@ -1,4 +1,5 @@
-"""The planner that asks which flights the 13 actions can fly at all (evaluator/oracle.py)."""
+"""The planner that asks which flights the 13 actions can fly at all (common/sim/planner.py,
+and evaluator/oracle.py's command line)."""
 
 from __future__ import annotations
 
