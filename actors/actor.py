@@ -3,6 +3,8 @@
 An actor flies training-split flights (a share `hard_fraction` of them, drawn per flight, on
 the `train-hard` layouts), a share `demo_fraction` of them (drawn per flight) piloted by the
 planner that knows the layout instead of its network: demonstrations, sent like any flight.
+On a share `expert_labels` of its network's steps it asks the same planner what it would do
+and sends that action with the transition (DAgger's labels on the learner's own states).
 Each env step's new 80x80 frame travels once, in small batches of one episode
 (`wire.TransitionBatch`) published with backpressure (the route's BLOCK), each transition
 numbered so the learner can count any loss. Weights arrive by push (`ns/weights`) and, at start
@@ -43,6 +45,7 @@ from common.runtime import RateLimitedLog
 from common.schedule import Pacer, actor_epsilon, cluster_epsilon
 from common.sim.env import QuadNavEnv
 from common.sim.planner import PlannerPilot
+from common.spec import NO_ACTION
 
 log = logging.getLogger("quadnav.actor")
 
@@ -56,6 +59,8 @@ class ActorStats:
     env_steps: int = 0
     demo_flights: int = 0
     """Flights flown to the end by the planner (`demo_fraction`)."""
+    expert_labels: int = 0
+    """Steps of the network's flights the planner labelled with its action (`expert_labels`)."""
     paused_s: float = 0.0
     """Seconds spent waiting for training to catch up (`pace_actors`)."""
     rank: int = 0
@@ -84,8 +89,9 @@ class Actor:
         self.model = QNetwork.of(cfg).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()
-        self.pilot = PlannerPilot(self.env) if cfg.demo_fraction > 0.0 else None
-        """Flies the demonstration flights (`demo_fraction`)."""
+        self.pilot = (PlannerPilot(self.env) if cfg.demo_fraction > 0.0 or cfg.expert_labels > 0.0
+                      else None)
+        """Flies the demonstration flights (`demo_fraction`) and labels steps (`expert_labels`)."""
         self._demo = False  # the planner flies this flight
         self.pacer = Pacer()
         self._rng = np.random.default_rng([seed, actor_id])
@@ -103,7 +109,7 @@ class Actor:
         self._handles: list[Closeable] = []
         self._seq = 0
         self._episode = 0
-        self._batch: list[tuple[np.ndarray, np.ndarray, int, float, bool, bool]] = []
+        self._batch: list[tuple[np.ndarray, np.ndarray, int, float, bool, bool, int]] = []
         self._first_frame: np.ndarray | None = None
         self._first_state: np.ndarray | None = None
         self._started_at = self._heard_at = time.monotonic()
@@ -133,12 +139,12 @@ class Actor:
                 self._weights_at = time.monotonic()  # try again after another period
             if self.cfg.pace_actors and not self._pace(stop):
                 break
-            action = self._act(obs, info)
+            action, expert = self._act(obs, info)
             obs, reward, terminated, truncated, info = self.env.step(action)
             episode_return, steps = episode_return + reward, steps + 1
             self.stats.env_steps += 1
             self._batch.append((obs[-1], info["flight_state"], action, reward, terminated,
-                                truncated))
+                                truncated, expert))
             if terminated or truncated or len(self._batch) >= self.cfg.transition_batch:
                 self._flush()
             if terminated or truncated:
@@ -184,6 +190,8 @@ class Actor:
             counter("flights", "Training flights this actor flew to the end.", s.episodes),
             counter("demo_flights", "Training flights the planner flew (demo_fraction).",
                     s.demo_flights),
+            counter("expert_labels", "Steps the planner labelled (expert_labels).",
+                    s.expert_labels),
             counter("transitions_sent", "Transitions this actor published.",
                     s.transitions_sent),
             counter("weights_rejected", "Malformed weights messages dropped.",
@@ -241,15 +249,25 @@ class Actor:
             self.stats.paused_s += time.monotonic() - began
         return True
 
-    def _act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
+    def _act(self, obs: np.ndarray, info: dict[str, Any]) -> tuple[int, int]:
+        """The step's action and the planner's for the same observation (`NO_ACTION`: none
+        asked or given)."""
         flight_state = info["flight_state"]
         if self._demo:
             assert self.pilot is not None
-            return self.pilot.act(obs, info["navigator_turn_deg"], flight_state, False)
+            action = self.pilot.act(obs, info["navigator_turn_deg"], flight_state, False)
+            return action, action
+        expert = NO_ACTION
+        if self.cfg.expert_labels > 0.0 and self._rng.random() < self.cfg.expert_labels:
+            assert self.pilot is not None
+            advice = self.pilot.advise()
+            if advice is not None:
+                expert = advice
+                self.stats.expert_labels += 1
         if self._rng.random() < self.epsilon():
-            return int(self._rng.integers(self.env.action_space.n))
+            return int(self._rng.integers(self.env.action_space.n)), expert
         with self._model_lock:
-            return int(greedy_actions(self.model, obs[None], flight_state[None])[0])
+            return int(greedy_actions(self.model, obs[None], flight_state[None])[0]), expert
 
     # --- publishing ----------------------------------------------------------------------
 
@@ -271,14 +289,15 @@ class Actor:
     def _flush(self) -> None:
         if not self._batch:
             return
-        frames, states, actions, rewards, terminated, truncated = zip(*self._batch, strict=True)
+        frames, states, actions, rewards, terminated, truncated, experts = zip(*self._batch,
+                                                                              strict=True)
         batch = wire.TransitionBatch(
             actor=self.id, weights_version=self.stats.weights_version, seq=self._seq,
             episode=self._episode, first_frame=self._first_frame,
             first_state=self._first_state,
             frames=np.stack(frames), states=np.stack(states), actions=np.array(actions, np.uint8),
             rewards=np.array(rewards, np.float32), terminated=np.array(terminated),
-            truncated=np.array(truncated), demo=self._demo)
+            truncated=np.array(truncated), experts=np.array(experts, np.uint8))
         routes.TRANSITIONS.publish(self.transport, self.ns, batch)
         n = len(self._batch)
         self._seq += n

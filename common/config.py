@@ -63,11 +63,11 @@ class TrainConfig:
     huber: bool = False
     """Huber (smooth L1) instead of the squared TD error of eq. (5). Off in the paper."""
     demo_loss: float = 0.0
-    """With > 0, DQfD's large-margin loss on the transitions of demonstration flights
-    (`demo_fraction`; Hester et al. 2018, `learner.losses.margin_loss`), this many times it
-    added to the TD loss: max_a [Q(s, a) + 0.8 (a != a_E)] - Q(s, a_E), a_E the planner's
-    action, so that the planner's action stands 0.8 above every other; 0 adds none. Our
-    choice."""
+    """With > 0, DQfD's large-margin loss on the transitions that carry the planner's action
+    (demonstration flights, `demo_fraction`, and labelled steps, `expert_labels`; Hester et al.
+    2018, `learner.losses.margin_loss`), this many times it added to the TD loss:
+    max_a [Q(s, a) + 0.8 (a != a_E)] - Q(s, a_E), a_E the planner's action, so that the
+    planner's action stands 0.8 above every other; 0 adds none. Our choice."""
     n_step: int = 1
     """n-step returns. 1 in the paper."""
     grad_clip: float = 0.0
@@ -177,6 +177,12 @@ class TrainConfig:
     its actor; their transitions go to the replay like any other, as R2D3's demonstrations
     do (Paine et al. 2019), here flown online. They count among `flights`. 0 (the paper)
     flies none. Our choice."""
+    expert_labels: float = 0.0
+    """Share of the steps of the network's training flights on which the actor asks the same
+    planner what it would do there (`PlannerPilot.advise`, each step drawn) and sends that
+    action with the transition, for `demo_loss`: DAgger's expert labels on the learner's own
+    states (Ross et al. 2011), as privileged experts teach drone policies (Loquercio et al.
+    2021). 0 (the paper) labels none. Our choice."""
     clearance_penalty: float = 0.0
     """Reward the actors' flights lose per metre that a step ends nearer than
     `clearance_margin` to a solid (`common.sim.env.QuadNavEnv`); 0 (the paper) disables. The
@@ -206,7 +212,7 @@ class TrainConfig:
         if self.init_seed < -1:
             raise ValueError(f"init_seed must be -1 (the run's seed) or >= 0, got {self.init_seed}")
         check_weight_init(self.weight_init)
-        for name in ("hard_fraction", "demo_fraction"):
+        for name in ("hard_fraction", "demo_fraction", "expert_labels"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         check_camera(self.camera)

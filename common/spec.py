@@ -88,6 +88,8 @@ NUM_ACTIONS = len(ACTIONS)
 """13: altitude {up, level, down} x turn {left 15°, left 5°, right 5°, right 15°}, + forward."""
 FORWARD = NUM_ACTIONS - 1
 """The 13th action: go forward, level, no DQN turn. Always taking it = the navigator alone."""
+NO_ACTION = 255
+"""An expert-action field with no action in it: a step the planner did not label."""
 
 FORWARD_SPEED = 2.0
 """m/s along the commanded heading. Our choice."""

@@ -4,7 +4,8 @@ Paper §III-F, eq. (5): loss = (y - Q(s, a))^2 with y = R + gamma * max_a' Q_tar
 or y = R at a terminal state. Options of the `improved` preset (docs/design.md §2.2): Double
 DQN targets (van Hasselt et al. 2016), the Huber loss, n-step returns (the discount is then
 gamma^k per sample, k the steps actually summed, so the replay computes it and the loss just
-uses it). DQfD's large-margin loss (Hester et al. 2018) on demonstration transitions.
+uses it). DQfD's large-margin loss (Hester et al. 2018) on the transitions that carry an
+expert's action (demonstrations and labelled steps).
 """
 
 from __future__ import annotations
@@ -85,19 +86,21 @@ DEMO_MARGIN = 0.8
 """DQfD's margin: how far above every other action the demonstrator's should stand."""
 
 
-def margin_loss(q_values: torch.Tensor, actions: torch.Tensor, demos: torch.Tensor,
+def margin_loss(q_values: torch.Tensor, experts: torch.Tensor,
                 margin: float = DEMO_MARGIN) -> torch.Tensor:
     """DQfD's supervised term, max_a [Q(s, a) + margin (a != a_E)] - Q(s, a_E) with a_E the
-    action taken, averaged over the demonstration transitions (`demos` 1; 0 for a batch with
-    none). It is 0 where the demonstrator's action already leads every other by `margin`."""
-    if demos.shape != actions.shape:
-        raise ValueError(f"demos must be {tuple(actions.shape)}, got {tuple(demos.shape)}")
-    taken = actions.long().unsqueeze(1)
-    q_taken = q_values.gather(1, taken).squeeze(1)
-    bonus = torch.full_like(q_values, margin).scatter_(1, taken, 0.0)
-    per_sample = (q_values + bonus).max(dim=1).values - q_taken
-    demos = demos.to(per_sample.dtype)
-    return (per_sample * demos).sum() / demos.sum().clamp(min=1.0)
+    expert's action (`experts`, -1 where there is none), averaged over the transitions that
+    have one (0 for a batch with none). It is 0 where the expert's action already leads every
+    other by `margin`."""
+    if experts.shape != q_values.shape[:1]:
+        raise ValueError(f"experts must be ({q_values.shape[0]},), got {tuple(experts.shape)}")
+    has = experts >= 0
+    chosen = experts.long().clamp(min=0).unsqueeze(1)
+    q_expert = q_values.gather(1, chosen).squeeze(1)
+    bonus = torch.full_like(q_values, margin).scatter_(1, chosen, 0.0)
+    per_sample = (q_values + bonus).max(dim=1).values - q_expert
+    has = has.to(per_sample.dtype)
+    return (per_sample * has).sum() / has.sum().clamp(min=1.0)
 
 
 NextQ = tuple[torch.Tensor, torch.Tensor | None]
@@ -124,7 +127,7 @@ def train_step(
     """One mini-batch update of `online` (paper §III-F); `target` is only read.
 
     Uses `cfg.double_dqn`, `cfg.huber`, `cfg.grad_clip` (> 0: clip the gradient norm) and
-    `cfg.demo_loss` (> 0: add `margin_loss` on the batch's demonstration transitions).
+    `cfg.demo_loss` (> 0: add `margin_loss` on the batch's transitions with an expert action).
     gamma and n_step are already in the batch (`discounts`), set by the replay buffer.
     Returns `loss`, `q_mean` (mean Q(s, a) of the taken actions, as CleanRL logs) and
     `grad_norm` (before clipping); for a prioritized batch (with `weights`) also `td_errors`,
@@ -152,8 +155,8 @@ def train_step(
     targets = td_targets(batch.rewards, batch.discounts, batch.dones, next_q_target,
                          next_q_online)
     loss = td_loss(q_values, batch.actions, targets, huber=cfg.huber, weights=batch.weights)
-    if cfg.demo_loss > 0 and batch.demos is not None:
-        loss = loss + cfg.demo_loss * margin_loss(q_values, batch.actions, batch.demos)
+    if cfg.demo_loss > 0 and batch.experts is not None:
+        loss = loss + cfg.demo_loss * margin_loss(q_values, batch.experts)
     optimizer.zero_grad(set_to_none=True)
     scaled = scaler is not None and scaler.is_enabled()
     (scaler.scale(loss) if scaled else loss).backward()

@@ -20,7 +20,7 @@ Each frame is stored with the flight state that goes with it (`common.spec.FLIGH
 Memory, all allocated in `__init__` and never grown: a ring of `capacity + capacity // 4 +
 frame_slack` frames of 80 * 80 + 12 = 6412 bytes, plus 54 bytes of metadata per transition (2 x
 stack int32 slots, int64 sequence, int32 action, float32 reward, float32 discount, uint8 done,
-uint8 demonstration mark) - about 8069 bytes per transition (for stack 4, 80x80), plus
+uint8 expert action) - about 8069 bytes per transition (for stack 4, 80x80), plus
 frame_slack * 6412 bytes. The transition ring evicts the oldest transition; when the frame ring
 overwrites a frame (short episodes use more than 1.25 frames per transition), every transition
 that used it stops being sampleable: validity is "oldest frame still in the ring". """
@@ -35,14 +35,15 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from common.spec import FLIGHT_STATE, FRAME_SHAPE, STACK
+from common.spec import FLIGHT_STATE, FRAME_SHAPE, NO_ACTION, STACK
 from learner.priority import EPSILON, SumTree, importance_weights
 
 #: The preallocated arrays (attributes `_NAME`), as saved by `ReplayBuffer.state_dict`.
 _ARRAYS = tuple("frames states obs_slots next_slots first_seq actions rewards discounts dones "
-                "demos".split())
-#: Arrays a snapshot from before them lacks: loaded as zeros (no flight state, no demonstrations).
-_LATER = ("states", "demos")
+                "experts".split())
+#: Arrays a snapshot from before them lacks, and what they are filled with there (no flight
+#: state, no expert actions).
+_LATER = {"states": 0, "experts": NO_ACTION}
 #: What a snapshot must match to be loaded.
 _LAYOUT = ("capacity", "frame_capacity", "n_step", "gamma", "stack")
 
@@ -67,8 +68,9 @@ class Batch(NamedTuple):
     """float32 (B, 3) the flight state of `obs` (None: zeros, for a network without it)."""
     next_state: np.ndarray | None = None
     """float32 (B, 3) the flight state of `next_obs`."""
-    demos: np.ndarray | None = None
-    """float32 (B,) 1 for a transition of a demonstration flight (the planner's), else 0."""
+    experts: np.ndarray | None = None
+    """int64 (B,) the planner's action at `obs` (a demonstration flight's, or a labelled
+    step's), -1 where there is none."""
 
     def to_torch(self, device: torch.device | str = "cpu") -> TorchBatch:
         """The same fields as tensors on `device`; obs stay uint8 (the network scales them).
@@ -95,7 +97,7 @@ class TorchBatch(NamedTuple):
     stamps: torch.Tensor | None = None
     obs_state: torch.Tensor | None = None
     next_state: torch.Tensor | None = None
-    demos: torch.Tensor | None = None
+    experts: torch.Tensor | None = None
 
 
 class StaleEpisodeError(ValueError):
@@ -109,6 +111,7 @@ class _Pending:
     obs_slots: tuple[int, ...]
     first_seq: int  # global write number of the oldest frame of obs
     action: int
+    expert: int  # the planner's action at obs, NO_ACTION for none
 
 
 @dataclass
@@ -116,7 +119,6 @@ class _Episode:
     """One stream's open episode: its frame queue (slot, seq) and pending transitions."""
 
     window: deque[tuple[int, int]]
-    demo: bool = False  # a demonstration flight: every transition of it is marked
     pending: deque[_Pending] = field(default_factory=deque)
     rewards: deque[float] = field(default_factory=deque)  # rewards[i] belongs to pending[i]
 
@@ -159,7 +161,7 @@ class ReplayBuffer:
         self._rewards = np.zeros(capacity, np.float32)
         self._discounts = np.zeros(capacity, np.float32)
         self._dones = np.zeros(capacity, np.uint8)
-        self._demos = np.zeros(capacity, np.uint8)
+        self._experts = np.full(capacity, NO_ACTION, np.uint8)
         self._frames_written = 0  # global sequence number of the next frame
         self._next_index = 0  # transition ring write position
         self._size = 0  # transition slots filled (valid or not)
@@ -173,16 +175,14 @@ class ReplayBuffer:
     # --- ingest
 
     def start_episode(self, stream: int, first_frame: np.ndarray,
-                      first_state: np.ndarray | None = None, *, demo: bool = False) -> None:
+                      first_state: np.ndarray | None = None) -> None:
         """Open `stream`'s episode; an episode still open on it is discarded first.
-        `first_state`: the flight state at the reset (None: zeros); `demo`: the episode is a
-        demonstration, and its transitions are marked so (`Batch.demos`)."""
+        `first_state`: the flight state at the reset (None: zeros)."""
         self._check_frame(first_frame)
         with self._lock:
             self._episodes.pop(stream, None)
             slot, seq = self._write_frame(first_frame, first_state)
-            self._episodes[stream] = _Episode(window=deque([(slot, seq)] * self.stack),
-                                              demo=bool(demo))
+            self._episodes[stream] = _Episode(window=deque([(slot, seq)] * self.stack))
 
     def add(
         self,
@@ -193,9 +193,11 @@ class ReplayBuffer:
         terminated: bool,
         truncated: bool,
         next_state: np.ndarray | None = None,
+        expert: int = NO_ACTION,
     ) -> None:
         """One env step of `stream`: the observation after it is the stream's last frames,
-        its flight state `next_state` (None: zeros).
+        its flight state `next_state` (None: zeros); `expert`, the planner's action at the
+        observation before it (`Batch.experts`; NO_ACTION: none).""
 
         Raises `ValueError` when the stream has no open episode (never started, discarded,
         or ended), and `StaleEpisodeError` (a `ValueError`; the episode is then discarded)
@@ -211,7 +213,7 @@ class ReplayBuffer:
                 del self._episodes[stream]
                 raise StaleEpisodeError(f"stream {stream}: episode older than the frame ring")
             obs_slots = tuple(slot for slot, _ in ep.window)
-            ep.pending.append(_Pending(obs_slots, ep.window[0][1], int(action)))
+            ep.pending.append(_Pending(obs_slots, ep.window[0][1], int(action), int(expert)))
             ep.rewards.append(float(reward))
             ep.window.append(self._write_frame(next_frame, next_state))
             ep.window.popleft()
@@ -255,7 +257,7 @@ class ReplayBuffer:
         self._rewards[i] = ret
         self._discounts[i] = self.gamma**k
         self._dones[i] = done
-        self._demos[i] = ep.demo
+        self._experts[i] = pending.expert
         if self._priorities is not None:
             self._priorities.set(i, self._max_priority ** self.priority_exponent)
         self._next_index = (i + 1) % self.capacity
@@ -307,7 +309,8 @@ class ReplayBuffer:
                 stamps=self._first_seq[idx].astype(np.int64),
                 obs_state=self._states[self._obs_slots[idx, -1]],
                 next_state=self._states[self._next_slots[idx, -1]],
-                demos=self._demos[idx].astype(np.float32),
+                experts=np.where(self._experts[idx] == NO_ACTION, -1,
+                                 self._experts[idx].astype(np.int64)),
             )
 
     def _draw_uniform(self, batch_size: int, live_from: int) -> np.ndarray:
@@ -400,7 +403,7 @@ class ReplayBuffer:
             for name in _ARRAYS:
                 mine = getattr(self, f"_{name}")
                 if name in _LATER and name not in state:  # saved before they were kept
-                    mine[...] = 0
+                    mine[...] = _LATER[name]
                     continue
                 theirs = state[name].numpy() if torch.is_tensor(state[name]) else state[name]
                 if theirs.shape != mine.shape or theirs.dtype != mine.dtype:

@@ -258,13 +258,13 @@ class Learner:
             self.ledger.drop(actor, n)
             return
         if batch.first_frame is not None:
-            self.replay.start_episode(actor, batch.first_frame, batch.first_state,
-                                      demo=batch.demo)
+            self.replay.start_episode(actor, batch.first_frame, batch.first_state)
         for i in range(n):
             try:
                 self.replay.add(actor, int(batch.actions[i]), float(batch.rewards[i]),
                                 batch.frames[i], bool(batch.terminated[i]),
-                                bool(batch.truncated[i]), batch.states[i])
+                                bool(batch.truncated[i]), batch.states[i],
+                                int(batch.experts[i]))
             except StaleEpisodeError:  # the actor stalled longer than the frame ring holds
                 self.ledger.drop(actor, n - i)
                 return

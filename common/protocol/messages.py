@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from common.spec import FLIGHT_STATE, FRAME_SHAPE, NUM_ACTIONS, STACK
+from common.spec import FLIGHT_STATE, FRAME_SHAPE, NO_ACTION, NUM_ACTIONS, STACK
 
 MAX_BATCH = 64
 """Most transitions in one batch."""
@@ -105,14 +105,16 @@ class TransitionBatch:
     `first_frame`; None there means zeros (a peer that knows no flight state)."""
     states: np.ndarray | None = None
     """float32 (n, 3): the flight state after each step; None means zeros."""
-    demo: bool = False
-    """The batch's flight is a demonstration: the planner that knows the layout flew it."""
+    experts: np.ndarray | None = None
+    """uint8 (n,): the action the planner that knows the layout would take at each step's
+    observation, `common.spec.NO_ACTION` where it gave none; None means none at all. A
+    demonstration flight's are its actions (`demo_fraction`), a labelled step's the planner's
+    advice (`expert_labels`)."""
 
     def __post_init__(self) -> None:
         put = object.__setattr__
         for name in ("actor", "seq", "episode"):
             put(self, name, check_int(name, getattr(self, name)))
-        put(self, "demo", check_bool("demo", self.demo))
         put(self, "weights_version", check_int("weights_version", self.weights_version, lo=-1))
         frames = np.asarray(self.frames)
         if frames.dtype != np.uint8:
@@ -139,6 +141,13 @@ class TransitionBatch:
         if n and not (actions.min() >= 0 and actions.max() < NUM_ACTIONS):
             raise WireError("value", f"actions outside [0, {NUM_ACTIONS}): {actions.tolist()}")
         put(self, "actions", actions.astype(np.uint8, copy=False))
+        experts = np.full(n, NO_ACTION, np.uint8)
+        if self.experts is not None:
+            experts = check_array("experts", self.experts, "ui", (n,))
+            if not (((experts >= 0) & (experts < NUM_ACTIONS)) | (experts == NO_ACTION)).all():
+                raise WireError("value", f"experts outside [0, {NUM_ACTIONS}) and "
+                                         f"{NO_ACTION}: {experts.tolist()}")
+        put(self, "experts", experts.astype(np.uint8, copy=False))
         put(self, "rewards", _finite_float32("rewards", self.rewards, (n,)))
         for name in ("terminated", "truncated"):
             flags = check_array(name, getattr(self, name), "biu", (n,))

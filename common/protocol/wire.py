@@ -1,4 +1,4 @@
-"""The quadnav wire format, schema version 6: every byte that crosses the network.
+"""The quadnav wire format, schema version 7: every byte that crosses the network.
 
 This docstring is the format's definition: a peer in any language can be written from it
 (`docs/design.md` §3 says why it is shaped so). The key each kind travels on is in
@@ -50,9 +50,10 @@ pixels, row-major, top row first; pixel p is a depth of p * 20 / 255 m along the
   - ``rewards`` bin(4*n): float32 little-endian each, reward of step i, finite.
   - ``terminated``, ``truncated`` bin(n) each: uint8 0 or 1 per step (Gymnasium's flags).
     Only the last step of a batch may have either set; a batch that sets one ends the episode.
-  - ``demo`` bool: the episode is a demonstration, flown by a planner that knows the layout
-    rather than by the actor's network (`demo_fraction`); the learner's `demo_loss` applies to
-    its transitions.
+  - ``experts`` bin(n): uint8 each, the action a planner that knows the layout would take at
+    step i's observation, in [0, 13), or 255 (`common.spec.NO_ACTION`) where it gave none: a
+    demonstration flight's actions (`demo_fraction`), the planner's advice on a labelled step
+    of the network's flights (`expert_labels`). The learner's `demo_loss` applies to them.
 
 ``"episode"`` (key ``ns/episodes/<actor>``, <= 64 KiB): an actor's summary of a finished episode.
   ``actor`` int, ``episode`` int, ``steps`` int (env steps in the episode), ``episode_return``
@@ -208,7 +209,7 @@ __all__ = ["SCHEMA_VERSION", "MAX_BYTES", "MAX_BATCH", "MAX_INT", "REASONS", "Wi
            "decode_weights", "decode_checkpoint", "decode_finished", "decode_eval_report",
            "decode_policy_request", "decode_policy_answer", "decode_policy_info"]
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 STATE_BYTES = 4 * len(FLIGHT_STATE)
 """One flight state: 3 float32."""
 MAX_BYTES = {"transitions": 1 << 20, "episode": 64 << 10, "weights": 16 << 20,
@@ -220,7 +221,7 @@ _WEIGHTS_HEADER_MAX, _ALIGN = 2 << 20, 16
 _FIELDS = {
     "transitions": ("actor", "weights_version", "seq", "episode", "first_frame", "frames",
                     "first_state", "states", "actions", "rewards", "terminated", "truncated",
-                    "demo"),
+                    "experts"),
     "episode": ("actor", "episode", "steps", "episode_return", "collided", "reached_goal",
                 "truncated", "transitions_sent", "weights_version", "epsilon", "steps_per_s",
                 "weights_rejected"),
@@ -271,7 +272,8 @@ def encode(msg: Message) -> bytes:
                 "states": msg.states.astype("<f4", copy=False).tobytes(),
                 "actions": msg.actions.tobytes(), "rewards": rewards,
                 "terminated": msg.terminated.view(np.uint8).tobytes(),
-                "truncated": msg.truncated.view(np.uint8).tobytes(), "demo": msg.demo}
+                "truncated": msg.truncated.view(np.uint8).tobytes(),
+                "experts": msg.experts.tobytes()}
     elif isinstance(msg, Weights):
         # Views, not copies: the one copy of each tensor's bytes is into the payload.
         raw = [(n, t.shape, memoryview(t.astype("<f4", copy=False).reshape(-1).view(np.uint8)))
@@ -386,7 +388,8 @@ def decode_transitions(data: bytes) -> TransitionBatch:
         frames=frames.reshape(n, *FRAME_SHAPE), actions=np.frombuffer(m["actions"], np.uint8),
         rewards=np.frombuffer(_bin(m, "rewards", 4 * n), "<f4"),
         terminated=np.frombuffer(_bin(m, "terminated", n), np.uint8),
-        truncated=np.frombuffer(_bin(m, "truncated", n), np.uint8), demo=m["demo"])
+        truncated=np.frombuffer(_bin(m, "truncated", n), np.uint8),
+        experts=np.frombuffer(_bin(m, "experts", n), np.uint8))
 
 
 def decode_episode(data: bytes) -> EpisodeSummary:

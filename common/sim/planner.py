@@ -12,8 +12,9 @@ circle) and 0.12 m high unless `radius` says otherwise. The search keeps one sta
 found), unflyable (every reachable cell tried) or undecided (the budget ran out).
 
 `PlannerPilot` plans again before each step of a real flight and takes the first action. The
-evaluator's oracle measures it (`--fly`), and the actors fly it for their demonstration flights
-(`demo_fraction`, docs/design.md §3.6).
+evaluator's oracle measures it (`--fly`), the actors fly it for their demonstration flights
+(`demo_fraction`) and ask it for labels on their network's flights (`expert_labels`,
+docs/design.md §3.6).
 """
 
 from __future__ import annotations
@@ -137,13 +138,19 @@ class PlannerPilot:
 
     def act(self, obs: np.ndarray, navigator_turn_deg: float, flight_state: np.ndarray,
             new_flight: bool) -> int:
+        advice = self.advise()
+        return FORWARD if advice is None else advice
+
+    def advise(self) -> int | None:
+        """The action this pilot would take where `env`'s drone is now (None: no plan for
+        either body has a first action); the actors' labels (`expert_labels`)."""
         env = self.env
         where, left = tuple(env.state.position), env.max_steps - env.state.steps
         verdict = plan(env.scene, where, max_steps=left, expansions=self.expansions,
                        radius=self.radius, margin=self.margin, above=self.above)
         if verdict.first_action is None:
             verdict = plan(env.scene, where, max_steps=left, expansions=self.expansions)
-        return FORWARD if verdict.first_action is None else verdict.first_action
+        return verdict.first_action
 
     def close(self) -> None:
         pass

@@ -18,7 +18,7 @@ from common.network import QNetwork, named_arrays
 from common.protocol import checkpoint as ckpt
 from common.protocol import routes, wire
 from common.schedule import ReplayRatio
-from common.spec import NUM_ACTIONS
+from common.spec import NO_ACTION, NUM_ACTIONS
 from common.transport.memory import InMemoryBus, InMemoryTransport
 from deploy.inprocess import run_in_process
 from learner.service import Learner
@@ -362,7 +362,8 @@ def test_actor_mixes_hard_layouts_in_by_share(hard_fraction):
 @pytest.mark.parametrize("demo_fraction", [0.0, 0.5, 1.0])
 def test_actor_lets_the_planner_fly_a_share_of_its_flights(tmp_path, demo_fraction):
     """A demonstration flight is the planner's from the first step to the last, and reaches
-    the learner's replay marked so; without demonstrations there is no planner and no draw."""
+    the learner's replay with its actions as the expert's; without demonstrations there is no
+    planner and no draw."""
     cfg = dataclasses.replace(load_config("smoke"), demo_fraction=demo_fraction,
                               flights=10**6, learning_starts=10**6)
     bus = InMemoryBus()
@@ -401,15 +402,64 @@ def test_actor_lets_the_planner_fly_a_share_of_its_flights(tmp_path, demo_fracti
         actor.run(threading.Event())
         wait_for(lambda: learner.ledger.counters.transitions_received == len(taken), 10,
                  "the learner took every transition")
-        demos = learner.replay.sample(256).demos
+        batch = learner.replay.sample(256)
     finally:
         actor.close()
         learner.close()
     assert actor.stats.episodes == 2
-    if demo_fraction == 1.0:  # every step of both flights was the planner's, and marked so
-        assert planned == taken and actor.stats.demo_flights == 2 and demos.all()
+    if demo_fraction == 1.0:  # every step of both flights was the planner's, and labelled so
+        assert planned == taken and actor.stats.demo_flights == 2
+        assert (batch.experts == batch.actions).all()
     if demo_fraction == 0.0:
-        assert actor.stats.demo_flights == 0 and not planned and not demos.any()
+        assert actor.stats.demo_flights == 0 and not planned and (batch.experts == -1).all()
+
+
+@pytest.mark.parametrize("expert_labels", [0.5, 1.0])
+def test_actor_sends_the_planners_advice_on_a_share_of_its_networks_steps(tmp_path,
+                                                                          expert_labels):
+    """On a labelled step the network (ε-greedy) flies and the transition carries the action
+    the planner would have taken at its observation; the learner's replay keeps each with
+    its step."""
+    cfg = dataclasses.replace(load_config("smoke"), expert_labels=expert_labels,
+                              flights=10**6, learning_starts=10**6)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="x")
+    learner.start()
+    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="x", max_episodes=2)
+    advised: list[int | None] = []
+    taken: list[int] = []
+    asked = []
+    try:
+        advise, step = actor.pilot.advise, actor.env.step
+
+        def record_advice():
+            asked.append(len(taken))
+            advised.append(advise())
+            return advised[-1]
+
+        def record_step(action):
+            taken.append(action)
+            advised.extend([None] * (len(taken) - len(advised)))  # a step not labelled
+            return step(action)
+
+        actor.pilot.advise, actor.env.step = record_advice, record_step
+        actor.start()
+        actor.run(threading.Event())
+        wait_for(lambda: learner.ledger.counters.transitions_received == len(taken), 10,
+                 "the learner took every transition")
+        stored = learner.replay.state_dict()  # one actor: its transitions in step order
+    finally:
+        actor.close()
+        learner.close()
+    labelled = [a for a in advised if a is not None]
+    assert actor.stats.demo_flights == 0 and actor.stats.expert_labels == len(labelled) > 0
+    assert stored["actions"][:len(taken)].tolist() == taken
+    assert stored["experts"][:len(taken)].tolist() == [NO_ACTION if a is None else a
+                                                      for a in advised]
+    if expert_labels == 1.0:  # asked on every step; the network flew, not the planner
+        assert asked == list(range(len(taken))) and labelled != taken
+    else:
+        assert 0 < len(asked) < len(taken)
 
 
 def test_the_actors_env_takes_the_clearance_shaping_of_the_config():

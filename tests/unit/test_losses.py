@@ -75,21 +75,23 @@ def test_shape_mismatch_is_rejected() -> None:
         td_loss(Q, ACTIONS, torch.zeros(3))
 
 
-def test_margin_loss_is_dqfds_on_the_demonstrations_alone() -> None:
-    # Q = [[1, 2, 3], [4, 5, 6]], the actions [2, 0]. Sample 0: its action leads by 1 > 0.8,
-    # so max_a [Q + 0.8 (a != 2)] = max(1.8, 2.8, 3) = 3 - Q(s, 2) = 0. Sample 1: max(4, 5.8,
-    # 6.8) - 4 = 2.8.
-    both = margin_loss(Q, ACTIONS, torch.tensor([1.0, 1.0]))
+def test_margin_loss_is_dqfds_on_the_expert_actions_alone() -> None:
+    # Q = [[1, 2, 3], [4, 5, 6]], the expert's actions [2, 0]. Sample 0: its action leads by
+    # 1 > 0.8, so max_a [Q + 0.8 (a != 2)] = max(1.8, 2.8, 3) = 3 - Q(s, 2) = 0. Sample 1:
+    # max(4, 5.8, 6.8) - 4 = 2.8. -1: no expert action.
+    both = margin_loss(Q, torch.tensor([2, 0]))
     assert both.item() == pytest.approx((0.0 + 2.8) / 2)
-    assert margin_loss(Q, ACTIONS, torch.tensor([1.0, 0.0])).item() == pytest.approx(0.0)
-    assert margin_loss(Q, ACTIONS, torch.tensor([0.0, 1.0])).item() == pytest.approx(2.8)
-    assert margin_loss(Q, ACTIONS, torch.tensor([0.0, 0.0])).item() == 0.0  # no demonstration
+    assert margin_loss(Q, torch.tensor([2, -1])).item() == pytest.approx(0.0)
+    assert margin_loss(Q, torch.tensor([-1, 0])).item() == pytest.approx(2.8)
+    assert margin_loss(Q, torch.tensor([-1, -1])).item() == 0.0  # no expert action
+    # any action, not only the one taken: max(1.8, 2, 3.8) - 2 and max(4.8, 5, 6.8) - 5
+    assert margin_loss(Q, torch.tensor([1, 1])).item() == pytest.approx(1.8)
     q = Q.clone().requires_grad_()
-    margin_loss(q, ACTIONS, torch.tensor([0.0, 1.0])).backward()
+    margin_loss(q, torch.tensor([-1, 0])).backward()
     # sample 1: d/dQ of Q(s, 2) + 0.8 - Q(s, 0): +1 on action 2, -1 on action 0
     assert q.grad.tolist() == [[0.0, 0.0, 0.0], [-1.0, 0.0, 1.0]]
-    with pytest.raises(ValueError, match="demos"):
-        margin_loss(Q, ACTIONS, torch.zeros(3))
+    with pytest.raises(ValueError, match="experts"):
+        margin_loss(Q, torch.zeros(3))
 
 
 class _Linear(torch.nn.Module):
@@ -103,8 +105,12 @@ class _Linear(torch.nn.Module):
         return self.fc(obs.float().flatten(1) / 255.0)
 
 
-def test_the_demo_loss_makes_the_demonstrators_actions_the_greedy_ones() -> None:
-    batch = _fixed_batch()._replace(demos=np.ones(8, np.float32))
+def test_the_demo_loss_makes_the_experts_actions_the_greedy_ones() -> None:
+    """Also where the expert would have done otherwise than the action taken (a labelled step
+    of the network's flight)."""
+    fixed = _fixed_batch()
+    experts = (fixed.actions + 1) % 13
+    batch = fixed._replace(experts=experts)
     greedy = {}
     for weight in (0.0, 1.0):
         torch.manual_seed(0)
@@ -116,8 +122,8 @@ def test_the_demo_loss_makes_the_demonstrators_actions_the_greedy_ones() -> None
             train_step(online, target, optimizer, batch, cfg)
         with torch.no_grad():
             greedy[weight] = online(torch.from_numpy(batch.obs)).argmax(1).numpy()
-    assert (greedy[1.0] == batch.actions).all()
-    assert (greedy[0.0] != batch.actions).any()  # the TD loss alone does not imitate
+    assert (greedy[1.0] == experts).all()
+    assert (greedy[0.0] != experts).any()  # the TD loss alone does not imitate
 
 
 def _fixed_batch(size: int = 8) -> Batch:

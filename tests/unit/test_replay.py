@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.spec import NO_ACTION
 from learner.replay import Batch, ReplayBuffer, StaleEpisodeError
 
 SHAPE = (80, 80)
@@ -241,7 +242,7 @@ def test_stalled_stream_is_dropped_not_corrupted() -> None:
 def test_memory_is_preallocated_and_bounded() -> None:
     buf = ReplayBuffer(200, n_step=3, frame_slack=16)
     # each frame with its flight state (3 float32), 54 metadata bytes per transition (the
-    # demonstration mark one of them)
+    # expert's action one of them)
     fixed = buf.frame_capacity * (80 * 80 + 12) + 200 * 54
     assert buf.frame_capacity == 200 + 50 + 16 and buf.nbytes == fixed
     frames = [make_frame(uid) for uid in range(1, 9)]
@@ -303,24 +304,26 @@ def test_each_stack_has_the_flight_state_of_its_newest_frame() -> None:
     assert len(restored) == 3 and not restored.sample(8).obs_state.any()
 
 
-def test_the_transitions_of_a_demonstration_flight_are_marked_so() -> None:
+def test_each_transition_keeps_the_expert_action_of_its_first_observation() -> None:
     buf = ReplayBuffer(40, n_step=3, frame_slack=4)
     uid = 1
-    for stream, demo in ((0, True), (1, False)):  # interleaved: one demonstration, one not
-        buf.start_episode(stream, make_frame(uid), demo=demo)
+    for stream in (0, 1):  # interleaved: one labelled, one not
+        buf.start_episode(stream, make_frame(uid))
         uid += 1
-    for k in range(4):
+    for k in range(4):  # stream 0: action k, the expert's 9 - k; stream 1: action 4 + k, none
         for stream in (0, 1):
-            buf.add(stream, stream, 1.0, make_frame(uid), k == 3, False)
+            expert = 9 - k if stream == 0 else NO_ACTION
+            buf.add(stream, 4 * stream + k, 1.0, make_frame(uid), k == 3, False, expert=expert)
             uid += 1
     batch = buf.sample(64)
-    np.testing.assert_array_equal(batch.demos, (batch.actions == 0).astype(np.float32))
-    assert 0 < batch.demos.mean() < 1
-    # a snapshot from before demonstrations loads, with none
-    old = {k: v for k, v in buf.state_dict().items() if k != "demos"}
+    np.testing.assert_array_equal(batch.experts,
+                                  np.where(batch.actions < 4, 9 - batch.actions, -1))
+    assert 0 < (batch.experts >= 0).mean() < 1
+    # a snapshot from before expert actions loads, with none
+    old = {k: v for k, v in buf.state_dict().items() if k != "experts"}
     restored = ReplayBuffer(40, n_step=3, frame_slack=4)
     restored.load_state_dict(old)
-    assert len(restored) == 8 and not restored.sample(16).demos.any()
+    assert len(restored) == 8 and (restored.sample(16).experts == -1).all()
 
 
 def test_batch_to_torch() -> None:

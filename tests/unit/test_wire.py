@@ -16,7 +16,7 @@ from support.weights import join_weights, split_weights
 
 from common.protocol import wire
 from common.protocol.wire import WireError
-from common.spec import FRAME_BYTES, NUM_ACTIONS
+from common.spec import FRAME_BYTES, NO_ACTION, NUM_ACTIONS
 
 F = FRAME_BYTES
 DELETE = object()
@@ -55,7 +55,7 @@ def assert_batches_equal(a: wire.TransitionBatch, b: wire.TransitionBatch) -> No
     assert (a.first_frame is None) == (b.first_frame is None)
     if a.first_frame is not None:
         np.testing.assert_array_equal(a.first_frame, b.first_frame)
-    for name in ("frames", "actions", "rewards", "terminated", "truncated"):
+    for name in ("frames", "actions", "rewards", "terminated", "truncated", "experts"):
         x, y = getattr(a, name), getattr(b, name)
         assert x.dtype == y.dtype and x.shape == y.shape, name
         np.testing.assert_array_equal(x, y, err_msg=name)
@@ -86,16 +86,17 @@ def reason_of(decode, data: bytes, **kwargs: object) -> str:
        done=st.sampled_from([None, "terminated", "truncated"]), seed=st.integers(0, 2**32 - 1),
        actor=st.integers(0, 2**31), seq=st.integers(0, wire.MAX_INT),
        rewards=st.lists(st.floats(-1e6, 1e6, width=32), min_size=64, max_size=64),
-       demo=st.booleans())
-def test_transitions_round_trip(n, first, done, seed, actor, seq, rewards, demo):
+       experts=st.lists(st.sampled_from([*range(13), NO_ACTION]), min_size=64, max_size=64))
+def test_transitions_round_trip(n, first, done, seed, actor, seq, rewards, experts):
     batch = make_batch(n, first=first, done=done, seed=seed, actor=actor, seq=seq)
     batch = wire.TransitionBatch(**{**batch.__dict__, "rewards": np.array(rewards[:n]),
-                                    "demo": demo})
+                                    "experts": np.array(experts[:n], np.uint8)})
     data = wire.encode(batch)
     assert len(data) <= wire.MAX_BYTES["transitions"]
     back = wire.decode_transitions(data)
     assert_batches_equal(batch, back)
-    assert len(back) == n and back.done == (done is not None) and back.demo is demo
+    assert len(back) == n and back.done == (done is not None)
+    assert back.experts.tolist() == experts[:n]
     assert not back.frames.flags.writeable  # a view over the payload, not a copy
 
 
@@ -154,31 +155,31 @@ def test_the_docstring_lists_the_networks_tensors_and_every_rejection_reason():
 def test_a_stranger_can_decode_from_the_docstring():
     """A message built by hand from the module docstring alone decodes (the format is the doc)."""
     frames = bytes(range(256)) * 50  # two frames of 6400 bytes
-    raw = {"v": 6, "kind": "transitions", "actor": 4, "weights_version": 9, "seq": 0,
+    raw = {"v": 7, "kind": "transitions", "actor": 4, "weights_version": 9, "seq": 0,
            "episode": 0,
            "first_frame": b"\x07" * F, "frames": frames, "actions": bytes([12, 0]),
            "first_state": struct.pack("<3f", 0.0, 30.0, 2.0),
            "states": struct.pack("<6f", 0.5, 29.0, 1.5, 1.0, 28.0, 1.0),
            "rewards": struct.pack("<2f", 0.5, -50.0), "terminated": b"\x00\x01",
-           "truncated": b"\x00\x00", "demo": True}
+           "truncated": b"\x00\x00", "experts": bytes([3, 255])}
     b = wire.decode_transitions(msgpack.packb(raw, use_bin_type=True))
     assert b.actions.tolist() == [12, 0] and b.rewards.tolist() == [0.5, -50.0]
     assert b.first_state.tolist() == [0.0, 30.0, 2.0] and b.states[1].tolist() == [1, 28, 1]
     assert b.terminated.tolist() == [False, True] and b.frames[1, 0, 0] == frames[F]
-    assert b.weights_version == 9 and b.demo is True
+    assert b.weights_version == 9 and b.experts.tolist() == [3, NO_ACTION]
     # Weights, as documented: a msgpack header, zero bytes to a multiple of 16, the data; the
     # checksum XXH3-64 over per tensor u32 name length, name, u32 ndim, u64 dims, data.
     data = struct.pack("<6f", *range(6))
     digest = xxhash.xxh3_64_intdigest(struct.pack("<I", 1) + b"w" + struct.pack("<IQQ", 2, 2, 3)
                                       + data)
-    head = msgpack.packb({"v": 6, "kind": "weights", "version": 0, "env_steps": 0,
+    head = msgpack.packb({"v": 7, "kind": "weights", "version": 0, "env_steps": 0,
                           "epsilon": 1, "env_steps_allowed": 5, "actors": [3, 8],
                           "tensors": [{"name": "w", "shape": [2, 3]}],
                           "checksum": struct.pack("<Q", digest)}, use_bin_type=True)
     w = wire.decode_weights(head + bytes(-len(head) % 16) + data)
     assert w.tensors["w"].tolist() == [[0, 1, 2], [3, 4, 5]] and w.env_steps_allowed == 5
     assert w.actors == (3, 8)
-    done = msgpack.packb({"v": 6, "kind": "finished", "flights": 200, "env_steps": 9000,
+    done = msgpack.packb({"v": 7, "kind": "finished", "flights": 200, "env_steps": 9000,
                           "checkpoint": "runs/a/checkpoints/flights-000200.pt"})
     assert wire.decode_finished(done) == wire.RunFinished(200, 9000,
                                                           "runs/a/checkpoints/flights-000200.pt")
@@ -217,8 +218,11 @@ GOOD_EP = wire.encode(wire.EpisodeSummary(1, 1, 1, 0.0, False, False, False, 1, 
     (repack(GOOD, seq=1.0), "schema"),
     (repack(GOOD, weights_version=-2), "value"),
     (repack(GOOD, weights_version=DELETE), "schema"),
-    (repack(GOOD, demo=DELETE), "schema"),  # a schema-5 batch
-    (repack(GOOD, demo=1), "schema"),
+    (repack(GOOD, experts=DELETE), "schema"),  # a schema-6 batch
+    (repack(GOOD, experts=DELETE, demo=True), "schema"),
+    (repack(GOOD, experts=True), "schema"),
+    (repack(GOOD, experts=bytes(3)), "shape"),
+    (repack(GOOD, experts=bytes([0, 1, 13, 255])), "value"),
     (repack(GOOD, frames="pixels"), "schema"),
     (repack(GOOD, frames=[0] * 4), "schema"),
     (repack(GOOD, frames=b"\x00" * (4 * F - 1)), "shape"),
