@@ -201,6 +201,10 @@ class QuadNavEnv(gym.Env):
                 self.state.hit = self._kinds.get(contacts[0][2], "unknown")
                 break
 
+    def velocity(self) -> tuple[float, float, float]:
+        """The drone's velocity now, m/s, world frame."""
+        return p.getBaseVelocity(self.drone, physicsClientId=self.client)[0]
+
     def camera_pose(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         """(eye, forward, up) of the camera now, and the flight state updated to the pose."""
         pos, quat = p.getBasePositionAndOrientation(self.drone, physicsClientId=self.client)

@@ -11,10 +11,14 @@ circle) and 0.12 m high unless `radius` says otherwise. The search keeps one sta
 0.1 m × 0.1 m × 0.25 m and gives up after `expansions` states, so a flight is flyable (a path
 found), unflyable (every reachable cell tried) or undecided (the budget ran out).
 
-`PlannerPilot` plans again before each step of a real flight and takes the first action. The
-evaluator's oracle measures it (`--fly`), the actors fly it for their demonstration flights
-(`demo_fraction`) and ask it for labels on their network's flights (`expert_labels`,
-docs/design.md §3.6).
+Given the drone's velocity, `plan` models the real drone instead: a first-order lag of each
+step's velocity behind the one commanded, with the velocity loop's time constant (1/3 s), so
+that a climb or a turn starts to tell as late as it does in the physics.
+
+`PlannerPilot` plans again before each step of a real flight, from where the drone is and how
+fast it flies, and takes the first action. The evaluator's oracle measures it (`--fly`), the
+actors fly it for their demonstration flights (`demo_fraction`) and ask it for labels on their
+network's flights (`expert_labels`, docs/design.md §3.6).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.sim.env import QuadNavEnv
+from common.sim.quadcopter import Gains
 from common.sim.scene import Scene
 from common.sim.solids import RADIUS, Solids
 from common.spec import (
@@ -53,6 +58,12 @@ MARGIN_COST = 5.0
 _TURNS = np.radians([a.turn_deg for a in ACTIONS])
 _CLIMBS = np.array([VERTICAL_SPEED * int(a.altitude) for a in ACTIONS]) * DECISION_PERIOD
 _T = np.linspace(1.0 / SAMPLES, 1.0, SAMPLES)
+LAG = 1.0 / Gains().velocity
+"""s: the time constant of the drone's velocity loop (`common.sim.quadcopter.Gains`), which
+`plan` models with a `velocity`."""
+_LAGGED = LAG * (1.0 - np.exp(-_T * DECISION_PERIOD / LAG))
+"""m per m/s of velocity error: how far behind the commanded path each sample is."""
+_DECAY = math.exp(-DECISION_PERIOD / LAG)
 
 
 @dataclass(frozen=True)
@@ -70,25 +81,30 @@ class Verdict:
 
 def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MAX_STEPS,
          expansions: int = 20_000, radius: float = RADIUS, margin: float = 0.0,
-         above: float = 0.0, index: int = 0) -> Verdict:
+         above: float = 0.0, index: int = 0,
+         velocity: tuple[float, float, float] | None = None) -> Verdict:
     """Whether some sequence of the actions flies the ideal drone from `start` to the goal
     within `max_steps` without touching anything (best-first over the actions; the module).
     With a `margin` (m), each step passing nearer than that to a solid costs
     `MARGIN_COST` steps per metre short, so the path found keeps its distance where it can;
-    `above` (m) is the height it keeps over the tops of cubes, walls and houses."""
+    `above` (m) is the height it keeps over the tops of cubes, walls and houses. With the
+    drone's `velocity` (m/s, world frame), the drone planned for is the real one's first-order
+    model instead: its velocity goes to each step's with the controller's time constant
+    (`LAG`), from that velocity on, so a climb or a turn takes effect as late as it does."""
     solids, goal = Solids(scene, radius, above), np.asarray(scene.goal, float)
 
     def h(p: np.ndarray) -> float:
         return max(0.0, float(np.linalg.norm(p - goal)) - GOAL_RADIUS) / _STEP_3D
 
     p0 = np.asarray(start, float)
-    # (priority, steps, tie, position, first action, margin cost so far)
-    frontier = [(h(p0), 0, 0, tuple(p0), -1, 0.0)]
+    v0 = None if velocity is None else tuple(float(v) for v in velocity)
+    # (priority, steps, tie, position, first action, margin cost so far, velocity)
+    frontier = [(h(p0), 0, 0, tuple(p0), -1, 0.0, v0)]
     seen = {tuple(np.floor(p0 / CELL).astype(int))}
     expanded = tie = 0
     best = (math.inf, None)  # the lowest priority pushed, and its first action
     while frontier and expanded < expansions:
-        _, steps, _, p, first, cost = heapq.heappop(frontier)
+        _, steps, _, p, first, cost, v = heapq.heappop(frontier)
         expanded += 1
         if steps >= max_steps:
             continue
@@ -97,7 +113,15 @@ def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MA
         heading = bearing + _TURNS
         step = np.stack([FORWARD_SPEED * DECISION_PERIOD * np.cos(heading),
                          FORWARD_SPEED * DECISION_PERIOD * np.sin(heading), _CLIMBS], -1)
-        path = here + _T[None, :, None] * step[:, None, :]  # (actions, samples, 3)
+        if v is None:  # the ideal drone: each step's velocity at once
+            path = here + _T[None, :, None] * step[:, None, :]  # (actions, samples, 3)
+            ends = None
+        else:  # v(t) = v_c + (v - v_c) e^(-t / LAG), integrated
+            commanded = step / DECISION_PERIOD
+            behind = np.asarray(v)[None, :] - commanded  # (actions, 3)
+            path = (here + _T[None, :, None] * step[:, None, :]
+                    + _LAGGED[None, :, None] * behind[:, None, :])
+            ends = commanded + _DECAY * behind
         gap = solids.clearance(path)
         clear = ~solids.hit(path, gap).any(-1)
         short = MARGIN_COST * np.maximum(margin - gap.min(-1), 0.0)  # 0 without a margin
@@ -112,7 +136,8 @@ def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MA
             tie += 1
             c = cost + float(short[action])
             priority = h(nxt) + c
-            heapq.heappush(frontier, (priority, steps + 1, tie, tuple(nxt), via, c))
+            after = None if ends is None else tuple(ends[action])
+            heapq.heappush(frontier, (priority, steps + 1, tie, tuple(nxt), via, c, after))
             if priority < best[0]:
                 best = (priority, via)
     if frontier:  # the budget ran out: the way to the most promising state so far
@@ -122,13 +147,13 @@ def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MA
 
 class PlannerPilot:
     """A pilot that knows the layout: before each step it plans again (`plan`) from where
-    `env`'s drone is, for a wider body with a margin (`radius`, `margin`, `above`), and takes
-    the first action of the path found. Where that careful plan finds none (the drone already
-    too near something to keep the margin), it plans again for the body's inscribed radius
-    with no margin, and takes that path's first action, or the first action towards the most
-    promising state searched (the forward action where there is none). It flies the same
-    `act` as the evaluator's policies (`evaluator.protocol.fly`) and the actors' demonstration
-    flights (`actors.actor`)."""
+    `env`'s drone is and how fast it flies (the lagged model), for a wider body with a margin
+    (`radius`, `margin`, `above`), and takes the first action of the path found. Where that
+    careful plan finds none (the drone already too near something to keep the margin), it plans
+    again for the body's inscribed radius with no margin, and takes that path's first action,
+    or the first action towards the most promising state searched (the forward action where
+    there is none). It flies the same `act` as the evaluator's policies
+    (`evaluator.protocol.fly`) and the actors' demonstration flights (`actors.actor`)."""
 
     def __init__(self, env: QuadNavEnv, *, radius: float = FLY_RADIUS,
                  margin: float = FLY_MARGIN, above: float = FLY_ABOVE,
@@ -146,10 +171,13 @@ class PlannerPilot:
         either body has a first action); the actors' labels (`expert_labels`)."""
         env = self.env
         where, left = tuple(env.state.position), env.max_steps - env.state.steps
+        velocity = env.velocity()
         verdict = plan(env.scene, where, max_steps=left, expansions=self.expansions,
-                       radius=self.radius, margin=self.margin, above=self.above)
+                       radius=self.radius, margin=self.margin, above=self.above,
+                       velocity=velocity)
         if verdict.first_action is None:
-            verdict = plan(env.scene, where, max_steps=left, expansions=self.expansions)
+            verdict = plan(env.scene, where, max_steps=left, expansions=self.expansions,
+                           velocity=velocity)
         return verdict.first_action
 
     def close(self) -> None:

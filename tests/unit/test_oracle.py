@@ -45,6 +45,22 @@ def test_a_low_wall_is_flown_over_and_a_wall_to_the_ceiling_is_not() -> None:
     assert planner.plan(street(wall(8.0)), START).outcome == "unflyable"
 
 
+def test_with_its_velocity_the_drone_climbs_as_late_as_the_real_one() -> None:
+    """The lagged model (the controller's time constant) needs more room to climb over a
+    wall than the ideal drone, and more still when the drone is diving."""
+    def wall_at(x: float) -> Scene:
+        return street(Obstacle("wall", (x, 0.0), length=16.0, height=3.0, thickness=0.3))
+
+    level, diving = (2.0, 0.0, 0.0), (2.0, 0.0, -1.0)
+    assert planner.plan(wall_at(3.0), START).outcome == "flyable"
+    assert planner.plan(wall_at(3.0), START, velocity=level).outcome == "unflyable"
+    assert planner.plan(wall_at(3.5), START, velocity=level).outcome == "flyable"
+    assert planner.plan(wall_at(3.5), START, velocity=diving).outcome == "unflyable"
+    assert planner.plan(wall_at(4.0), START, velocity=diving).outcome == "flyable"
+    # flying on at the commanded velocity, the model is the ideal drone
+    assert planner.plan(street(), START, velocity=level).steps == 18
+
+
 def test_the_drone_touches_what_is_within_its_radius_and_below_a_box_top() -> None:
     solids = Solids(street(Obstacle("cube", (5.0, 0.0), size=2.0)))
     points = np.array([[5.0, 1.2, 1.0],     # 0.2 m from the cube's side: touching
