@@ -40,6 +40,7 @@ from common import cli
 from common.sim.env import QuadNavEnv
 from common.sim.planner import (
     FLY_ABOVE,
+    FLY_EXPANSIONS,
     FLY_MARGIN,
     FLY_RADIUS,
     PlannerPilot,
@@ -89,7 +90,7 @@ def plan_flights(split: str, flights: int, *, seed: int = 0, expansions: int = 2
 
 def fly_planned(env: QuadNavEnv, index: int, *, seed: int = 0, radius: float = FLY_RADIUS,
                 margin: float = FLY_MARGIN, above: float = FLY_ABOVE,
-                expansions: int = 2_000) -> FlightResult:
+                expansions: int = FLY_EXPANSIONS) -> FlightResult:
     """Flight `index` of the evaluator's protocol (`evaluator.protocol.fly`) flown by a
     `PlannerPilot` on the real drone: what knowing the layout achieves with the 13 actions
     and the drone's own dynamics, for this planner."""
@@ -117,9 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fly", action="store_true",
                         help="fly the planner on the real drone instead, planning again before "
                              f"each step ({FLY_RADIUS:g} m radius, {FLY_MARGIN:g} m margin, "
-                             f"{FLY_ABOVE:g} m over box tops; 1-2 s a flight)")
+                             f"{FLY_ABOVE:g} m over box tops; about 2 s a flight)")
     parser.add_argument("--expansions", type=cli.positive_int,
-                        help="states searched per plan (default 20,000; 2,000 with --fly)")
+                        help=f"states searched per plan (default 20,000; {FLY_EXPANSIONS:,} with "
+                             "--fly)")
     parser.add_argument("--radius", type=cli.positive_float, metavar="M",
                         help=f"the drone's radius (default {RADIUS:g}, the body's inscribed "
                              f"circle; {FLY_RADIUS:g} with --fly)")
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     progress = not args.no_progress
     if args.fly:
         radius = FLY_RADIUS if args.radius is None else args.radius
-        budget = args.expansions or 2_000
+        budget = args.expansions or FLY_EXPANSIONS
         results = _flights(args.split, args.flights, progress, lambda env, i:
                            fly_planned(env, i, seed=args.seed, radius=radius, expansions=budget))
         m, why = compute_metrics(results), failures(results)

@@ -53,6 +53,9 @@ FLY_RADIUS, FLY_MARGIN, FLY_ABOVE = 0.36, 1.0, 0.5
 """What `PlannerPilot` plans for first, m: the body's half-diagonal (0.354 m), a margin of 1 m that
 it keeps from solids where it can, and 0.5 m over box tops, since the real drone turns and
 climbs later than the ideal one."""
+FLY_EXPANSIONS = 6_000
+"""States `PlannerPilot` searches per plan: with 2,000 the search ran out before a wall 13 m
+ahead and the pilot flew level into it (100 `train` flights: 7 collisions, 3 with 6,000)."""
 MARGIN_COST = 5.0
 """Steps of cost per metre a planned step passes nearer to a solid than `margin`."""
 _TURNS = np.radians([a.turn_deg for a in ACTIONS])
@@ -157,7 +160,7 @@ class PlannerPilot:
 
     def __init__(self, env: QuadNavEnv, *, radius: float = FLY_RADIUS,
                  margin: float = FLY_MARGIN, above: float = FLY_ABOVE,
-                 expansions: int = 2_000) -> None:
+                 expansions: int = FLY_EXPANSIONS) -> None:
         self.env, self.expansions = env, expansions
         self.radius, self.margin, self.above = radius, margin, above
 
