@@ -359,17 +359,23 @@ def test_actor_mixes_hard_layouts_in_by_share(hard_fraction):
         actor.close()
 
 
+def _learner_and_two_flights(tmp_path, namespace: str, **changes) -> tuple[Learner, Actor]:
+    """A started learner that never trains and an actor (id 0) that flies two flights of the
+    smoke preset with `changes`, on one in-memory bus."""
+    cfg = dataclasses.replace(load_config("smoke"), flights=10**6, learning_starts=10**6,
+                              **changes)
+    bus = InMemoryBus()
+    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace=namespace)
+    learner.start()
+    return learner, Actor(cfg, InMemoryTransport(bus), 0, namespace=namespace, max_episodes=2)
+
+
 @pytest.mark.parametrize("demo_fraction", [0.0, 0.5, 1.0])
 def test_actor_lets_the_planner_fly_a_share_of_its_flights(tmp_path, demo_fraction):
     """A demonstration flight is the planner's from the first step to the last, and reaches
     the learner's replay with its actions as the expert's; without demonstrations there is no
     planner and no draw."""
-    cfg = dataclasses.replace(load_config("smoke"), demo_fraction=demo_fraction,
-                              flights=10**6, learning_starts=10**6)
-    bus = InMemoryBus()
-    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="d")
-    learner.start()
-    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="d", max_episodes=2)
+    learner, actor = _learner_and_two_flights(tmp_path, "d", demo_fraction=demo_fraction)
     planned: list[int] = []
     taken: list[int] = []
     try:
@@ -420,12 +426,7 @@ def test_actor_sends_the_planners_advice_on_a_share_of_its_networks_steps(tmp_pa
     """On a labelled step the network (ε-greedy) flies and the transition carries the action
     the planner would have taken at its observation; the learner's replay keeps each with
     its step."""
-    cfg = dataclasses.replace(load_config("smoke"), expert_labels=expert_labels,
-                              flights=10**6, learning_starts=10**6)
-    bus = InMemoryBus()
-    learner = Learner(cfg, InMemoryTransport(bus), tmp_path, namespace="x")
-    learner.start()
-    actor = Actor(cfg, InMemoryTransport(bus), 0, namespace="x", max_episodes=2)
+    learner, actor = _learner_and_two_flights(tmp_path, "x", expert_labels=expert_labels)
     advised: list[int | None] = []
     taken: list[int] = []
     asked = []
