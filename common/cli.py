@@ -213,6 +213,19 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+STOP_POLL_S = 0.5
+"""How often `wait_until_stopped` wakes to let a stop signal's handler run."""
+
+
+def wait_until_stopped(stop: threading.Event) -> None:
+    """Block until `stop` is set. The kernel may give SIGINT/SIGTERM to any thread of the
+    process (Zenoh's, ONNX Runtime's); Python then runs the handler only when the main thread
+    next runs bytecode, which an untimed `stop.wait()` never does: the process would ignore
+    the signal. Waking every `STOP_POLL_S` lets the handler run."""
+    while not stop.wait(STOP_POLL_S):
+        pass
+
+
 def _ignore_stop_signals() -> None:
     """At exit the work is done: a SIGTERM then (a supervisor stopping a process that is
     already ending) must not turn exit code 0 into -15, as it would once Python has put the

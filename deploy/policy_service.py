@@ -102,7 +102,7 @@ class PolicyServer:
         log.info("serving policy v%d on %s", self.version, routes.POLICY.key(ns))
 
     def run(self, stop: threading.Event) -> None:
-        stop.wait()
+        cli.wait_until_stopped(stop)
         log.info("answered %d requests, refused %d (%s)", self.answered,
                  sum(self.refused.values()), dict(self.refused))
 

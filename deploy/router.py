@@ -79,7 +79,7 @@ class Router:
         """Until `stop`; with `exit_when_idle`, also until every link that came has been
         gone for that many seconds."""
         if exit_when_idle is None:
-            stop.wait()
+            cli.wait_until_stopped(stop)
             return
         had_links, idle_since = False, time.monotonic()
         while not stop.wait(IDLE_POLL_S):

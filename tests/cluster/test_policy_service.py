@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 from support.observations import recorded_observations
-from support.procs import BIN
+from support.procs import BIN, signal_another_thread
 from support.waits import unique_namespace, wait_for
 
 from common.protocol import routes, wire
@@ -128,6 +128,16 @@ def test_the_onnx_service_answers_as_the_torch_one(processes):
     finally:
         assert torch_service.close(processes) == 0
         assert onnx_service.close(processes) == 0
+
+
+def test_the_service_stops_on_a_sigterm_given_to_any_of_its_threads(processes):
+    """The kernel may give a process's SIGTERM to one of Zenoh's threads; the service must
+    still stop (in ONNX Runtime's company it once waited past the test's 30 s)."""
+    service = Service(processes, SHIPPED)
+    service.client.close()
+    signal_another_thread(service.proc.pid)
+    assert service.proc.wait(30) == 0
+    assert "SIGTERM: stopping" in processes.output(service.proc, "err")
 
 
 def test_a_bad_checkpoint_is_one_line_and_exit_2(tmp_path):

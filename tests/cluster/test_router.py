@@ -9,6 +9,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from support.procs import signal_another_thread
 from support.waits import wait_for
 
 from bench import scale_bench
@@ -42,6 +43,15 @@ def test_router_serves_clients_reports_links_and_stops_on_sigterm(processes):
         assert r.status == 200
     assert processes.stop(router) == 0
     assert "router stopping" in processes.output(router, "err")
+
+
+def test_router_stops_on_a_sigterm_given_to_any_of_its_threads(processes):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = processes.start("router", "quadnav", "router", "--listen", endpoint)
+    wait_for(lambda: "listening on" in processes.output(router, "err"), 30, "the router")
+    signal_another_thread(router.pid)
+    assert router.wait(10) == 0  # would wait for ever in an untimed stop.wait()
+    assert "SIGTERM: stopping" in processes.output(router, "err")
 
 
 @pytest.mark.parametrize("args, message", [

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import signal
@@ -42,6 +43,18 @@ def niceness_in_group(pgid: int) -> dict[int, int]:
         if stat is not None and int(stat[2]) == pgid:
             found[pid] = int(stat[16])
     return found
+
+
+def signal_another_thread(pid: int, sig: int = signal.SIGTERM) -> int:
+    """Send `sig` to one of the process's threads other than its main one, as the kernel
+    may do with a signal sent to the process (`kill`); the thread's id."""
+    others = sorted(int(t.name) for t in (Path("/proc") / str(pid) / "task").iterdir()
+                    if int(t.name) != pid)
+    assert others, f"process {pid} has no thread besides its main one"
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.tgkill(pid, others[-1], sig) != 0:
+        raise OSError(ctypes.get_errno(), f"tgkill({pid}, {others[-1]})")
+    return others[-1]
 
 
 def _pids() -> list[int]:
