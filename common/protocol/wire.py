@@ -1,4 +1,4 @@
-"""The quadnav wire format, schema version 7: every byte that crosses the network.
+"""The quadnav wire format: every byte that crosses the network.
 
 This docstring is the format's definition: a peer in any language can be written from it
 (`docs/design.md` §3 says why it is shaped so). The key each kind travels on is in
@@ -6,9 +6,9 @@ This docstring is the format's definition: a peer in any language can be written
 
 A message is ONE msgpack value (https://github.com/msgpack/msgpack/blob/master/spec.md; weights
 are a msgpack header and raw data, below): a map with string keys holding exactly the fields of
-its kind, no more and no fewer (a new field means a new `SCHEMA_VERSION`; decoders reject
-unknown fields rather than guess). Field order is not significant. No pickle, no extension
-types. Field types below:
+its kind, no more and no fewer (a changed field means a new version of that kind, in
+`SCHEMA_VERSIONS`; decoders reject unknown fields rather than guess). Field order is not
+significant. No pickle, no extension types. Field types below:
 
 - ``int``: a msgpack integer in [0, 2**63 - 1] unless a range is given. Never a bool.
 - ``float``: a msgpack float (encoders write float 64; decoders also accept an integer); always
@@ -17,8 +17,11 @@ types. Field types below:
 - ``bin(N)``: msgpack bin of exactly N bytes. Arrays travel as raw bytes in C (row-major) order;
   multi-byte numbers are little-endian (IEEE 754 binary32 for float32).
 
-Every message has ``"v"`` (int, = 6) and ``"kind"`` (str, one of the kinds below). The other
-fields, per kind (`MAX_BYTES` is the largest message of each kind a receiver accepts):
+Every message has ``"kind"`` (str, one of the kinds below) and ``"v"`` (int, that kind's schema
+version: 7 for every kind now, `SCHEMA_VERSIONS`). Each kind has its own version, so that a
+change to one kind leaves the peers that exchange only others working (a drone's policy client
+and the training messages). The other fields, per kind (`MAX_BYTES` is the largest message of
+each kind a receiver accepts):
 
 ``"transitions"`` (key ``ns/transitions/<actor>``, <= 1 MiB): n = 1..64 consecutive env steps of
 ONE episode of one actor. Let F = 80*80 = 6400 bytes: one depth frame, 80 rows of 80 uint8
@@ -152,12 +155,12 @@ byte for byte. A learner publishes its first version before it declares the quer
 always has one to give; a query that no learner hears gets no reply at all.
 
 A decoder checks, in this order: size (before unpacking), msgpack well-formedness, top-level
-map (for weights: the header), version, kind, field set, then each field; the first failure
+map (for weights: the header), kind, version, field set, then each field; the first failure
 raises `WireError` with one of these reasons, which receivers count (`REASONS`):
   - ``oversized``: more bytes than `MAX_BYTES` allows the kind, or a msgpack item over a limit;
   - ``garbage``: not msgpack, truncated, or non-zero weights padding;
-  - ``version``: ``"v"`` is not 4;
   - ``kind``: ``"kind"`` is not the kind expected on the key;
+  - ``version``: ``"v"`` is not the kind's version in `SCHEMA_VERSIONS`;
   - ``schema``: missing or extra fields, or a field of the wrong type;
   - ``shape``: bytes or dims that do not fit (frames, rewards, tensor data, the network);
   - ``value``: a value out of range, NaN or inf, or a message of one actor on another's key;
@@ -202,14 +205,13 @@ from common.protocol.messages import (
 )
 from common.spec import FLIGHT_STATE, FRAME_BYTES, FRAME_SHAPE, NUM_ACTIONS
 
-__all__ = ["SCHEMA_VERSION", "MAX_BYTES", "MAX_BATCH", "MAX_INT", "REASONS", "WireError",
+__all__ = ["SCHEMA_VERSIONS", "MAX_BYTES", "MAX_BATCH", "MAX_INT", "REASONS", "WireError",
            "Message", "TransitionBatch", "EpisodeSummary", "Weights", "CheckpointAnnouncement",
            "RunFinished", "EvalReport", "PolicyRequest", "PolicyReply", "PolicyError",
            "PolicyInfo", "encode", "frame_weights", "decode_transitions", "decode_episode",
            "decode_weights", "decode_checkpoint", "decode_finished", "decode_eval_report",
            "decode_policy_request", "decode_policy_answer", "decode_policy_info"]
 
-SCHEMA_VERSION = 7
 STATE_BYTES = 4 * len(FLIGHT_STATE)
 """One flight state: 3 float32."""
 MAX_BYTES = {"transitions": 1 << 20, "episode": 64 << 10, "weights": 16 << 20,
@@ -236,6 +238,10 @@ _FIELDS = {
     "policy_error": ("reason", "detail"),
     "policy_info": ("card",),
 }
+SCHEMA_VERSIONS = {"transitions": 7, "episode": 7, "weights": 7, "checkpoint": 7, "finished": 7,
+                   "eval_report": 7, "policy_request": 7, "policy_reply": 7, "policy_error": 7,
+                   "policy_info": 7}
+"""Each kind's schema version, changed only with that kind's fields."""
 _KINDS = {EpisodeSummary: "episode", CheckpointAnnouncement: "checkpoint", RunFinished: "finished",
           EvalReport: "eval_report", PolicyError: "policy_error", PolicyInfo: "policy_info"}
 """The kinds whose fields are plain msgpack values, as they are."""
@@ -260,7 +266,6 @@ def frame_weights(header: dict[str, Any], data: list[Any]) -> bytes:
 
 def encode(msg: Message) -> bytes:
     """The wire bytes of `msg` (validated when it was constructed)."""
-    head: dict[str, Any] = {"v": SCHEMA_VERSION}
     if isinstance(msg, TransitionBatch):
         first = None if msg.first_frame is None else msg.first_frame.tobytes()
         rewards = msg.rewards.astype("<f4", copy=False).tobytes()
@@ -279,8 +284,9 @@ def encode(msg: Message) -> bytes:
         raw = [(n, t.shape, memoryview(t.astype("<f4", copy=False).reshape(-1).view(np.uint8)))
                for n, t in msg.tensors.items()]
         return frame_weights({
-            **head, "kind": "weights", "version": msg.version, "env_steps": msg.env_steps,
-            "epsilon": msg.epsilon, "env_steps_allowed": msg.env_steps_allowed,
+            "v": SCHEMA_VERSIONS["weights"], "kind": "weights", "version": msg.version,
+            "env_steps": msg.env_steps, "epsilon": msg.epsilon,
+            "env_steps_allowed": msg.env_steps_allowed,
             "actors": list(msg.actors), "checksum": _checksum(raw),
             "tensors": [{"name": n, "shape": list(s)} for n, s, _ in raw]}, [d for *_, d in raw])
     elif isinstance(msg, PolicyRequest):
@@ -296,12 +302,12 @@ def encode(msg: Message) -> bytes:
         body = {"kind": kind, **{f: getattr(msg, f) for f in _FIELDS[kind]}}
     else:
         raise TypeError(f"not a wire message: {type(msg).__name__}")
-    return msgpack.packb({**head, **body}, use_bin_type=True)
+    return msgpack.packb({"v": SCHEMA_VERSIONS[body["kind"]], **body}, use_bin_type=True)
 
 
 def _unpack(data: bytes, kind: str, *or_kinds: str) -> dict[str, Any]:
     """The checked top-level map of a `kind` message (or of one of `or_kinds`, as its "kind"
-    says): size, msgpack, version, kind, fields."""
+    says): size, msgpack, kind, version, fields."""
     _check_size(data, kind)
     try:
         m = msgpack.unpackb(data, **_unpack_limits(MAX_BYTES[kind]))
@@ -347,12 +353,13 @@ def _not_msgpack(e: Exception) -> WireError:
 def _checked_map(m: Any, kind: str) -> dict[str, Any]:
     if not isinstance(m, dict):
         raise WireError("schema", f"top level is a {type(m).__name__}, not a map")
-    if type(m.get("v")) is not int:
-        raise WireError("schema", f"no int schema version 'v': {m.get('v')!r}")
-    if m["v"] != SCHEMA_VERSION:
-        raise WireError("version", f"schema version {m['v']}, this build reads {SCHEMA_VERSION}")
     if m.get("kind") != kind:
         raise WireError("kind", f"kind {m.get('kind')!r}, expected {kind!r}")
+    if type(m.get("v")) is not int:
+        raise WireError("schema", f"no int schema version 'v': {m.get('v')!r}")
+    if m["v"] != SCHEMA_VERSIONS[kind]:
+        raise WireError("version", f"{kind} schema version {m['v']}, this build reads "
+                                   f"{SCHEMA_VERSIONS[kind]}")
     want = {"v", "kind", *_FIELDS[kind]}
     if set(m) != want:
         missing, extra = sorted(want - set(m)), sorted(set(m) - want, key=str)

@@ -137,7 +137,7 @@ def _bad_messages(st, templates: dict[str, bytes]):
             m[draw(st.text(min_size=1, max_size=10).filter(lambda k: k not in m))] = 0
         elif how == "version":
             m["v"] = draw(st.one_of(
-                st.integers(-5, 1000).filter(lambda v: v != wire.SCHEMA_VERSION), weird))
+                st.integers(-5, 1000).filter(lambda v: v != wire.SCHEMA_VERSIONS[kind]), weird))
         elif how == "kind":
             m["kind"] = draw(st.one_of(st.sampled_from(sorted(wire.MAX_BYTES)), weird))
         elif how == "nan":
@@ -194,7 +194,8 @@ def _mutated_weights(st, templates):
         elif how == "drop":
             del m[draw(st.sampled_from(sorted(m)))]
         elif how == "version":
-            m["v"] = draw(st.integers(-5, 1000).filter(lambda v: v != wire.SCHEMA_VERSION))
+            m["v"] = draw(st.integers(-5, 1000).filter(
+                lambda v: v != wire.SCHEMA_VERSIONS["weights"]))
         elif how == "kind":
             m["kind"] = draw(st.sampled_from(["transitions", "episode", "", "Weights"]))
         else:

@@ -284,11 +284,11 @@ def _tamper(**changes) -> bytes:
 MALFORMED = {
     "garbage": (b"\x93\xff\x00garbage", "garbage"),
     "truncated": (wire.encode(_batch())[:5000], "garbage"),
-    "wrong version": (_tamper(v=wire.SCHEMA_VERSION + 1), "version"),
     # a transitions message on the episodes key is also rejected, as the wrong kind
+    "wrong version": (_tamper(v=wire.SCHEMA_VERSIONS["transitions"] + 1), "version", "kind"),
     "wrong shape": (_tamper(frames=b"\x01" * 6000), "shape", "kind"),
     "NaN reward": (_tamper(rewards=np.array([0, np.nan, 0], "<f4").tobytes()), "value", "kind"),
-    "oversized": (msgpack.packb({"v": wire.SCHEMA_VERSION, "kind": "transitions",
+    "oversized": (msgpack.packb({"v": wire.SCHEMA_VERSIONS["transitions"], "kind": "transitions",
                                  "frames": bytes(2 << 20)}, use_bin_type=True), "oversized"),
 }
 

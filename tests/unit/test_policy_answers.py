@@ -93,8 +93,9 @@ def test_the_least_recently_used_streams_are_forgotten(monkeypatch):
 
 
 def _request_map(**changes) -> bytes:
-    m = {"v": wire.SCHEMA_VERSION, "kind": "policy_request", "frames": bytes(6400),
-         "navigator_turn_deg": 0.0, "stream": "a", "reset": True, "flight_state": None,
+    m = {"v": wire.SCHEMA_VERSIONS["policy_request"], "kind": "policy_request",
+         "frames": bytes(6400), "navigator_turn_deg": 0.0, "stream": "a", "reset": True,
+         "flight_state": None,
          **changes}
     return msgpack.packb({k: v for k, v in m.items() if v is not ...}, use_bin_type=True)
 

@@ -150,6 +150,20 @@ def test_the_docstring_lists_the_networks_tensors_and_every_rejection_reason():
     assert [(n, tuple(int(d) for d in dims.split(","))) for n, dims in listed] == want
     assert set(re.findall(r"- ``([a-z]+)``:", wire.__doc__)) >= wire.REASONS
     assert all(f"``{r}``" in doc for r in wire.REASONS)
+    stated = re.search(r"schema version: (\d+) for every kind now", doc)
+    assert stated and set(wire.SCHEMA_VERSIONS.values()) == {int(stated[1])}
+    assert set(wire.SCHEMA_VERSIONS) == set(wire.MAX_BYTES)
+
+
+def test_a_new_version_of_one_kind_leaves_the_other_kinds_readable(monkeypatch):
+    """A drone's policy client keeps working through a change to the training messages."""
+    request = wire.PolicyRequest(frames=np.zeros((4, 80, 80), np.uint8), navigator_turn_deg=5.0)
+    old_request, old_batch = wire.encode(request), wire.encode(make_batch())
+    newer = wire.SCHEMA_VERSIONS["transitions"] + 1
+    monkeypatch.setitem(wire.SCHEMA_VERSIONS, "transitions", newer)
+    assert wire.decode_policy_request(old_request).navigator_turn_deg == 5.0
+    assert reason_of(wire.decode_transitions, old_batch) == "version"
+    assert msgpack.unpackb(wire.encode(make_batch()))["v"] == newer
 
 
 def test_a_stranger_can_decode_from_the_docstring():
@@ -201,7 +215,7 @@ GOOD_EP = wire.encode(wire.EpisodeSummary(1, 1, 1, 0.0, False, False, False, 1, 
     (msgpack.packb("transitions"), "schema"),
     (b"\x00" * (wire.MAX_BYTES["transitions"] + 1), "oversized"),  # checked before unpacking
     (repack(GOOD, v=1), "version"),  # the previous schema
-    (repack(GOOD, v=wire.SCHEMA_VERSION - 1), "version"),
+    (repack(GOOD, v=wire.SCHEMA_VERSIONS["transitions"] - 1), "version"),
     (repack(GOOD, v=0), "version"),
     (repack(GOOD, v=DELETE), "schema"),
     (repack(GOOD, v="2"), "schema"),
@@ -282,7 +296,7 @@ def _flip_byte(i: int) -> list[bytes]:
     (GOOD_W[:10], None, "garbage"),  # the header cut short
     (b"\x00" * (wire.MAX_BYTES["weights"] + 1), None, "oversized"),
     (weights_with(tensors=[{"name": "x" * 16000, "shape": [0]}] * 200), None, "oversized"),
-    (weights_with(v=wire.SCHEMA_VERSION + 1), None, "version"),
+    (weights_with(v=wire.SCHEMA_VERSIONS["weights"] + 1), None, "version"),
     (GOOD, None, "kind"),
     (weights_with(checksum=b"\x00" * 8), None, "checksum"),
     (weights_with(checksum=b"\x00" * 4), None, "shape"),
