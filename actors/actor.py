@@ -318,7 +318,7 @@ class Actor:
             transitions_sent=self.stats.transitions_sent,
             weights_version=self.stats.weights_version, epsilon=float(self.epsilon()),
             steps_per_s=self.stats.env_steps / elapsed,
-            weights_rejected=self.stats.weights_rejected))
+            weights_rejected=self.stats.weights_rejected, demonstration=self._demo))
 
     # --- weights and the end ---------------------------------------------------------------
 

@@ -204,11 +204,14 @@ def _watch_training(cluster: Cluster, flights: int) -> int:
 
 
 def _progress(stats: dict[str, Any], cluster: Cluster) -> str:
-    """The bar's figures: rates, updates, the training flights' recent collisions (ε
-    included) and, when an evaluator follows, the latest checkpoint's test collisions."""
+    """The bar's figures: rates, updates, the network's recent training collisions (ε
+    included), the planner's on its demonstrations if it flies any and, when an evaluator
+    follows, the latest checkpoint's test collisions."""
     text = f"{stats['env_steps_per_s']:.0f} env steps/s, {stats['updates']} updates"
     if (recent := stats.get("recent_collision_rate")) is not None:
         text += f", training collisions {recent:.0%}"
+    if (planner := stats.get("recent_planner_collision_rate")) is not None:
+        text += f" (planner {planner:.0%})"
     if cluster.follow:
         evaluations = cluster.evaluations()
         text += ", test collisions " + (f"{evaluations[-1].collision_rate:.0%}"

@@ -31,11 +31,14 @@ _GAUGES = (
 )
 
 _RECENT = (
-    ("recent_collision_rate", f"The share of the last {RECENT_FLIGHTS} training flights "
-     "(exploration included) that collided."),
-    ("recent_success_rate", f"The share of the last {RECENT_FLIGHTS} training flights that "
-     "reached the goal."),
-    ("episode_return_mean", f"The mean return of the last {RECENT_FLIGHTS} training flights."),
+    ("recent_collision_rate", f"The share of the network's last {RECENT_FLIGHTS} training "
+     "flights (exploration included) that collided."),
+    ("recent_success_rate", f"The share of the network's last {RECENT_FLIGHTS} training "
+     "flights that reached the goal."),
+    ("episode_return_mean", f"The mean return of the network's last {RECENT_FLIGHTS} training "
+     "flights."),
+    ("recent_planner_collision_rate", f"The share of the planner's last {RECENT_FLIGHTS} "
+     "demonstration flights (demo_fraction) that collided."),
 )
 
 

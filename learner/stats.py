@@ -4,14 +4,17 @@
 counters and per-actor details, the trainer's counts, rates over the last 30 s, and whether
 the run is finished. `quadnav up`, the tests and operators read it.
 
-The stats also give the training flights' own outcomes over the last `RECENT_FLIGHTS`
-flights, exploration included: the mean return and the share that collided and that reached
-the goal (`recent_collision_rate`, `recent_success_rate`); they are not test figures, which
-only the evaluator makes.
+The stats also give the training flights' own outcomes over the network's last
+`RECENT_FLIGHTS` flights, exploration included: the mean return and the share that collided
+and that reached the goal (`recent_collision_rate`, `recent_success_rate`); the planner's
+demonstration flights (`demo_fraction`) are apart, the share of their last `RECENT_FLIGHTS`
+that collided in `recent_planner_collision_rate`. They are not test figures, which only the
+evaluator makes.
 
 TensorBoard event files go to `RUN_DIR/tensorboard`, with namespaced tags: `train/` (loss,
 q_mean, epsilon, updates_per_s, env_steps_per_s, replay_size), `actor/` (episode_return,
-episode_steps, steps_per_s, and collided and reached_goal as 0 or 1 per flight),
+episode_steps, steps_per_s, and collided and reached_goal as 0 or 1 per flight of the
+network), `planner/` (collided and reached_goal of each demonstration flight),
 `transport/` (transitions received, lost, dropped, messages rejected) and `eval/`
 (collision_rate, success_rate, timeout_rate, reward_per_step_mean, by training flights).
 TensorBoard is an optional extra (`pip install 'quadnav[tensorboard]'`); without it the
@@ -87,15 +90,21 @@ class LearnerStats:
         self._started_at = time.monotonic()
         self._rates: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=64)
         self._flights: collections.deque[wire.EpisodeSummary] = collections.deque(
+            maxlen=RECENT_FLIGHTS)  # the network's
+        self._demonstrations: collections.deque[wire.EpisodeSummary] = collections.deque(
             maxlen=RECENT_FLIGHTS)
         self._flights_lock = threading.Lock()  # the metrics server reads them from its thread
 
     def on_episode(self, summary: wire.EpisodeSummary, env_steps: int) -> None:
         with self._flights_lock:
-            self._flights.append(summary)
+            (self._demonstrations if summary.demonstration else self._flights).append(summary)
+        self.scalars.add("actor/steps_per_s", summary.steps_per_s, env_steps)
+        if summary.demonstration:
+            self.scalars.add("planner/collided", float(summary.collided), env_steps)
+            self.scalars.add("planner/reached_goal", float(summary.reached_goal), env_steps)
+            return
         self.scalars.add("actor/episode_return", summary.episode_return, env_steps)
         self.scalars.add("actor/episode_steps", summary.steps, env_steps)
-        self.scalars.add("actor/steps_per_s", summary.steps_per_s, env_steps)
         self.scalars.add("actor/collided", float(summary.collided), env_steps)
         self.scalars.add("actor/reached_goal", float(summary.reached_goal), env_steps)
 
@@ -111,13 +120,15 @@ class LearnerStats:
                 self.scalars.add(f"eval/{name}", report.metrics[name], report.flights_trained)
 
     def recent(self) -> dict[str, float | None]:
-        """The last `RECENT_FLIGHTS` training flights' mean return and the share of them that
-        collided and that reached the goal (None before the first flight)."""
+        """The network's last `RECENT_FLIGHTS` training flights' mean return and the share of
+        them that collided and that reached the goal, and the share of the planner's last
+        demonstrations that collided (each None before its first flight)."""
         with self._flights_lock:
-            flights = list(self._flights)
+            flights, demonstrations = list(self._flights), list(self._demonstrations)
         return {"episode_return_mean": _mean(f.episode_return for f in flights),
                 "recent_collision_rate": _mean(f.collided for f in flights),
-                "recent_success_rate": _mean(f.reached_goal for f in flights)}
+                "recent_success_rate": _mean(f.reached_goal for f in flights),
+                "recent_planner_collision_rate": _mean(f.collided for f in demonstrations)}
 
     def compose(self, ledger: dict[str, Any], **learner: Any) -> dict[str, Any]:
         """The stats: the ledger's snapshot, the learner's other figures (`learner`: updates,

@@ -198,6 +198,8 @@ class EpisodeSummary:
     epsilon: float
     steps_per_s: float
     weights_rejected: int = 0
+    demonstration: bool = False
+    """The planner that knows the layout flew it (`demo_fraction`), not the network."""
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -207,7 +209,7 @@ class EpisodeSummary:
         put(self, "episode_return", check_float("episode_return", self.episode_return))
         put(self, "epsilon", check_float("epsilon", self.epsilon, 0.0, 1.0))
         put(self, "steps_per_s", check_float("steps_per_s", self.steps_per_s, 0.0))
-        for name in ("collided", "reached_goal", "truncated"):
+        for name in ("collided", "reached_goal", "truncated", "demonstration"):
             put(self, name, check_bool(name, getattr(self, name)))
 
 

@@ -18,10 +18,10 @@ significant. No pickle, no extension types. Field types below:
   multi-byte numbers are little-endian (IEEE 754 binary32 for float32).
 
 Every message has ``"kind"`` (str, one of the kinds below) and ``"v"`` (int, that kind's schema
-version: 7 for every kind now, `SCHEMA_VERSIONS`). Each kind has its own version, so that a
-change to one kind leaves the peers that exchange only others working (a drone's policy client
-and the training messages). The other fields, per kind (`MAX_BYTES` is the largest message of
-each kind a receiver accepts):
+version, `SCHEMA_VERSIONS`: 8 for ``"episode"``, 7 for every other kind now). Each kind has
+its own version, so that a change to one kind leaves the peers that exchange only others
+working (a drone's policy client and the training messages). The other fields, per kind
+(`MAX_BYTES` is the largest message of each kind a receiver accepts):
 
 ``"transitions"`` (key ``ns/transitions/<actor>``, <= 1 MiB): n = 1..64 consecutive env steps of
 ONE episode of one actor. Let F = 80*80 = 6400 bytes: one depth frame, 80 rows of 80 uint8
@@ -64,7 +64,8 @@ pixels, row-major, top row first; pixel p is a depth of p * 20 / 255 m along the
   int (transitions this actor process published so far, this episode included),
   ``weights_version`` int >= -1 (the weights the actor flew with; -1: none received yet),
   ``epsilon`` float in [0, 1], ``steps_per_s`` float >= 0 (the actor's env steps per second),
-  ``weights_rejected`` int (malformed weights messages this actor process dropped so far).
+  ``weights_rejected`` int (malformed weights messages this actor process dropped so far),
+  ``demonstration`` bool (the planner that knows the layout flew it, not the network).
 
 ``"weights"`` (key ``ns/weights`` and query ``ns/weights/latest``, <= 16 MiB) is the one kind
 that is not a single msgpack value, so that its 3.6 MB of float32 are checked and loaded straight
@@ -226,7 +227,7 @@ _FIELDS = {
                     "experts"),
     "episode": ("actor", "episode", "steps", "episode_return", "collided", "reached_goal",
                 "truncated", "transitions_sent", "weights_version", "epsilon", "steps_per_s",
-                "weights_rejected"),
+                "weights_rejected", "demonstration"),
     "weights": ("version", "env_steps", "epsilon", "env_steps_allowed", "actors", "tensors",
                 "checksum"),
     "checkpoint": ("path", "flights", "env_steps", "weights_version"),
@@ -238,7 +239,7 @@ _FIELDS = {
     "policy_error": ("reason", "detail"),
     "policy_info": ("card",),
 }
-SCHEMA_VERSIONS = {"transitions": 7, "episode": 7, "weights": 7, "checkpoint": 7, "finished": 7,
+SCHEMA_VERSIONS = {"transitions": 7, "episode": 8, "weights": 7, "checkpoint": 7, "finished": 7,
                    "eval_report": 7, "policy_request": 7, "policy_reply": 7, "policy_error": 7,
                    "policy_info": 7}
 """Each kind's schema version, changed only with that kind's fields."""

@@ -408,7 +408,13 @@ def test_actor_lets_the_planner_fly_a_share_of_its_flights(tmp_path, demo_fracti
         actor.run(threading.Event())
         wait_for(lambda: learner.ledger.counters.transitions_received == len(taken), 10,
                  "the learner took every transition")
+        if demo_fraction != 0.5:  # the figure of who flew both flights
+            flown_by = ("recent_planner_collision_rate" if demo_fraction
+                        else "recent_collision_rate")
+            wait_for(lambda: learner.stats_out.recent()[flown_by] is not None, 10,
+                     "the flights' summaries")
         batch = learner.replay.sample(256)
+        recent = learner.stats_out.recent()
     finally:
         actor.close()
         learner.close()
@@ -416,8 +422,11 @@ def test_actor_lets_the_planner_fly_a_share_of_its_flights(tmp_path, demo_fracti
     if demo_fraction == 1.0:  # every step of both flights was the planner's, and labelled so
         assert planned == taken and actor.stats.demo_flights == 2
         assert (batch.experts == batch.actions).all()
+        # the training figures are the network's: the planner's flights are apart
+        assert recent["recent_collision_rate"] is None
     if demo_fraction == 0.0:
         assert actor.stats.demo_flights == 0 and not planned and (batch.experts == -1).all()
+        assert recent["recent_planner_collision_rate"] is None
 
 
 @pytest.mark.parametrize("expert_labels", [0.5, 1.0])

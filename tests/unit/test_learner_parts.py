@@ -397,6 +397,14 @@ def test_stats_give_the_recent_training_flights_outcomes(tmp_path):
         out = stats.compose(books, updates=0)
         assert out["recent_collision_rate"] == 0.25 and out["recent_success_rate"] == 0.75
         assert out["episode_return_mean"] == pytest.approx(1.5 * RECENT_FLIGHTS - 0.5)
+        assert out["recent_planner_collision_rate"] is None
+        for i in range(10):  # the planner's flights are its own figure, not the network's
+            stats.on_episode(an_episode(i, collided=i < 3, episode_return=-100.0,
+                                        demonstration=True), env_steps=20 * i)
+        out = stats.compose(books, updates=0)
+        assert out["recent_collision_rate"] == 0.25 and out["recent_success_rate"] == 0.75
+        assert out["episode_return_mean"] == pytest.approx(1.5 * RECENT_FLIGHTS - 0.5)
+        assert out["recent_planner_collision_rate"] == pytest.approx(0.3)
     finally:
         stats.close()
 
@@ -413,6 +421,8 @@ def test_quadnav_ups_bar_shows_training_collisions_and_the_latest_test_ones():
     assert _progress(stats, alone) == "181 env steps/s, 90 updates, training collisions 25%"
     followed = SimpleNamespace(follow=True, evaluations=list)
     assert _progress(stats, followed).endswith("training collisions 25%, test collisions -")
+    stats["recent_planner_collision_rate"] = 0.04
+    assert _progress(stats, alone).endswith("training collisions 25% (planner 4%)")
     tested = [SimpleNamespace(collision_rate=0.5), SimpleNamespace(collision_rate=0.08)]
     followed.evaluations = lambda: tested
     assert _progress(stats, followed).endswith(", test collisions 8%")

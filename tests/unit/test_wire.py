@@ -3,6 +3,7 @@ rejected with the reason receivers count (garbage, truncated, oversized, wrong v
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 
@@ -112,6 +113,8 @@ def test_episode_round_trip():
                              reached_goal=False, truncated=True, transitions_sent=4000,
                              weights_version=-1, epsilon=0.1, steps_per_s=35.2)
     assert wire.decode_episode(wire.encode(ep)) == ep
+    demo = dataclasses.replace(ep, demonstration=True)
+    assert wire.decode_episode(wire.encode(demo)).demonstration
 
 
 def test_weights_round_trip():
@@ -150,8 +153,11 @@ def test_the_docstring_lists_the_networks_tensors_and_every_rejection_reason():
     assert [(n, tuple(int(d) for d in dims.split(","))) for n, dims in listed] == want
     assert set(re.findall(r"- ``([a-z]+)``:", wire.__doc__)) >= wire.REASONS
     assert all(f"``{r}``" in doc for r in wire.REASONS)
-    stated = re.search(r"schema version: (\d+) for every kind now", doc)
-    assert stated and set(wire.SCHEMA_VERSIONS.values()) == {int(stated[1])}
+    stated = re.search(r"`SCHEMA_VERSIONS`: (.*?), (\d+) for every other kind now", doc)
+    assert stated, "the docstring states each kind's version"
+    named = {kind: int(v) for v, kind in re.findall(r'(\d+) for ``"(\w+)"``', stated[1])}
+    assert wire.SCHEMA_VERSIONS == {kind: named.get(kind, int(stated[2]))
+                                    for kind in wire.SCHEMA_VERSIONS}
     assert set(wire.SCHEMA_VERSIONS) == set(wire.MAX_BYTES)
 
 
