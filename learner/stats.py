@@ -99,14 +99,12 @@ class LearnerStats:
         with self._flights_lock:
             (self._demonstrations if summary.demonstration else self._flights).append(summary)
         self.scalars.add("actor/steps_per_s", summary.steps_per_s, env_steps)
-        if summary.demonstration:
-            self.scalars.add("planner/collided", float(summary.collided), env_steps)
-            self.scalars.add("planner/reached_goal", float(summary.reached_goal), env_steps)
-            return
-        self.scalars.add("actor/episode_return", summary.episode_return, env_steps)
-        self.scalars.add("actor/episode_steps", summary.steps, env_steps)
-        self.scalars.add("actor/collided", float(summary.collided), env_steps)
-        self.scalars.add("actor/reached_goal", float(summary.reached_goal), env_steps)
+        flown_by = "planner" if summary.demonstration else "actor"
+        self.scalars.add(f"{flown_by}/collided", float(summary.collided), env_steps)
+        self.scalars.add(f"{flown_by}/reached_goal", float(summary.reached_goal), env_steps)
+        if not summary.demonstration:
+            self.scalars.add("actor/episode_return", summary.episode_return, env_steps)
+            self.scalars.add("actor/episode_steps", summary.steps, env_steps)
 
     def on_update(self, out: dict[str, Any], epsilon: float, env_steps: int) -> None:
         self.scalars.add("train/loss", out["loss"], env_steps)
