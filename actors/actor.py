@@ -2,7 +2,8 @@
 
 An actor flies training-split flights (a share `hard_fraction` of them, drawn per flight, on
 the `train-hard` layouts), a share `demo_fraction` of them (drawn per flight) piloted by the
-planner that knows the layout instead of its network: demonstrations, sent like any flight.
+planner that knows the layout instead of its network: demonstrations, sent like any flight;
+every flight is, until the learner has counted `demo_steps` env steps (pre-training).
 On a share `expert_labels` of its network's steps it asks the same planner what it would do
 and sends that action with the transition (DAgger's labels on the learner's own states).
 Each env step's new 80x80 frame travels once, in small batches of one episode
@@ -89,9 +90,11 @@ class Actor:
         self.model = QNetwork.of(cfg).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()
-        self.pilot = (PlannerPilot(self.env) if cfg.demo_fraction > 0.0 or cfg.expert_labels > 0.0
+        self.pilot = (PlannerPilot(self.env)
+                      if cfg.demo_fraction > 0.0 or cfg.demo_steps > 0 or cfg.expert_labels > 0.0
                       else None)
-        """Flies the demonstration flights (`demo_fraction`) and labels steps (`expert_labels`)."""
+        """Flies the demonstration flights (`demo_steps`, `demo_fraction`) and labels steps
+        (`expert_labels`)."""
         self._demo = False  # the planner flies this flight
         self.pacer = Pacer()
         self._rng = np.random.default_rng([seed, actor_id])
@@ -279,10 +282,11 @@ class Actor:
         return {"split": "train-hard" if hard else "train"}
 
     def _begin_episode(self, obs: np.ndarray, info: dict[str, Any]) -> None:
-        """A new flight: its first observation, and who flies it (the planner for a share
-        `demo_fraction`; no draw without demonstrations, so the random stream stays as it
-        was)."""
-        self._demo = self.pilot is not None and self._rng.random() < self.cfg.demo_fraction
+        """A new flight: its first observation, and who flies it (the planner until the
+        learner has counted `demo_steps` env steps, then for a share `demo_fraction`; no draw
+        without demonstrations, so the random stream stays as it was)."""
+        drawn = self.pilot is not None and self._rng.random() < self.cfg.demo_fraction
+        self._demo = drawn or self._learner_steps < self.cfg.demo_steps
         self._first_frame, self._first_state = obs[-1], info["flight_state"]
         self._batch.clear()
 

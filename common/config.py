@@ -177,6 +177,12 @@ class TrainConfig:
     its actor; their transitions go to the replay like any other, as R2D3's demonstrations
     do (Paine et al. 2019), here flown online. They count among `flights`. 0 (the paper)
     flies none. Our choice."""
+    demo_steps: int = 0
+    """Every flight that begins before the learner has counted this many env steps is flown
+    by the same planner, whatever `demo_fraction` draws: DQfD's pre-training phase (Hester et
+    al. 2018), here online, so the network's first own flights start from weights trained on
+    demonstrations only. The count is the learner's (carried by its weights), so a restarted
+    actor does not fly them again. 0 (the paper) flies none. Our choice."""
     expert_labels: float = 0.0
     """Share of the steps of the network's training flights on which the actor asks the same
     planner what it would do there (`PlannerPilot.advise`, each step drawn) and sends that
@@ -201,7 +207,7 @@ class TrainConfig:
         if self.lr <= 0 or self.lr_end < 0 or self.adam_eps <= 0:
             raise ValueError("need lr > 0, lr_end >= 0 and adam_eps > 0")
         for name in ("augment_shift", "keep_checkpoints", "reset_every", "policy_every",
-                     "demo_loss"):
+                     "demo_loss", "demo_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:

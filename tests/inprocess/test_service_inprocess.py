@@ -429,6 +429,24 @@ def test_actor_lets_the_planner_fly_a_share_of_its_flights(tmp_path, demo_fracti
         assert recent["recent_planner_collision_rate"] is None
 
 
+def test_actor_lets_the_planner_fly_until_the_learner_counts_demo_steps():
+    """Pre-training: the planner flies every flight that begins before the learner's weights
+    carry `demo_steps` env steps, then the network (no `demo_fraction`) flies all of them."""
+    cfg = dataclasses.replace(load_config("smoke"), demo_steps=100)
+    actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="p", max_episodes=1)
+    try:
+        assert actor.pilot is not None
+        obs, info = actor.env.reset(seed=0)
+        flown_by = []
+        for learner_steps in (0, 99, 100, 5000):
+            actor._learner_steps = learner_steps
+            actor._begin_episode(obs, info)
+            flown_by.append(actor._demo)
+        assert flown_by == [True, True, False, False]
+    finally:
+        actor.close()
+
+
 @pytest.mark.parametrize("expert_labels", [0.5, 1.0])
 def test_actor_sends_the_planners_advice_on_a_share_of_its_networks_steps(tmp_path,
                                                                           expert_labels):

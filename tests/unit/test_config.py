@@ -75,3 +75,12 @@ def test_a_share_of_the_flights_is_off_by_default_and_within_0_and_1(tmp_path, n
         else:
             with pytest.raises(ValueError, match=f"{name} must be in"):
                 load_config("improved", tmp_path / "s.toml")
+
+
+def test_the_pre_training_phase_is_off_by_default_and_not_negative(tmp_path):
+    assert load_config("improved").demo_steps == 0
+    (tmp_path / "s.toml").write_text("demo_steps = 3000\n")
+    assert load_config("improved", tmp_path / "s.toml").demo_steps == 3000
+    (tmp_path / "s.toml").write_text("demo_steps = -1\n")
+    with pytest.raises(ValueError, match="demo_steps must be >= 0"):
+        load_config("improved", tmp_path / "s.toml")
