@@ -241,8 +241,11 @@ def setup_logging(level: str, name: str) -> None:
 
 def run_main(prog: str, body: Callable[[], int]) -> NoReturn:
     """Run a process's main: a `UserError` (or `ValueError` from a config) exits 2; output
-    read only in part (`... | head`) exits 1 without a traceback."""
+    read only in part (`... | head`) exits 1 without a traceback. A body that opened a Zenoh
+    session ends the process without finalizing the interpreter (`_exit_past_finalization`),
+    so only a process's own main, never a caller that goes on afterwards, may open one."""
     reuse_large_buffers()
+    opened_before = _zenoh_sessions_opened()
     try:
         code = body()
         sys.stdout.flush()
@@ -255,4 +258,33 @@ def run_main(prog: str, body: Callable[[], int]) -> NoReturn:
     except BrokenPipeError:  # the reader has gone: what is still buffered goes nowhere
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         code = 1
+    if _zenoh_sessions_opened() > opened_before:
+        _exit_past_finalization(code)
     sys.exit(code)
+
+
+def _zenoh_sessions_opened() -> int:
+    transport = sys.modules.get("common.transport.zenoh_transport")
+    return 0 if transport is None else transport.sessions_opened()
+
+
+def _exit_past_finalization(code: int) -> NoReturn:
+    """End the process as Python's exit does, except for finalizing the interpreter.
+
+    Zenoh's runtime threads (native, not Python's) outlive the session. One that takes the
+    GIL while Python 3.11 finalizes is ended by `pthread_exit`, whose forced unwind, caught in
+    native frames, makes glibc abort the process ("FATAL: exception not rethrown", SIGABRT)
+    after its work is done: a follower evaluator that had evaluated every checkpoint ended so
+    once. Here every step of the exit that has an effect runs, in Python's order: the
+    threading module's exit hooks (transports still open are closed, thread pools told to
+    end) and the join of the threads that are not daemons, the `atexit` hooks (logging's
+    flush, multiprocessing's children), the standard streams' flush; then `os._exit` skips
+    the finalization itself (destructors of what is left: every file and transport of ours
+    is closed by then).
+    """
+    threading._shutdown()  # type: ignore[attr-defined]  # what the exit calls first
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a reader that has gone: nothing to flush to
+            stream.flush()
+    os._exit(code)

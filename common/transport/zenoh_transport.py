@@ -139,7 +139,18 @@ class _Handle:
 _open_transports: set[ZenohTransport] = set()
 
 
-def _close_all_at_exit() -> None:
+_sessions_opened = 0
+"""Zenoh sessions this process has opened (`sessions_opened`)."""
+
+
+def sessions_opened() -> int:
+    """How many Zenoh sessions this process has opened so far: once one has, Zenoh's runtime
+    threads live until the process ends (`common.cli.run_main` ends such a process itself)."""
+    return _sessions_opened
+
+
+def close_all() -> None:
+    """Close every transport still open (each with a warning: `close()` should have)."""
     for transport in list(_open_transports):
         log.warning("Zenoh transport left open at exit; closing it")
         transport.close()
@@ -147,7 +158,7 @@ def _close_all_at_exit() -> None:
 
 # `threading._register_atexit` hooks run before the interpreter joins non-daemon threads; plain
 # `atexit` runs after, too late: Zenoh's callback threads would keep it waiting forever.
-getattr(threading, "_register_atexit", atexit.register)(_close_all_at_exit)
+getattr(threading, "_register_atexit", atexit.register)(close_all)
 
 
 class ZenohTransport:
@@ -164,6 +175,8 @@ class ZenohTransport:
         self._errors = RateLimitedLog(log)
         self._shm: zenoh.shm.ShmProvider | None = None
         self._shm_failed = not shared_memory
+        global _sessions_opened
+        _sessions_opened += 1
         _open_transports.add(self)
 
     @classmethod
