@@ -149,8 +149,7 @@ def sessions_opened() -> int:
     return _sessions_opened
 
 
-def close_all() -> None:
-    """Close every transport still open (each with a warning: `close()` should have)."""
+def _close_all_at_exit() -> None:
     for transport in list(_open_transports):
         log.warning("Zenoh transport left open at exit; closing it")
         transport.close()
@@ -158,7 +157,7 @@ def close_all() -> None:
 
 # `threading._register_atexit` hooks run before the interpreter joins non-daemon threads; plain
 # `atexit` runs after, too late: Zenoh's callback threads would keep it waiting forever.
-getattr(threading, "_register_atexit", atexit.register)(close_all)
+getattr(threading, "_register_atexit", atexit.register)(_close_all_at_exit)
 
 
 class ZenohTransport:
