@@ -276,11 +276,11 @@ def _exit_past_finalization(code: int) -> NoReturn:
     (native, not Python's) outlive the session, and one that takes the GIL while Python 3.11
     finalizes is ended by `pthread_exit`, whose forced unwind, caught in native frames, makes
     glibc abort the process. Here every step of the exit that has an effect runs, in
-    Python's order: the threading module's exit hooks (transports still open are closed, thread pools told to
-    end) and the join of the threads that are not daemons, the `atexit` hooks (logging's
-    flush, multiprocessing's children), the standard streams' flush; then `os._exit` skips
-    the finalization itself (destructors of what is left: every file and transport of ours
-    is closed by then).
+    Python's order: the threading module's exit hooks (transports still open are closed,
+    thread pools told to end) and the join of the threads that are not daemons, the `atexit`
+    hooks (logging's flush, multiprocessing's children), the standard streams' flush; then
+    `os._exit` skips the finalization itself (destructors of what is left: every file and
+    transport of ours is closed by then).
     """
     threading._shutdown()  # type: ignore[attr-defined]  # what the exit calls first
     atexit._run_exitfuncs()
