@@ -10,6 +10,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -105,6 +106,14 @@ def reuse_large_buffers() -> None:
     m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's <malloc.h>
     mallopt(m_mmap_threshold, 32 << 20)
     mallopt(m_trim_threshold, 64 << 20)
+
+
+def python_module(module: str, *args: str) -> list[str]:
+    """The command that runs `python -m module args` in this interpreter, importing the
+    quadnav this process imports: `-P` keeps the child's working directory off the front of
+    its `sys.path`, where another checkout (a `learner/` or `actors/` folder in the directory
+    a command is started from) would otherwise shadow this one. `PYTHONPATH` still counts."""
+    return [sys.executable, "-P", "-m", module, *args]
 
 
 def free_port() -> int:

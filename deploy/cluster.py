@@ -28,7 +28,7 @@ from tqdm import tqdm
 from common.config import load_config
 from common.network import PRECISIONS
 from common.protocol import checkpoint as ckpt
-from common.runtime import free_port, stop_processes
+from common.runtime import free_port, python_module, stop_processes
 from evaluator.metrics import Evaluation
 from evaluator.report import REPORT_JSON, format_table, is_evaluated, load_evaluations
 from learner.stats import STATS_FILE
@@ -109,7 +109,7 @@ class Cluster:
     def _spawn(self, name: str, module: str, *args: str) -> None:
         log = open(self.run_dir / "logs" / f"{name}.log", "w")
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT,
+            python_module(module, *args), stdout=log, stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL, start_new_session=True)  # Ctrl-C is ours to forward
 
     def failed(self) -> str | None:

@@ -56,6 +56,7 @@ from typing import Any
 from common.cli import positive_int
 from common.config import TrainConfig, load_config, preset_names
 from common.protocol import checkpoint as ckpt
+from common.runtime import python_module
 from common.sim.scene import SPLITS
 from deploy import cluster
 from evaluator import compare
@@ -283,10 +284,10 @@ def _evaluation(spec: SweepSpec, seed: int, checkpoint: Path, out: Path, split: 
 
     found = flown()
     if not found:
-        subprocess.run([sys.executable, "-m", "evaluator.main", "--ckpt", str(checkpoint),
-                        "--ensemble", str(ensemble),
-                        "--flights", str(flights), "--workers", str(spec.workers),
-                        "--split", split, "--seed", str(flight_seed), "--out", str(out)],
+        subprocess.run(python_module("evaluator.main", "--ckpt", str(checkpoint),
+                                     "--ensemble", str(ensemble), "--flights", str(flights),
+                                     "--workers", str(spec.workers), "--split", split,
+                                     "--seed", str(flight_seed), "--out", str(out)),
                        check=True)
         found = flown()
     if not found or (found[0].flights, found[0].seed) != (flights, flight_seed):

@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from actors.actor import rank_of
-from common.runtime import DirectoryInUse, DirectoryLock
+from common.runtime import DirectoryInUse, DirectoryLock, python_module
 from common.schedule import actor_epsilon
 from common.transport import check_endpoint
 
@@ -59,3 +59,23 @@ def test_a_main_whose_reader_goes_away_exits_1_without_a_traceback():
     finally:
         child.kill()
         child.wait()
+
+
+def test_a_role_started_from_another_checkout_runs_this_quadnav(tmp_path):
+    """A `quadnav up` or `sweep` started inside another clone: its roles must not import
+    that clone's `evaluator/` (Python's `-m` puts the working directory first otherwise)."""
+    shadow = tmp_path / "evaluator"
+    shadow.mkdir()
+    (shadow / "__init__.py").write_text("")
+    (shadow / "main.py").write_text("print('the other checkout')\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+
+    def run(command: list[str]) -> subprocess.CompletedProcess:
+        return subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True,
+                              timeout=120)
+
+    assert run([sys.executable, "-m", "evaluator.main", "--help"]).stdout.strip() == \
+        "the other checkout"  # what this guards against
+    ours = run(python_module("evaluator.main", "--help"))
+    assert ours.returncode == 0, ours.stderr
+    assert "--ckpt" in ours.stdout and "the other checkout" not in ours.stdout
