@@ -25,10 +25,13 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import pickle
 import signal
+import tempfile
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -129,11 +132,11 @@ class _Worker:
 _worker: _Worker | None = None
 
 
-def _init_worker(settings: FlightSettings, policy: Policy) -> None:
+def _init_worker(settings: FlightSettings, policy_file: str) -> None:
     global _worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     torch.set_num_threads(1)
-    _worker = _Worker(settings, policy)
+    _worker = _Worker(settings, pickle.loads(Path(policy_file).read_bytes()))
 
 
 def _run_chunk(indices: range) -> list[FlightResult]:
@@ -188,23 +191,31 @@ def _results(policy: Policy, settings: FlightSettings, flights: int, workers: in
             torch.set_num_threads(threads)
         return
     context = multiprocessing.get_context("spawn")  # never fork after zenoh.open
-    pool = context.Pool(min(workers, len(tasks)), _init_worker, (settings, policy))
-    try:
-        pending = pool.imap_unordered(_run_chunk, tasks)
-        for _ in tasks:
-            while True:
-                if stop.is_set():
-                    raise EvaluationInterrupted()
-                try:
-                    part = pending.next(timeout=0.2)
-                    break
-                except multiprocessing.TimeoutError:
-                    continue
-            yield part
-    except BaseException:
-        pool.terminate()  # abandon the rest (stop, Ctrl-C, a worker's error)
-        raise
-    else:
-        pool.close()
-    finally:
-        pool.join()
+    with tempfile.TemporaryDirectory(prefix="quadnav-eval-") as folder:
+        # The policy reaches the workers through a file, not as the pool's initargs: spawn
+        # writes a child's start-up data into a pipe whose reading end the parent holds until
+        # the write ends, so a child dying before it reads megabytes of weights (Ctrl-C
+        # reaching the process group as the pool starts) would block this process for ever.
+        # A file's name fits in the pipe at once.
+        policy_file = Path(folder) / "policy.pickle"
+        policy_file.write_bytes(pickle.dumps(policy))
+        pool = context.Pool(min(workers, len(tasks)), _init_worker, (settings, str(policy_file)))
+        try:
+            pending = pool.imap_unordered(_run_chunk, tasks)
+            for _ in tasks:
+                while True:
+                    if stop.is_set():
+                        raise EvaluationInterrupted()
+                    try:
+                        part = pending.next(timeout=0.2)
+                        break
+                    except multiprocessing.TimeoutError:
+                        continue
+                yield part
+        except BaseException:
+            pool.terminate()  # abandon the rest (stop, Ctrl-C, a worker's error)
+            raise
+        else:
+            pool.close()
+        finally:
+            pool.join()

@@ -4,6 +4,8 @@ checkpoints, clear failures."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 from dataclasses import replace
 
@@ -84,6 +86,40 @@ def test_a_set_stop_event_abandons_the_flights():
     stop.set()
     with pytest.raises(EvaluationInterrupted):
         run_flights(baseline("navigator"), FAST, 5, stop=stop, progress=False)
+
+
+WORKERS_THAT_DIE = """
+import multiprocessing, sys, threading
+from evaluator.policy import baseline
+from evaluator.protocol import EvaluationInterrupted, FlightSettings, run_flights
+multiprocessing.get_context("spawn").set_executable(sys.argv[1])
+stop = threading.Event()
+threading.Timer(2.0, stop.set).start()
+try:
+    run_flights(baseline("untrained"), FlightSettings(camera="fast"), 4, 2, stop=stop,
+                progress=False)
+except EvaluationInterrupted:
+    print("stopped")
+"""
+
+
+def test_workers_that_die_before_starting_leave_the_evaluation_stoppable(tmp_path):
+    """Ctrl-C reaches a pool's workers too, and may end them before they have read their
+    start-up data; the parent must still answer its stop (it once blocked for ever writing
+    the weights into a dead child's pipe)."""
+    python = tmp_path / "python"  # the interpreter, but a pool worker exits at once
+    python.write_text(f'#!/bin/sh\ncase "$*" in *--multiprocessing-fork*) exit 1;; esac\n'
+                      f'exec {sys.executable} "$@"\n')
+    python.chmod(0o755)
+    child = subprocess.Popen([sys.executable, "-c", WORKERS_THAT_DIE, str(python)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = child.communicate(timeout=60)
+    finally:
+        child.kill()
+        child.wait()
+    assert child.returncode == 0, err
+    assert out.strip() == "stopped"
 
 
 def test_navigator_baseline_collides_on_the_test_split():
