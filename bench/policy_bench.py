@@ -31,7 +31,7 @@ from common.runtime import free_port, stop_processes
 from common.sim.env import QuadNavEnv
 from common.transport.zenoh_transport import ZenohTransport, make_zenoh_config
 
-SHIPPED = Path(__file__).resolve().parents[1] / "pretrained" / "improved-300.pt"
+SHIPPED = Path(__file__).resolve().parents[1] / "pretrained" / "taught-300.pt"
 BLOCKS = 10
 WARMUP = 30
 

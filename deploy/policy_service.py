@@ -1,6 +1,6 @@
 """`quadnav serve`: a trained policy answering over Zenoh, for flight stacks outside this code.
 
-    quadnav serve --ckpt pretrained/improved-300.pt [--onnx] [--listen tcp/0.0.0.0:7447]
+    quadnav serve --ckpt pretrained/taught-300.pt [--onnx] [--listen tcp/0.0.0.0:7447]
 
 The service declares two queryables under the namespace (the wire format's policy kinds):
 

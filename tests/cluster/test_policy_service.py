@@ -25,7 +25,7 @@ from evaluator.metrics import METRIC_KEYS
 
 pytestmark = pytest.mark.slow
 
-SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-300.pt"
+SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "taught-300.pt"
 
 
 class Service:

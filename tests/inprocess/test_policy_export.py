@@ -23,7 +23,7 @@ from learner.checkpoint import main as checkpoint_tool
 from learner.ledger import Ledger
 from learner.trainer import Trainer
 
-SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-300.pt"
+SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "taught-300.pt"
 """A trained network: its greedy actions differ from one observation to the next."""
 TOLERANCE = {"rtol": 1e-4, "atol": 1e-5}
 """How close ONNX Runtime's Q-values are to PyTorch's (float32, different kernels)."""

@@ -1,29 +1,35 @@
 """The shipped checkpoint: it loads, keeps its training settings, and still flies.
 
-It is `improved`'s median seed of five at 300 flights (the preset with its wide camera),
-chosen by the rule of docs/results.md. docs/results.md has its full 1,000-flight evaluation
-(8.3 % collisions, 86.1 % successes); here its first 100 test flights, the same flights (10 %
-and 87 % when it was shipped), as a regression guard with room for the sampling error of 100
-flights (about 3 points for either rate).
+It is the `taught` preset's median seed of ten at 300 flights (`improved` with the planner
+teaching in training; it flies from its frames alone), chosen by the rule of docs/results.md.
+docs/results.md has its full 1,000-flight evaluation (7.1 % collisions, 92.9 % successes);
+here its first 100 test flights, the same flights (7 % and 93 % when it was shipped), as a
+regression guard with room for the sampling error of 100 flights (about 3 points for either
+rate).
 """
-
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+import torch
 
+from common.config import TrainConfig, load_config
+from common.protocol.checkpoint import load_policy
 from evaluator.metrics import compute_metrics
 from evaluator.policy import from_checkpoint
 from evaluator.protocol import FlightSettings, run_flights
 
-SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "improved-300.pt"
+SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "taught-300.pt"
 
 
-def test_the_shipped_checkpoint_is_the_improved_preset_at_300_flights():
+def test_the_shipped_checkpoint_is_the_taught_preset_at_300_flights():
     policy = from_checkpoint(SHIPPED)
     assert policy.flights_trained == 300 and policy.navigator_climb == 0.0
     assert (policy.camera, policy.max_steps) == ("wide", 150)
+    assert not load_policy(SHIPPED).flight_state  # its frames alone: the ONNX file's one input
+    trained = TrainConfig.from_dict(torch.load(SHIPPED, weights_only=False)["config"])
+    assert trained == load_config("taught")
     assert SHIPPED.stat().st_size < 5_000_000
 
 
@@ -32,5 +38,5 @@ def test_the_shipped_checkpoint_avoids_obstacles_on_unseen_places():
     policy = from_checkpoint(SHIPPED)
     settings = FlightSettings(split="test", camera=policy.camera, max_steps=policy.max_steps)
     metrics = compute_metrics(run_flights(policy, settings, 100, workers=2, progress=False))
-    assert metrics["collision_rate"] <= 0.15
-    assert metrics["success_rate"] >= 0.80
+    assert metrics["collision_rate"] <= 0.12
+    assert metrics["success_rate"] >= 0.88

@@ -176,7 +176,7 @@ def test_a_finished_runs_last_checkpoint_is_that_of_its_flights(tmp_path):
     assert last["flights"] == 2 and last["counters"]["flights"] == 3
 
 
-@pytest.mark.parametrize("preset", ["paper", "improved", "quickstart", "smoke"])
+@pytest.mark.parametrize("preset", ["paper", "improved", "taught", "quickstart", "smoke"])
 def test_presets_load(preset):
     cfg = load_config(preset)
     if preset in ("paper", "smoke"):  # the paper's exploration (§III-C)
@@ -184,8 +184,10 @@ def test_presets_load(preset):
     if preset == "paper":
         assert (cfg.update_every, cfg.target_every, cfg.flights) == (50, 500, 500)
         assert not (cfg.double_dqn or cfg.huber or cfg.pace_actors) and cfg.n_step == 1
-    if preset in ("improved", "quickstart"):  # docs/results.md: what made it learn
+    if preset in ("improved", "taught", "quickstart"):  # docs/results.md: what made it learn
         assert (cfg.update_every, cfg.n_step, cfg.pace_actors) == (2, 3, True)
+    if preset in ("taught", "quickstart"):  # the planner teaches (docs/results.md)
+        assert (cfg.demo_steps, cfg.demo_fraction, cfg.demo_loss) == (3000, 0.5, 1.0)
 
 
 def test_policy_snapshots_fall_between_the_checkpoints(tmp_path):

@@ -7,11 +7,24 @@ import pytest
 from common import config
 from common.config import load_config
 
+DEMO_PRETRAIN = config.PRESET_DIR.parents[1] / "docs" / "ablations" / "demo-pretrain.toml"
 
-def test_quickstart_is_improved_for_200_flights():
-    quick, improved = load_config("quickstart"), load_config("improved")
+
+def test_quickstart_is_taught_for_200_flights():
+    quick, taught = load_config("quickstart"), load_config("taught")
     assert (quick.flights, quick.checkpoint_every) == (200, 100)
-    assert {**quick.to_dict(), "flights": improved.flights} == improved.to_dict()
+    assert {**quick.to_dict(), "flights": taught.flights,
+            "checkpoint_every": taught.checkpoint_every} == taught.to_dict()
+
+
+def test_taught_is_improved_with_the_planner_teaching_as_its_runs_were():
+    """The `taught` preset's figures are `demo-pretrain`'s ten runs (docs/results.md): it must
+    stay the configuration they trained with."""
+    taught = load_config("taught")
+    runs = load_config("improved", DEMO_PRETRAIN)
+    assert taught == runs
+    assert (taught.flights, taught.demo_steps, taught.demo_fraction, taught.demo_loss) == \
+        (300, 3000, 0.5, 1.0)
 
 
 def test_extends_chains_and_a_loop_is_an_error(tmp_path, monkeypatch):
