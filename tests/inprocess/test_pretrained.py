@@ -12,10 +12,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import torch
 
-from common.config import TrainConfig, load_config
-from common.protocol.checkpoint import load_policy
+from common.config import load_config
+from common.protocol.checkpoint import load_checkpoint, load_policy
 from evaluator.metrics import compute_metrics
 from evaluator.policy import from_checkpoint
 from evaluator.protocol import FlightSettings, run_flights
@@ -28,8 +27,7 @@ def test_the_shipped_checkpoint_is_the_taught_preset_at_300_flights():
     assert policy.flights_trained == 300 and policy.navigator_climb == 0.0
     assert (policy.camera, policy.max_steps) == ("wide", 150)
     assert not load_policy(SHIPPED).flight_state  # its frames alone: the ONNX file's one input
-    trained = TrainConfig.from_dict(torch.load(SHIPPED, weights_only=False)["config"])
-    assert trained == load_config("taught")
+    assert load_checkpoint(SHIPPED)["config"] == load_config("taught").to_dict()
     assert SHIPPED.stat().st_size < 5_000_000
 
 
