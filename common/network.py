@@ -325,10 +325,9 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def greedy_actions(model: nn.Module, obs: np.ndarray,
-                   state: np.ndarray | None = None) -> np.ndarray:
-    """argmax_a Q(obs, a) for uint8 stacks (B, 4, 80, 80) (and flight states (B, 3), for a
-    network that takes them) -> int64 (B,) (paper §III-C)."""
+def q_values(model: nn.Module, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
+    """Q(obs, ·) for uint8 stacks (B, 4, 80, 80) (and flight states (B, 3), for a network that
+    takes them) -> float32 (B, NUM_ACTIONS)."""
     if obs.dtype != np.uint8 or obs.ndim != 4:
         raise ValueError(f"obs must be uint8 (B, 4, 80, 80), got {obs.dtype} {obs.shape}")
     if not obs.flags.writeable:  # torch.from_numpy warns on read-only arrays
@@ -337,8 +336,13 @@ def greedy_actions(model: nn.Module, obs: np.ndarray,
     with torch.inference_mode():
         flight = None if state is None else torch.as_tensor(
             np.asarray(state, np.float32), device=device)
-        q = model(torch.from_numpy(obs).to(device), flight)
-        return q.argmax(dim=1).cpu().numpy().astype(np.int64)
+        return model(torch.from_numpy(obs).to(device), flight).float().cpu().numpy()
+
+
+def greedy_actions(model: nn.Module, obs: np.ndarray,
+                   state: np.ndarray | None = None) -> np.ndarray:
+    """argmax_a Q(obs, a) (`q_values`) -> int64 (B,) (paper §III-C); ties go to the first."""
+    return q_values(model, obs, state).argmax(axis=1).astype(np.int64)
 
 
 def export_onnx(model: QNetwork | QEnsemble, path: str | Path) -> Path:

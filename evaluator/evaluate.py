@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from evaluator import report
+from evaluator import report, trace
 from evaluator.metrics import Evaluation, short_name
 from evaluator.policy import Policy
 from evaluator.protocol import FlightSettings, run_flights
@@ -48,6 +48,9 @@ class EvalOptions:
     """Show a tqdm progress bar over flights."""
     device: str = "cpu"
     """Where the network computes its actions ("cpu", "cuda")."""
+    trace: bool = False
+    """Also write every step of every flight to OUT/traces/<checkpoint>.jsonl
+    (`evaluator.trace`)."""
 
     def settings_for(self, policy: Policy) -> FlightSettings:
         # The navigator baseline has no network to be ε-greedy with: it always goes forward.
@@ -57,7 +60,7 @@ class EvalOptions:
                               max_steps=self.max_steps or policy.max_steps,
                               epsilon=epsilon, seed=self.seed, device=self.device,
                               depth_noise=self.depth_noise, dropout=self.dropout,
-                              navigator_climb=policy.navigator_climb)
+                              navigator_climb=policy.navigator_climb, trace=self.trace)
 
 
 def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,
@@ -80,6 +83,10 @@ def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,
                                         elapsed_s=time.monotonic() - start)
     evaluations = report.merge(report.load_evaluations(out_dir), evaluation)
     report.write_report(out_dir, evaluations)
+    if options.trace:
+        written = trace.write(Path(out_dir) / "traces" / trace.file_name(label), results)
+        log.info("%s: every step of the flights in %s (python -m evaluator.trace %s)", label,
+                 written, written)
     e = evaluation
     log.info("%s: %d flights, collision %.1f %%, success %.1f %%, reward/step %+.3f ± %.3f "
              "(%.2f flights/s)", label, e.flights, 100 * e.collision_rate,

@@ -97,6 +97,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--dropout", type=float, default=0.0, metavar="P",
                         help="chance a pixel has no return and reads far (default 0)")
     parser.add_argument("--out", type=Path, metavar="DIR", help="where the report goes")
+    parser.add_argument("--trace", action="store_true",
+                        help="also record every step of every flight (position, heading, "
+                             "action, Q-values, clearance) in OUT/traces/CHECKPOINT.jsonl; "
+                             "python -m evaluator.trace FILE summarises the collisions")
     parser.add_argument("--poll-interval", type=float, default=5.0, metavar="S",
                         help="--follow: list the run directory every S seconds (default 5)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -198,7 +202,8 @@ def main(argv: list[str] | None = None) -> None:
                               scene=args.scene, seed=args.seed, epsilon=args.epsilon,
                               camera=args.camera, max_steps=args.max_steps,
                               depth_noise=args.depth_noise, dropout=args.dropout,
-                              progress=not args.no_progress, device=device)
+                              progress=not args.no_progress, device=device,
+                              trace=args.trace)
         out = args.out or default_out(args)
         stop = cli.stop_on_signals()
         if args.follow:

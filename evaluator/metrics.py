@@ -52,6 +52,8 @@ class FlightResult:
     known."""
     height_above_goal_m: float = 0.0
     """Where the flight ended: its height minus the goal's."""
+    trace: dict[str, Any] | None = field(default=None, compare=False, repr=False)
+    """Every step of the flight when it was flown with a trace (`evaluator.trace`)."""
 
     def __post_init__(self) -> None:
         if self.outcome not in OUTCOMES:

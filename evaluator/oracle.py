@@ -141,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * m['success_rate']:.1f} %, timeout {100 * m['timeout_rate']:.1f} %"
               + (f"; collisions by what was hit: {hits}" if hits else ""))
         record = {"mode": "fly", "radius_m": radius, "expansions": budget, **m, **why,
-                  "flights": [asdict(r) for r in results]}
+                  "flights": [{k: v for k, v in asdict(r).items() if k != "trace"}
+                             for r in results]}
     else:
         radius = RADIUS if args.radius is None else args.radius
         budget = args.expansions or 20_000

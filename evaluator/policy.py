@@ -30,8 +30,8 @@ from torch import nn
 from common.network import (
     QNetwork,
     flying,
-    greedy_actions,
     named_arrays,
+    q_values,
 )
 from common.protocol import routes
 from common.protocol.checkpoint import PolicyCheckpoint, combine, load_policy
@@ -109,10 +109,13 @@ class NetworkPilot:
 
     model: nn.Module
     """A `QNetwork` or a `QEnsemble`."""
+    last_q_values: np.ndarray | None = None
+    """The Q-values the last action was chosen from (`evaluator --trace` records them)."""
 
     def act(self, obs: np.ndarray, navigator_turn_deg: float, flight_state: np.ndarray,
             new_flight: bool) -> int:
-        return int(greedy_actions(self.model, obs[None], flight_state[None])[0])
+        self.last_q_values = q_values(self.model, obs[None], flight_state[None])[0]
+        return int(self.last_q_values.argmax())
 
     def close(self) -> None:
         pass

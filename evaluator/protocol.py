@@ -42,6 +42,7 @@ from common.sim.navigator import navigator_turn_deg
 from common.spec import DEFAULT_CAMERA, MAX_STEPS, NUM_ACTIONS
 from evaluator.metrics import FlightResult
 from evaluator.policy import Pilot, Policy
+from evaluator.trace import FlightTrace
 
 if TYPE_CHECKING:  # pybullet prints a banner on stderr when imported: only workers import it,
     from common.sim.env import QuadNavEnv  # so a bad checkpoint's error stays one line
@@ -79,6 +80,8 @@ class FlightSettings:
     navigator_climb: float = 0.0
     """The navigator's climb towards the goal's altitude, m/s at most (`QuadNavEnv`'s); the
     evaluator takes the policy's training one."""
+    trace: bool = False
+    """Record every step of every flight (`evaluator.trace`); changes nothing that is flown."""
 
 
 def flight_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
@@ -92,20 +95,26 @@ def fly(env: QuadNavEnv, pilot: Pilot, settings: FlightSettings, index: int) -> 
     the same), until goal, collision or step limit."""
     env_seed, rng = flight_seeds(settings.seed, index)
     obs, info = env.reset(seed=env_seed)
+    trace = FlightTrace(env.scene, info) if settings.trace else None
     total, steps = 0.0, 0
     while True:
         turn = navigator_turn_deg(info["position"], math.radians(info["yaw_deg"]), env.scene.goal)
         action = pilot.act(obs, turn, info["flight_state"], new_flight=steps == 0)
         if settings.epsilon > 0 and rng.random() < settings.epsilon:
             action = int(rng.integers(NUM_ACTIONS))
+        if trace is not None:
+            trace.decided(info, turn, action, getattr(pilot, "last_q_values", None))
         obs, reward, terminated, truncated, info = env.step(action)
+        if trace is not None:
+            trace.stepped(info, reward, env.clearance())
         total, steps = total + reward, steps + 1
         if terminated or truncated:
             break
     outcome = "collision" if info["collided"] else "goal" if info["reached_goal"] else "timeout"
     return FlightResult(index=index, outcome=outcome, steps=steps, total_reward=total,
                         hit=info["hit"],
-                        height_above_goal_m=float(info["position"][2] - env.scene.goal[2]))
+                        height_above_goal_m=float(info["position"][2] - env.scene.goal[2]),
+                        trace=None if trace is None else trace.record())
 
 
 class _Worker:
