@@ -16,7 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from common.spec import (
+    CAMERAS,
     DEFAULT_CAMERA,
+    FRAME_SHAPE,
     MAX_STEPS,
     check_camera,
     check_clearance,
@@ -111,6 +113,10 @@ class TrainConfig:
     augment_shift: int = 0
     """DrQ random shift of the learner's batches, in pixels (`learner.augment`; DrQ: 4 for
     84x84 frames); 0 (the paper) trains on the frames as they are."""
+    augment_mirror: bool = False
+    """Mirror half of each learner batch left to right (`learner.augment.random_mirror`):
+    frames flipped, the action's and the planner's turn to the other side. False (the paper)
+    trains on the transitions as flown. Our choice."""
 
     # --- exploration (paper §III-C)
     eps_start: float = 0.1
@@ -222,6 +228,10 @@ class TrainConfig:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         check_camera(self.camera)
+        if self.augment_mirror and CAMERAS[self.camera].image_px != FRAME_SHAPE:
+            direct = ", ".join(m for m, c in CAMERAS.items() if c.image_px == FRAME_SHAPE)
+            raise ValueError(f"augment_mirror needs a camera that renders the frame directly "
+                             f"({direct}), not {self.camera!r}")
         check_sensor(self.depth_noise, self.dropout)
         check_navigator_climb(self.navigator_climb)
         check_clearance(self.clearance_penalty, self.clearance_margin)

@@ -86,6 +86,8 @@ ACTIONS: tuple[Action, ...] = tuple(
 ) + (Action(Altitude.LEVEL, 0.0),)
 NUM_ACTIONS = len(ACTIONS)
 """13: altitude {up, level, down} x turn {left 15°, left 5°, right 5°, right 15°}, + forward."""
+MIRRORED = tuple(ACTIONS.index(Action(a.altitude, -a.turn_deg)) for a in ACTIONS)
+"""`MIRRORED[a]`: action `a` in the street mirrored left to right (the turn's side swapped)."""
 FORWARD = NUM_ACTIONS - 1
 """The 13th action: go forward, level, no DQN turn. Always taking it = the navigator alone."""
 NO_ACTION = 255

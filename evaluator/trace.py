@@ -244,7 +244,7 @@ def plot(flights: Sequence[dict[str, Any]], path: str | Path, *, limit: int = 12
         ax.set_aspect("equal")
         half = scene["street_width"] / 2
         ax.set_xlim(min(p[:, 0].min(), 0) - 2, scene["goal"][0] + 3)
-        ax.set_ylim(-half, half)
+        ax.set_ylim(-half - 1, half + 1)  # the street and the houses' fronts
         ax.tick_params(labelsize=7)
     fig.suptitle("collided flights from above: the path (blue), the last decisions' turns "
                  "(green left, red right, black straight), the collision (x), the goal (star)",

@@ -44,7 +44,7 @@ import torch
 
 from common.config import TrainConfig
 from common.network import PRECISIONS, QNetwork, initialise, named_arrays, shrink_perturb
-from learner.augment import random_shift
+from learner.augment import random_mirror, random_shift
 from learner.losses import NextQ, next_q_values, train_step
 from learner.replay import Batch, TorchBatch
 
@@ -187,6 +187,8 @@ class Trainer:
         """The next batch, augmented and on the device; drawn ahead with forwards alongside,
         also the target network's Q-values of its s' and the target's version they are of."""
         drawn = batch = sample()
+        if self.cfg.augment_mirror:  # before the shift: a mirrored stack is shifted like any
+            batch = random_mirror(batch, self._rng)
         if self.cfg.augment_shift:  # DrQ: obs and next_obs shifted apart
             batch = batch._replace(
                 obs=random_shift(batch.obs, self.cfg.augment_shift, self._rng),

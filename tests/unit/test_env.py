@@ -241,6 +241,33 @@ def test_the_wide_camera_sees_a_column_the_90_degree_one_does_not(make_env):
 
 
 
+def test_a_street_mirrored_left_to_right_is_seen_in_frames_flipped_left_to_right(make_env):
+    """What the learner's mirror augmentation (`learner.augment.random_mirror`) relies on: the
+    frames of a layout and of its mirror image (y -> -y) are each other's mirror
+    (`mirror_columns`: flipped, one column over), step for step, when the drone turns the other
+    way in the mirror (`common.spec.MIRRORED`): exactly at the start, and to within the
+    physics' own asymmetry (under 0.3 % of the pixels) after four steps."""
+    from common.spec import MIRRORED
+    from learner.augment import mirror_columns
+
+    layout = [Obstacle("column", (6.0, 1.2), radius=0.4), Obstacle("cube", (9.0, -2.5), size=1.5),
+              Obstacle("wall", (14.0, 2.0), length=5.0, height=3.0, thickness=0.3, yaw_deg=30.0)]
+    mirror = [Obstacle(o.kind, (o.center[0], -o.center[1]), size=o.size, radius=o.radius,
+                       length=o.length, height=o.height, thickness=o.thickness,
+                       yaw_deg=-o.yaw_deg) for o in layout]
+    for camera in ("wide", "fast"):
+        envs = [make_env(scene=open_street(goal=(30.0, y, 2.0), obstacles=obs), camera=camera)
+                for y, obs in ((3.0, layout), (-3.0, mirror))]
+        frames = [env.reset(seed=0)[0] for env in envs]
+        columns = mirror_columns(frames[0].shape[-1])
+        assert np.array_equal(frames[0][..., 1:], frames[1][..., columns][..., 1:])
+        assert not np.array_equal(frames[0], frames[1])  # the layout is not its own mirror
+        assert not np.array_equal(frames[0], frames[1][..., ::-1])  # nor a plain flip's
+        for action in (4, 4, 1, 12):  # left 15° twice, up-left 5°, forward: right in the mirror
+            frames = [envs[0].step(action)[0], envs[1].step(MIRRORED[action])[0]]
+        assert (frames[0][..., 1:] != frames[1][..., columns][..., 1:]).mean() < 0.003
+
+
 def test_the_min_reduced_wide_camera_does_not_miss_a_thin_column(make_env):
     """A column of 0.1 m radius 10 m ahead, moved across one frame pixel (1.5°, 0.26 m there)
     in 12 steps: the wide camera samples each pixel's centre and misses it in some of these
