@@ -109,9 +109,13 @@ def load(path: str | Path) -> list[dict[str, Any]]:
         for n, line in enumerate(f, 1):
             try:
                 flight = json.loads(line)
-                if not {"index", "outcome", "scene", "position", "action"} <= flight.keys():
+                if not (isinstance(flight, dict) and {"index", "outcome", "scene", "position",
+                                                       "action"} <= flight.keys()):
                     raise ValueError("not a flight's trace")
-            except (json.JSONDecodeError, ValueError, AttributeError) as e:
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path}:{n}: not a line of a trace (JSON Lines, evaluator "
+                                 f"--trace): {e.msg}") from None
+            except ValueError as e:
                 raise ValueError(f"{path}:{n}: {e}") from None
             flights.append(flight)
     return flights
