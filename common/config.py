@@ -70,6 +70,12 @@ class TrainConfig:
     2018, `learner.losses.margin_loss`), this many times it added to the TD loss:
     max_a [Q(s, a) + 0.8 (a != a_E)] - Q(s, a_E), a_E the planner's action, so that the
     planner's action stands 0.8 above every other; 0 adds none. Our choice."""
+    advantage_learning: float = 0.0
+    """With alpha > 0, advantage learning's targets (Bellemare et al. 2016;
+    `learner.losses.advantage_learning_targets`): y - alpha (max_b Q_target(s, b) -
+    Q_target(s, a)), which widens the gap between the best action's value and the others' by
+    1 / (1 - alpha) (alpha = 0.9 in that paper) so that small errors of the network flip its
+    choice less often. 0 (the paper): the Bellman targets. Our choice."""
     n_step: int = 1
     """n-step returns. 1 in the paper."""
     grad_clip: float = 0.0
@@ -218,6 +224,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:
             raise ValueError("need per_alpha >= 0 and 0 <= per_beta <= 1")
+        if not 0.0 <= self.advantage_learning < 1.0:
+            raise ValueError(f"advantage_learning must be in [0, 1), got "
+                             f"{self.advantage_learning}")
         for name in ("target_tau", "policy_ema"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")

@@ -5,7 +5,8 @@ or y = R at a terminal state. Options of the `improved` preset (docs/design.md Â
 DQN targets (van Hasselt et al. 2016), the Huber loss, n-step returns (the discount is then
 gamma^k per sample, k the steps actually summed, so the replay computes it and the loss just
 uses it). DQfD's large-margin loss (Hester et al. 2018) on the transitions that carry an
-expert's action (demonstrations and labelled steps).
+expert's action (demonstrations and labelled steps). Advantage learning's targets (Bellemare et
+al. 2016), which widen the gap between the best action's value and the others'.
 """
 
 from __future__ import annotations
@@ -82,6 +83,22 @@ def td_loss(
     return (per_sample * weights.to(per_sample.dtype)).mean()
 
 
+def advantage_learning_targets(targets: torch.Tensor, q_target_s: torch.Tensor,
+                               actions: torch.Tensor, alpha: float) -> torch.Tensor:
+    """Advantage learning's targets (Baird 1999; Bellemare et al. 2016, "Increasing the action
+    gap"): y - alpha * (max_b Q_target(s, b) - Q_target(s, a)). The taken action's target is
+    lowered by `alpha` times how far it stands below the best one, so the values of actions
+    that are not the best move apart from it (the action gap grows by 1 / (1 - alpha)), while
+    the best action's target is the Bellman one: the greedy policy's values stay what they
+    were, and its choice is harder for small errors of the network to flip."""
+    if q_target_s.shape[0] != targets.shape[0] or actions.shape != targets.shape:
+        raise ValueError(f"q_target_s (B, A), actions (B,) and targets (B,) expected, got "
+                         f"{tuple(q_target_s.shape)}, {tuple(actions.shape)}, "
+                         f"{tuple(targets.shape)}")
+    taken = q_target_s.gather(1, actions.long().unsqueeze(1)).squeeze(1)
+    return targets - alpha * (q_target_s.max(dim=1).values - taken)
+
+
 DEMO_MARGIN = 0.8
 """DQfD's margin: how far above every other action the demonstrator's should stand."""
 
@@ -126,8 +143,10 @@ def train_step(
 ) -> dict[str, Any]:
     """One mini-batch update of `online` (paper Â§III-F); `target` is only read.
 
-    Uses `cfg.double_dqn`, `cfg.huber`, `cfg.grad_clip` (> 0: clip the gradient norm) and
-    `cfg.demo_loss` (> 0: add `margin_loss` on the batch's transitions with an expert action).
+    Uses `cfg.double_dqn`, `cfg.huber`, `cfg.grad_clip` (> 0: clip the gradient norm),
+    `cfg.demo_loss` (> 0: add `margin_loss` on the batch's transitions with an expert action)
+    and `cfg.advantage_learning` (> 0: `advantage_learning_targets`, one more forward pass of
+    the target network, on s).
     gamma and n_step are already in the batch (`discounts`), set by the replay buffer.
     Returns `loss`, `q_mean` (mean Q(s, a) of the taken actions, as CleanRL logs) and
     `grad_norm` (before clipping); for a prioritized batch (with `weights`) also `td_errors`,
@@ -154,6 +173,10 @@ def train_step(
         next_q_target, next_q_online = next_q()
     targets = td_targets(batch.rewards, batch.discounts, batch.dones, next_q_target,
                          next_q_online)
+    if cfg.advantage_learning > 0:
+        targets = advantage_learning_targets(
+            targets, next_q_values(target, batch.obs, batch.obs_state), batch.actions,
+            cfg.advantage_learning)
     loss = td_loss(q_values, batch.actions, targets, huber=cfg.huber, weights=batch.weights)
     if cfg.demo_loss > 0 and batch.experts is not None:
         loss = loss + cfg.demo_loss * margin_loss(q_values, batch.experts)

@@ -10,7 +10,13 @@ import torch
 
 from common.config import TrainConfig
 from common.network import QNetwork
-from learner.losses import margin_loss, td_loss, td_targets, train_step
+from learner.losses import (
+    advantage_learning_targets,
+    margin_loss,
+    td_loss,
+    td_targets,
+    train_step,
+)
 from learner.replay import Batch
 
 # Two samples, three actions.
@@ -73,6 +79,38 @@ def test_shape_mismatch_is_rejected() -> None:
         td_targets(REWARDS, DISCOUNTS[:1], NOT_DONE, NEXT_Q_TARGET)
     with pytest.raises(ValueError):
         td_loss(Q, ACTIONS, torch.zeros(3))
+
+
+def test_advantage_learning_lowers_the_targets_of_actions_below_the_best() -> None:
+    y = td_targets(REWARDS, DISCOUNTS, NOT_DONE, NEXT_Q_TARGET)  # [2.8, 1.7]
+    q_target_s = torch.tensor([[1.0, 2.0, 3.0], [4.0, 6.0, 5.0]])
+    # sample 0 took action 2, the best: unchanged; sample 1 took action 0, 2 below the best
+    # (6): its target falls by 0.9 * 2 = 1.8
+    al = advantage_learning_targets(y, q_target_s, ACTIONS, alpha=0.9)
+    torch.testing.assert_close(al, torch.tensor([2.8, 1.7 - 1.8]))
+    torch.testing.assert_close(advantage_learning_targets(y, q_target_s, ACTIONS, 0.0), y)
+    with pytest.raises(ValueError, match="advantage_learning"):
+        TrainConfig(advantage_learning=1.0)
+
+
+def test_advantage_learning_widens_the_action_gap_of_a_trained_network() -> None:
+    """One state, two actions whose rewards differ by 0.1, ending the episode: the Bellman
+    targets are the rewards, a gap of 0.1; with alpha = 0.5 the worse action's fixed point is
+    its reward less half its gap to the best, a gap of 0.1 / (1 - 0.5) = 0.2."""
+    torch.manual_seed(0)
+    net = QNetwork(num_actions=2)
+    cfg = TrainConfig(advantage_learning=0.5, lr=1e-3, target_every=1)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    obs = np.zeros((2, 4, 80, 80), np.uint8)
+    batch = Batch(obs=obs, actions=np.array([0, 1]), rewards=np.array([1.0, 1.1], np.float32),
+                  next_obs=obs, dones=np.ones(2, np.float32),
+                  discounts=np.full(2, 0.99, np.float32))
+    for _ in range(600):
+        train_step(net, copy.deepcopy(net), optimizer, batch, cfg)
+    with torch.no_grad():
+        q = net(torch.from_numpy(obs[:1]), None)[0]
+    assert float(q[1]) == pytest.approx(1.1, abs=0.01)
+    assert float(q[1] - q[0]) == pytest.approx(0.2, abs=0.02)
 
 
 def test_margin_loss_is_dqfds_on_the_expert_actions_alone() -> None:
