@@ -34,6 +34,10 @@ them with their mean and 95 % bootstrap band over the seeds (`evaluator.compare`
 OUT/compare_collision.png and OUT/compare_reward_per_step.png, and each seed's final
 checkpoint as a dot (OUT/compare_runs.png).
 
+`kill -USR1 PID` (the sweep's own process) asks it to stop after the seed it is on: that seed
+is trained and tested, no other starts, and the summary covers the seeds done; the same
+command goes on with the next. Ctrl-C stops at once (the seed under way is taken up again).
+
 Writes OUT/sweep.json and OUT/sweep.md: each seed's training time and rates, and over the
 seeds each rate's mean with its 95 % bootstrap interval and its interquartile mean
 (`evaluator.intervals`). The median seed, by collision rate on the first split, is named:
@@ -45,8 +49,10 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -405,12 +411,17 @@ def summary_name(spec: SweepSpec) -> str:
     return "sweep" if spec.ensemble == 1 else f"sweep-ensemble{spec.ensemble}"
 
 
-def run_sweep(spec: SweepSpec) -> dict[str, Any]:
-    """Train and test every seed (what is not done yet), then write the summary."""
+def run_sweep(spec: SweepSpec, stop_after_seed: threading.Event | None = None) -> dict[str, Any]:
+    """Train and test every seed (what is not done yet), then write the summary. Once
+    `stop_after_seed` is set, no further seed starts: the summary covers the seeds done."""
     spec.out.mkdir(parents=True, exist_ok=True)
     records, evaluations = [], {split: [] for split in spec.splits}
     curves: list[list[Evaluation]] = []
     for n, seed in enumerate(spec.seeds, 1):
+        if stop_after_seed is not None and stop_after_seed.is_set() and records:
+            print(f"sweep: stopped as asked after {len(records)} of {len(spec.seeds)} seeds; "
+                  f"the same command goes on with seed {seed}", flush=True)
+            break
         print(f"sweep: seed {seed} ({n}/{len(spec.seeds)})", flush=True)
         record = train(spec, seed)
         chosen, validated = select(spec, seed, record)
@@ -456,8 +467,16 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"quadnav sweep: error: {e}", file=sys.stderr)
         return 2
+    stop_after_seed = threading.Event()
+
+    def finish_this_seed(signum: int, frame: object) -> None:
+        stop_after_seed.set()
+        print("\nsweep: SIGUSR1: no further seed will start once this one is trained and "
+              "tested", flush=True)
+
+    signal.signal(signal.SIGUSR1, finish_this_seed)
     try:
-        summary = run_sweep(spec)
+        summary = run_sweep(spec, stop_after_seed)
     except (RuntimeError, subprocess.CalledProcessError) as e:
         print(f"quadnav sweep: error: {e}", file=sys.stderr)
         return 1

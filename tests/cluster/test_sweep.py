@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -172,3 +173,28 @@ def test_sweep_bad_input_is_one_line(tmp_path):
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 2 and text in done.stderr, done.stderr
         assert not (tmp_path / "s").exists()
+
+
+def test_sigusr1_lets_the_seed_under_way_finish_and_starts_no_other(tmp_path):
+    out = tmp_path / "sweep"
+    (tmp_path / "override.toml").write_text("flights = 6\ncheckpoint_every = 6\n")
+    proc = subprocess.Popen(
+        [str(Path(sys.executable).parent / "quadnav"), "sweep", "--preset", "smoke",
+         "--config", str(tmp_path / "override.toml"), "--flights", "4", "--workers", "1",
+         "--split", "test", "--seeds", "3", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert proc.stdout.readline().startswith("sweep: seed 0 (1/3)")
+        proc.send_signal(signal.SIGUSR1)  # while seed 0 trains
+        stdout, _ = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stdout[-3000:]
+    finally:
+        proc.kill()
+        for pid in processes_mentioning(str(out)):
+            os.kill(pid, 9)
+    assert "no further seed will start" in stdout
+    assert "stopped as asked after 1 of 3 seeds; the same command goes on with seed 1" in stdout
+    summary = json.loads((out / "sweep.json").read_text())
+    assert [s["seed"] for s in summary["seeds"]] == [0]  # trained and tested
+    assert summary["flights"] == 4 and "collision_rate" in summary["seeds"][0]["test"]
+    assert not (out / "seed-1").exists()
