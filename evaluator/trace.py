@@ -8,7 +8,8 @@ can be flown again with ``--scene``), and per step what the pilot saw and did:
 - ``position`` (x, y, z, m; one more than the steps: the start, then after each step),
 - ``yaw_deg`` (the heading at each decision), ``navigator_turn_deg`` (the navigator's turn then),
 - ``action`` (the index into `common.spec.ACTIONS`) and ``q_values`` (the network's Q-values it
-  was chosen from; absent for the navigator and for a policy service),
+  was chosen from, or, at a step where ``--epsilon`` drew a random action, those it was not;
+  absent for the navigator and for a policy service),
 - ``clearance_m`` (after the step, to the nearest solid, horizontally at the drone's height)
   and ``reward``.
 
