@@ -2,8 +2,8 @@
 
 `evaluator --ckpt CKPT --split test-hard --flights 60 --trace` writes, beside the report,
 ``traces/<checkpoint>.jsonl``: one JSON object per flight, in index order, with how it ended,
-its layout (a scene in the scene-file format, docs/scene-format.md, so that one flight's place
-can be flown again with ``--scene``), and per step what the pilot saw and did:
+its layout (a scene in the scene-file format, docs/scene-format.md) and its exact start, and per
+step what the pilot saw and did:
 
 - ``position`` (x, y, z, m; one more than the steps: the start, then after each step),
 - ``yaw_deg`` (the heading at each decision), ``navigator_turn_deg`` (the navigator's turn then),
@@ -22,7 +22,9 @@ prints, for every collision, its last steps: the actions, the net heading change
 nearest obstacle of the kind it hit stood (bearing from the heading, distance), and whether it
 *weaved*: the network's turn changed side at every one of those steps (left, right, left...),
 each taken back by the navigator, so that the drone flew on straight at what it hit. `--plot`
-draws the collided flights from above.
+draws the collided flights from above; `--scene-of 37 f37.json` writes flight 37's layout with
+its start fixed, which `evaluator --ckpt CKPT --scene f37.json --flights 1` flies again (with
+this checkpoint or another).
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ class FlightTrace:
 
     def __init__(self, scene: Any, info: dict[str, Any]) -> None:
         self.scene = json.loads(json.dumps(scene.to_dict()))  # lists, as read back from a file
+        self.start = [float(v) for v in info["position"]]  # unrounded: `flight_scene` flies it
         self.steps: dict[str, list[Any]] = {
             "position": [_rounded(info["position"])], "yaw_deg": [], "navigator_turn_deg": [],
             "action": [], "q_values": [], "clearance_m": [], "reward": []}
@@ -75,7 +78,7 @@ class FlightTrace:
 
     def record(self) -> dict[str, Any]:
         steps = {k: v for k, v in self.steps.items() if v or k != "q_values"}
-        return {"scene": self.scene, **steps}
+        return {"scene": self.scene, "start": self.start, **steps}
 
 
 def _rounded(values: Iterable[float]) -> list[float]:
@@ -120,6 +123,16 @@ def load(path: str | Path) -> list[dict[str, Any]]:
                 raise ValueError(f"{path}:{n}: {e}") from None
             flights.append(flight)
     return flights
+
+
+def flight_scene(flight: dict[str, Any]) -> dict[str, Any]:
+    """A traced flight's layout as a scene file's contents, its start fixed where the flight
+    began (`evaluator --scene FILE` flies that flight's place and start again)."""
+    scene = json.loads(json.dumps(flight["scene"]))
+    x, y, z = flight["start"]
+    scene["start"] = {**scene["start"], "x": x, "y_mean": y, "y_std": 0.0, "z": z}
+    scene["name"] = f"{scene.get('name') or 'scene'}, flight {flight['index']}"
+    return scene
 
 
 # --- what the collisions did
@@ -285,6 +298,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="draw the collided flights from above into this file")
     parser.add_argument("--limit", type=int, default=12, metavar="N",
                         help="collided flights to draw at most (default 12)")
+    parser.add_argument("--scene-of", nargs=2, metavar=("FLIGHT", "FILE"),
+                        help="write that flight's layout, its start fixed, to this scene file "
+                             "(evaluator --scene FILE --flights 1 flies it again)")
     args = parser.parse_args(argv)
     if args.last < 2 or args.limit < 1:
         parser.error("--last must be >= 2 and --limit >= 1")
@@ -294,6 +310,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"python -m evaluator.trace: {e}", file=sys.stderr)
         return 2
     print(summary(flights, args.last))
+    if args.scene_of:
+        index, path = args.scene_of
+        chosen = [f for f in flights if str(f["index"]) == index]
+        if not chosen:
+            print(f"python -m evaluator.trace: no flight {index} in {args.trace}",
+                  file=sys.stderr)
+            return 2
+        Path(path).write_text(json.dumps(flight_scene(chosen[0]), indent=1) + "\n")
+        print(f"wrote flight {index}'s layout and start to {path}")
     if args.plot:
         try:
             print(f"drew {plot(flights, args.plot, limit=args.limit, last=args.last)}")

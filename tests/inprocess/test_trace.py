@@ -93,3 +93,17 @@ def test_evaluator_trace_writes_one_file_per_checkpoint_and_the_summary_command_
     (tmp_path / "bad.jsonl").write_text('{"index": 0}\n')
     assert trace.main([str(tmp_path / "bad.jsonl")]) == 2
     assert "bad.jsonl:1: not a flight's trace" in capsys.readouterr().err
+
+
+def test_a_traced_flight_flies_again_from_its_scene_file(traced, tmp_path):
+    policy = baseline("untrained", seed=0)
+    for r in [next(r for r in traced[1] if r.outcome == o) for o in ("collision", "goal")]:
+        path = tmp_path / f"flight-{r.index}.json"
+        assert trace.main([str(trace.write(tmp_path / "t.jsonl", traced[1])), "--scene-of",
+                           str(r.index), str(path)]) == 0
+        settings = FlightSettings(**{**SETTINGS.__dict__, "scene": str(path), "trace": True})
+        [again] = run_flights(policy, settings, 1, progress=False)
+        assert (again.outcome, again.hit, again.steps) == (r.outcome, r.hit, r.steps)
+        assert again.trace["action"] == r.trace["action"]
+        assert again.trace["position"] == r.trace["position"]
+    assert trace.main([str(tmp_path / "t.jsonl"), "--scene-of", "99", str(path)]) == 2
