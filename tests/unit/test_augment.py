@@ -36,12 +36,9 @@ def test_each_stack_is_shifted_whole_by_at_most_pad_with_edges_repeated() -> Non
     assert random_shift(stacks, 0, rng) is stacks
 
 
-def test_the_trainer_shifts_obs_and_next_obs_apart_only_when_asked(monkeypatch) -> None:
-    rng = np.random.default_rng(1)
-    batch = Batch(obs=rng.integers(0, 256, (8, 4, 80, 80), dtype=np.uint8),
-                  actions=rng.integers(0, 13, 8), rewards=np.zeros(8, np.float32),
-                  next_obs=rng.integers(0, 256, (8, 4, 80, 80), dtype=np.uint8),
-                  dones=np.zeros(8, np.float32), discounts=np.full(8, 0.99, np.float32))
+def trained_on(monkeypatch, batch: Batch, **option) -> list:
+    """The tensors the trainer's update takes from `batch` under `improved`, without and with
+    `option`."""
     seen = []
 
     def record(online, target, optimizer, tensors, cfg, scaler, next_q):
@@ -51,13 +48,22 @@ def test_the_trainer_shifts_obs_and_next_obs_apart_only_when_asked(monkeypatch) 
     monkeypatch.setattr("learner.trainer.train_step", record)
     cfg = load_config("improved")
     Trainer(cfg).update(batch)
-    Trainer(dataclasses.replace(cfg, augment_shift=4)).update(batch)
-    plain, shifted = seen
+    Trainer(dataclasses.replace(cfg, **option)).update(batch)
+    return seen
+
+
+def test_the_trainer_shifts_obs_and_next_obs_apart_only_when_asked(monkeypatch) -> None:
+    rng = np.random.default_rng(1)
+    batch = Batch(obs=rng.integers(0, 256, (8, 4, 80, 80), dtype=np.uint8),
+                  actions=rng.integers(0, 13, 8), rewards=np.zeros(8, np.float32),
+                  next_obs=rng.integers(0, 256, (8, 4, 80, 80), dtype=np.uint8),
+                  dones=np.zeros(8, np.float32), discounts=np.full(8, 0.99, np.float32))
+    plain, shifted = trained_on(monkeypatch, batch, augment_shift=4)
     assert torch.equal(plain.obs, torch.from_numpy(batch.obs))
     assert not torch.equal(shifted.obs, plain.obs)
     assert not torch.equal(shifted.next_obs, plain.next_obs)
     with pytest.raises(ValueError, match="augment_shift"):
-        dataclasses.replace(cfg, augment_shift=-1)
+        dataclasses.replace(load_config("improved"), augment_shift=-1)
 
 
 def test_mirrored_actions_turn_the_other_way_at_the_same_altitude() -> None:
@@ -98,20 +104,10 @@ def test_the_trainer_mirrors_only_when_asked(monkeypatch) -> None:
     batch = _batch(np.random.default_rng(4), 8)._replace(
         obs=np.random.default_rng(5).integers(0, 256, (8, 4, 80, 80), dtype=np.uint8),
         next_obs=np.random.default_rng(6).integers(0, 256, (8, 4, 80, 80), dtype=np.uint8))
-    seen = []
-
-    def record(online, target, optimizer, tensors, cfg, scaler, next_q):
-        seen.append(tensors)
-        return {"loss": 0.0, "q_mean": 0.0, "grad_norm": 0.0}
-
-    monkeypatch.setattr("learner.trainer.train_step", record)
-    cfg = load_config("improved")
-    Trainer(cfg).update(batch)
-    Trainer(dataclasses.replace(cfg, augment_mirror=True)).update(batch)
-    plain, mirrored = seen
+    plain, mirrored = trained_on(monkeypatch, batch, augment_mirror=True)
     assert torch.equal(plain.actions, torch.from_numpy(batch.actions))
     changed = (mirrored.obs != plain.obs).flatten(1).any(1)
     assert 0 < int(changed.sum()) < 8
     assert torch.equal(mirrored.obs[changed][..., 1:], plain.obs[changed].flip(-1)[..., :-1])
     with pytest.raises(ValueError, match="augment_mirror needs a camera"):
-        dataclasses.replace(cfg, augment_mirror=True, camera="default")
+        dataclasses.replace(load_config("improved"), augment_mirror=True, camera="default")
