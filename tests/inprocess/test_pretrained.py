@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from common.config import load_config
+from common.config import TrainConfig, load_config
 from common.protocol.checkpoint import load_checkpoint, load_policy
 from evaluator.metrics import compute_metrics
 from evaluator.policy import from_checkpoint
@@ -27,7 +27,8 @@ def test_the_shipped_checkpoint_is_the_taught_preset_at_300_flights():
     assert policy.flights_trained == 300 and policy.navigator_climb == 0.0
     assert (policy.camera, policy.max_steps) == ("wide", 150)
     assert not load_policy(SHIPPED).flight_state  # its frames alone: the ONNX file's one input
-    assert load_checkpoint(SHIPPED)["config"] == load_config("taught").to_dict()
+    # trained with the taught preset; options added since are at their defaults (off)
+    assert TrainConfig.from_dict(load_checkpoint(SHIPPED)["config"]) == load_config("taught")
     assert SHIPPED.stat().st_size < 5_000_000
 
 
