@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from common.sim.navigator import wrap_deg
 from common.spec import ACTIONS
 
 LAST = 4
@@ -179,7 +180,7 @@ def collisions(flights: Iterable[dict[str, Any]], last: int = LAST) -> list[Coll
         yaw = f["yaw_deg"][-last:]
         obstacle = _nearest(f["scene"], f["hit"], f["position"][-1])
         sightings = () if obstacle is None else tuple(
-            (round(_wrap(math.degrees(math.atan2(obstacle[1] - p[1], obstacle[0] - p[0])) - h)),
+            (round(wrap_deg(math.degrees(math.atan2(obstacle[1] - p[1], obstacle[0] - p[0])) - h)),
              round(math.hypot(obstacle[0] - p[0], obstacle[1] - p[1]), 1))
             for p, h in zip(where, yaw, strict=True))
         out.append(Collision(index=f["index"], hit=f["hit"], steps=f["steps"],
@@ -193,10 +194,6 @@ def _nearest(scene: dict[str, Any], kind: str | None,
              at: Sequence[float]) -> tuple[float, float] | None:
     centres = [o["center"] for o in scene["obstacles"] if o["kind"] == kind]
     return min(centres, key=lambda c: math.hypot(c[0] - at[0], c[1] - at[1]), default=None)
-
-
-def _wrap(angle: float) -> float:
-    return (angle + 180.0) % 360.0 - 180.0
 
 
 def summary(flights: Sequence[dict[str, Any]], last: int = LAST) -> str:

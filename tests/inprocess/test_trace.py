@@ -4,6 +4,7 @@ from it."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ def traced():
     """The untrained network's 8 flights (some collide, some reach the goal), traced."""
     policy = baseline("untrained", seed=0)
     plain = run_flights(policy, SETTINGS, 8, progress=False)
-    with_trace = run_flights(policy, FlightSettings(**{**SETTINGS.__dict__, "trace": True}), 8,
+    with_trace = run_flights(policy, replace(SETTINGS, trace=True), 8,
                              progress=False)
     return plain, with_trace
 
@@ -53,8 +54,7 @@ def test_a_trace_holds_every_step_and_the_q_values_each_action_came_from(traced)
 
 
 def test_the_navigator_trace_has_no_q_values(tmp_path):
-    [r] = run_flights(baseline("navigator"), FlightSettings(**{**SETTINGS.__dict__,
-                                                               "trace": True}), 1,
+    [r] = run_flights(baseline("navigator"), replace(SETTINGS, trace=True), 1,
                       progress=False)
     assert "q_values" not in r.trace and len(r.trace["action"]) == r.steps
 
@@ -101,7 +101,7 @@ def test_a_traced_flight_flies_again_from_its_scene_file(traced, tmp_path):
         path = tmp_path / f"flight-{r.index}.json"
         assert trace.main([str(trace.write(tmp_path / "t.jsonl", traced[1])), "--scene-of",
                            str(r.index), str(path)]) == 0
-        settings = FlightSettings(**{**SETTINGS.__dict__, "scene": str(path), "trace": True})
+        settings = replace(SETTINGS, scene=str(path), trace=True)
         [again] = run_flights(policy, settings, 1, progress=False)
         assert (again.outcome, again.hit, again.steps) == (r.outcome, r.hit, r.steps)
         assert again.trace["action"] == r.trace["action"]
