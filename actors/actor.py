@@ -84,7 +84,7 @@ class Actor:
         self.ns = routes.check_namespace(namespace)
         self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps,
                               depth_noise=cfg.depth_noise, dropout=cfg.dropout,
-                              navigator_climb=cfg.navigator_climb,
+                              navigator_climb=cfg.navigator_climb, turn_deg=cfg.turn_deg,
                               clearance_penalty=cfg.clearance_penalty,
                               clearance_margin=cfg.clearance_margin)
         self.model = QNetwork.of(cfg).eval()

@@ -20,10 +20,12 @@ from common.spec import (
     DEFAULT_CAMERA,
     FRAME_SHAPE,
     MAX_STEPS,
+    TURN_DEG,
     check_camera,
     check_clearance,
     check_navigator_climb,
     check_sensor,
+    check_turn,
     check_weight_init,
 )
 
@@ -180,6 +182,9 @@ class TrainConfig:
     """With > 0, the navigator also glides to the goal's altitude, at most this many m/s
     (`common.sim.navigator.navigator_climb_m_s`), on top of the action's climb; 0 (the paper)
     leaves the altitude to the DQN alone. Our choice."""
+    turn_deg: float = TURN_DEG
+    """The DQN's wide turn, degrees: its actions turn by it or by a third of it
+    (`common.spec.action_table`); 15 (the paper: 15° and 5°) by default. Our choice."""
     hard_fraction: float = 0.0
     """Share of the training flights flown on the `train-hard` layouts instead of `train`
     (each flight drawn by its actor); 0 (the paper) flies `train` only. Our choice."""
@@ -243,6 +248,7 @@ class TrainConfig:
                              f"({direct}), not {self.camera!r}")
         check_sensor(self.depth_noise, self.dropout)
         check_navigator_climb(self.navigator_climb)
+        check_turn(self.turn_deg)
         check_clearance(self.clearance_penalty, self.clearance_margin)
 
     @classmethod

@@ -18,7 +18,9 @@ The action table (paper §III-C, §III-D; the turns and speeds are our choice):
 |     5 | level    |   left 5° |   |    12 | level    | 0 (go forward)  |
 |     6 | level    |  right 5° |   |       |          |                 |
 
-Every action flies forward at `FORWARD_SPEED` for `DECISION_PERIOD`; "up" and "down" add
+A run may set a wider turn (`turn_deg`, `action_table`): its actions turn by it and a third
+of it instead of 15° and 5°, the indices staying the same. Every action flies forward at
+`FORWARD_SPEED` for `DECISION_PERIOD`; "up" and "down" add
 ±`VERTICAL_SPEED`. Left is a positive (counter-clockwise) yaw in the ENU frame. The turn a
 step flies is the navigator's turn (which faces the goal) plus the DQN's turn; the altitude is
 the DQN's alone (paper §III-D).
@@ -26,6 +28,7 @@ the DQN's alone (paper §III-D).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from enum import IntEnum
@@ -80,10 +83,24 @@ class Action:
         return f"{self.altitude.name.lower()}-{side}{abs(self.turn_deg):g}"
 
 
-_TURNS = (15.0, 5.0, -5.0, -15.0)
-ACTIONS: tuple[Action, ...] = tuple(
-    Action(alt, turn) for alt in (Altitude.UP, Altitude.LEVEL, Altitude.DOWN) for turn in _TURNS
-) + (Action(Altitude.LEVEL, 0.0),)
+TURN_DEG = 15.0
+"""The DQN's wide turn (paper §III-C): its actions turn by ±`TURN_DEG` or a third of it (5°)."""
+MAX_TURN_DEG = 45.0
+"""The widest turn a run may set (`check_turn`): half the default camera's field of view."""
+
+
+@functools.lru_cache(maxsize=8)
+def action_table(turn_deg: float = TURN_DEG) -> tuple[Action, ...]:
+    """The 13 actions with the wide turn `turn_deg` (the paper's 15° by default) and the narrow
+    one a third of it: altitude {up, level, down} x turn {left wide, left narrow, right narrow,
+    right wide}, then forward. Only the turns' size changes with `turn_deg`, never an index."""
+    turns = (turn_deg, turn_deg / 3, -turn_deg / 3, -turn_deg)
+    return tuple(Action(alt, turn) for alt in (Altitude.UP, Altitude.LEVEL, Altitude.DOWN)
+                 for turn in turns) + (Action(Altitude.LEVEL, 0.0),)
+
+
+ACTIONS: tuple[Action, ...] = action_table()
+"""The paper's table (the module's docstring)."""
 NUM_ACTIONS = len(ACTIONS)
 """13: altitude {up, level, down} x turn {left 15°, left 5°, right 5°, right 15°}, + forward."""
 MIRRORED = tuple(ACTIONS.index(Action(a.altitude, -a.turn_deg)) for a in ACTIONS)
@@ -114,10 +131,12 @@ class Command:
     forward_m_s: float
 
 
-def command(action: int, navigator_turn_deg: float, navigator_climb_m_s: float = 0.0) -> Command:
-    """The final turn is the navigator's turn plus the DQN's; the altitude is the DQN's alone
-    (paper §III-D), plus the navigator's climb when it has one."""
-    a = ACTIONS[action]
+def command(action: int, navigator_turn_deg: float, navigator_climb_m_s: float = 0.0,
+            turn_deg: float = TURN_DEG) -> Command:
+    """The final turn is the navigator's turn plus the DQN's (from `action_table(turn_deg)`);
+    the altitude is the DQN's alone (paper §III-D), plus the navigator's climb when it has
+    one."""
+    a = action_table(turn_deg)[action]
     turn = navigator_turn_deg + a.turn_deg
     return Command(turn_deg=turn, yaw_rate_deg_s=turn / DECISION_PERIOD,
                    climb_m_s=VERTICAL_SPEED * int(a.altitude) + navigator_climb_m_s,
@@ -127,6 +146,15 @@ def command(action: int, navigator_turn_deg: float, navigator_climb_m_s: float =
 def _is_number(x: object) -> bool:
     """An int or a float, not a bool."""
     return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def check_turn(turn_deg: object) -> float:
+    """`turn_deg` if it is a number in (0, `MAX_TURN_DEG`], else `ValueError`: a run's wide
+    turn (`action_table`)."""
+    if not _is_number(turn_deg) or not 0.0 < turn_deg <= MAX_TURN_DEG:
+        raise ValueError(f"turn_deg must be a number in (0, {MAX_TURN_DEG:g}] degrees, "
+                         f"not {turn_deg!r}")
+    return float(turn_deg)
 
 
 def check_navigator_climb(cap_m_s: object) -> float:
@@ -230,11 +258,12 @@ _TO_FRAME = {"area": "area-average resize (OpenCV INTER_AREA)",
 
 
 def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0,
-                flight_state: bool = False) -> dict[str, Any]:
-    """How to fly a policy trained with `camera`, `max_steps`, `navigator_climb` and (or
-    without) the flight state outside this code base: what its network takes and gives, what
-    each action commands, how the navigator's turn (and climb) joins in. The JSON sidecar of
-    an exported network, and what `quadnav serve` tells its clients."""
+                flight_state: bool = False, turn_deg: float = TURN_DEG) -> dict[str, Any]:
+    """How to fly a policy trained with `camera`, `max_steps`, `navigator_climb`, (or
+    without) the flight state and the wide turn `turn_deg` outside this code base: what its
+    network takes and gives, what each action commands, how the navigator's turn (and climb)
+    joins in. The JSON sidecar of an exported network, and what `quadnav serve` tells its
+    clients."""
     mode = CAMERAS[check_camera(camera)]
     return {
         "format": 1,
@@ -257,7 +286,7 @@ def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0,
                    if mode.image_px != FRAME_SHAPE else "rendered at 80x80"},
         "actions": [{"index": i, "name": a.name, "altitude": a.altitude.name.lower(),
                      "climb_m_s": VERTICAL_SPEED * int(a.altitude), "turn_deg": a.turn_deg}
-                    for i, a in enumerate(ACTIONS)],
+                    for i, a in enumerate(action_table(turn_deg))],
         "forward_m_s": FORWARD_SPEED,
         "decision_period_s": DECISION_PERIOD,
         "navigator": "each step turns by navigator_turn_deg + the action's turn_deg, where "
@@ -269,6 +298,7 @@ def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0,
                                   "navigator_climb_m_s) m/s, d being the horizontal "
                                   "distance to the goal"),
         "navigator_climb_m_s": navigator_climb,
+        "turn_deg": turn_deg,
         "max_steps": max_steps,
         "goal_radius_m": GOAL_RADIUS,
     }

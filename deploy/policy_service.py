@@ -82,7 +82,7 @@ class PolicyServer:
     def __init__(self, policy: PolicyCheckpoint, q_values: QValues, transport: Transport, *,
                  namespace: str = routes.DEFAULT_NAMESPACE, backend: str = "torch") -> None:
         self.q_values, self.transport = q_values, transport
-        self.flight_state = policy.flight_state
+        self.flight_state, self.turn_deg = policy.flight_state, policy.turn_deg
         self.ns = routes.check_namespace(namespace)
         self.version = policy.weights_version
         self.info = wire.encode(wire.PolicyInfo(json.dumps({**policy.card(),
@@ -139,7 +139,7 @@ class PolicyServer:
             stack = self._stack(request)
             q = np.asarray(self.q_values(stack[None], state)[0], np.float32)
             action = int(np.argmax(q))
-            c = command(action, request.navigator_turn_deg)
+            c = command(action, request.navigator_turn_deg, turn_deg=self.turn_deg)
             reply = wire.PolicyReply(action=action, q_values=q, turn_deg=c.turn_deg,
                                      yaw_rate_deg_s=c.yaw_rate_deg_s, climb_m_s=c.climb_m_s,
                                      forward_m_s=c.forward_m_s, policy_version=self.version)

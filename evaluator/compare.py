@@ -48,7 +48,7 @@ from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
 from evaluator.report import load_evaluations, markdown_table
 
 COMPARED = tuple(k for k in PROTOCOL_KEYS
-                 if k not in ("camera", "max_steps", "navigator_climb"))
+                 if k not in ("camera", "max_steps", "navigator_climb", "turn_deg"))
 """The report's protocol, less what each checkpoint flies with from its own training."""
 Series = dict[str, list[list[Evaluation]]]
 """label -> one list of evaluations (by training flights) per run."""

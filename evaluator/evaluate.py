@@ -60,7 +60,8 @@ class EvalOptions:
                               max_steps=self.max_steps or policy.max_steps,
                               epsilon=epsilon, seed=self.seed, device=self.device,
                               depth_noise=self.depth_noise, dropout=self.dropout,
-                              navigator_climb=policy.navigator_climb, trace=self.trace)
+                              navigator_climb=policy.navigator_climb,
+                              turn_deg=policy.turn_deg, trace=self.trace)
 
 
 def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,

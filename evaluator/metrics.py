@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from common.spec import DEFAULT_CAMERA, MAX_STEPS
+from common.spec import DEFAULT_CAMERA, MAX_STEPS, TURN_DEG
 
 Outcome = Literal["collision", "goal", "timeout"]
 OUTCOMES: tuple[Outcome, ...] = ("collision", "goal", "timeout")
@@ -114,7 +114,7 @@ def short_name(checkpoint: str) -> str:
 
 #: Evaluations are comparable (one curve) only when these agree.
 PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", "camera", "max_steps",
-                 "depth_noise", "dropout", "navigator_climb")
+                 "depth_noise", "dropout", "navigator_climb", "turn_deg")
 
 
 @dataclass(frozen=True)
@@ -146,6 +146,9 @@ class Evaluation:
     navigator_climb: float = 0.0
     """The navigator's climb during the flights, m/s at most (the policy's training one; 0 in
     reports before it)."""
+    turn_deg: float = TURN_DEG
+    """The actions' wide turn during the flights (the policy's training one; 15 in reports
+    before it)."""
     weights_version: int = -1
     env_steps: int = 0
     workers: int = 1

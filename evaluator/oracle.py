@@ -3,8 +3,9 @@
     python -m evaluator.oracle --split test-hard --flights 1000
 
 The DQN steers with 13 actions, and the navigator makes every step's heading the goal's
-bearing plus the DQN's turn (at most 15° either way; docs/design.md §1.5). So no policy can
-turn away from the goal by more than 15°, whatever it sees. This module asks, for each of
+bearing plus the DQN's turn (at most 15° either way, or `--turn-deg` as a run's `turn_deg`
+sets it; docs/design.md §1.5). So no policy can turn away from the goal by more than that,
+whatever it sees. This module asks, for each of
 the evaluator's flights (the same layouts and starts, seeded per index), whether *any*
 sequence of those actions reaches the goal without touching anything: `common.sim.planner.plan`,
 a best-first search over the actions with the layout known, for an ideal drone.
@@ -49,6 +50,7 @@ from common.sim.planner import (
 )
 from common.sim.scene import SPLITS
 from common.sim.solids import RADIUS
+from common.spec import TURN_DEG, check_turn
 from evaluator.metrics import FlightResult, compute_metrics, failures
 from evaluator.protocol import FlightSettings, flight_seeds, fly
 
@@ -57,10 +59,10 @@ T = TypeVar("T")
 
 
 def _flights(split: str, flights: int, progress: bool,
-             each: Callable[[QuadNavEnv, int], T]) -> list[T]:
-    """`each(env, i)` for flights 0..flights-1 with one env on `split`; `each` resets it to
-    flight i of the evaluator's protocol (`flight_seeds`)."""
-    env = QuadNavEnv(split=split, camera="fast")
+             each: Callable[[QuadNavEnv, int], T], turn_deg: float = TURN_DEG) -> list[T]:
+    """`each(env, i)` for flights 0..flights-1 with one env on `split` (its actions' wide turn
+    `turn_deg`); `each` resets it to flight i of the evaluator's protocol (`flight_seeds`)."""
+    env = QuadNavEnv(split=split, camera="fast", turn_deg=turn_deg)
     out = []
     try:
         indices = range(flights)
@@ -76,16 +78,18 @@ def _flights(split: str, flights: int, progress: bool,
 
 
 def plan_flights(split: str, flights: int, *, seed: int = 0, expansions: int = 20_000,
-                 radius: float = RADIUS, progress: bool = True) -> list[Verdict]:
+                 radius: float = RADIUS, progress: bool = True,
+                 turn_deg: float = TURN_DEG) -> list[Verdict]:
     """`plan` for each of the evaluator's flights 0..flights-1 on `split` (the same layouts
-    and starts as `evaluator --split SPLIT --seed SEED`)."""
+    and starts as `evaluator --split SPLIT --seed SEED`), with the actions' wide turn
+    `turn_deg`."""
 
     def each(env: QuadNavEnv, i: int) -> Verdict:
         env.reset(seed=flight_seeds(seed, i)[0])
         return plan(env.scene, env.state.position, expansions=expansions, radius=radius,
-                    index=i)
+                    index=i, turn_deg=turn_deg)
 
-    return _flights(split, flights, progress, each)
+    return _flights(split, flights, progress, each, turn_deg)
 
 
 def fly_planned(env: QuadNavEnv, index: int, *, seed: int = 0, radius: float = FLY_RADIUS,
@@ -95,7 +99,8 @@ def fly_planned(env: QuadNavEnv, index: int, *, seed: int = 0, radius: float = F
     `PlannerPilot` on the real drone: what knowing the layout achieves with the 13 actions
     and the drone's own dynamics, for this planner."""
     pilot = PlannerPilot(env, radius=radius, margin=margin, above=above, expansions=expansions)
-    settings = FlightSettings(split=env.split, max_steps=env.max_steps, seed=seed)
+    settings = FlightSettings(split=env.split, max_steps=env.max_steps, seed=seed,
+                              turn_deg=env.turn_deg)
     return fly(env, pilot, settings, index)
 
 
@@ -106,6 +111,10 @@ def summary(verdicts: list[Verdict]) -> dict[str, float]:
               for k in ("flyable", "unflyable", "undecided")}
     steps = [v.steps for v in verdicts if v.steps is not None]
     return {**shares, "flights": n, "path_steps_mean": float(np.mean(steps)) if steps else 0.0}
+
+
+def _turns(turn_deg: float) -> str:
+    return "" if turn_deg == TURN_DEG else f" (turns {turn_deg:g}° and {turn_deg / 3:g}°)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,35 +134,46 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--radius", type=cli.positive_float, metavar="M",
                         help=f"the drone's radius (default {RADIUS:g}, the body's inscribed "
                              f"circle; {FLY_RADIUS:g} with --fly)")
+    parser.add_argument("--turn-deg", type=float, default=TURN_DEG, metavar="DEG",
+                        help=f"the actions' wide turn (default {TURN_DEG:g}; the narrow one is a "
+                             "third of it), as a run's turn_deg sets it")
     parser.add_argument("--out", type=Path, metavar="FILE.json", help="each flight's outcome")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    try:
+        turn_deg = check_turn(args.turn_deg)
+    except ValueError as e:
+        parser.error(str(e))
     progress = not args.no_progress
     if args.fly:
         radius = FLY_RADIUS if args.radius is None else args.radius
         budget = args.expansions or FLY_EXPANSIONS
         results = _flights(args.split, args.flights, progress, lambda env, i:
-                           fly_planned(env, i, seed=args.seed, radius=radius, expansions=budget))
+                           fly_planned(env, i, seed=args.seed, radius=radius, expansions=budget),
+                           turn_deg)
         m, why = compute_metrics(results), failures(results)
         hits = ", ".join(f"{k} {100 * v:.1f} %" for k, v in why["collision_by_hit"].items())
         print(f"{args.split}, {len(results)} flights (seed {args.seed}), the planner flying the "
-              f"drone: collision {100 * m['collision_rate']:.1f} %, success "
+              f"drone{_turns(turn_deg)}: collision {100 * m['collision_rate']:.1f} %, success "
               f"{100 * m['success_rate']:.1f} %, timeout {100 * m['timeout_rate']:.1f} %"
               + (f"; collisions by what was hit: {hits}" if hits else ""))
-        record = {"mode": "fly", "radius_m": radius, "expansions": budget, **m, **why,
+        record = {"mode": "fly", "radius_m": radius, "expansions": budget,
+                  "turn_deg": turn_deg, **m, **why,
                   "flights": [{k: v for k, v in asdict(r).items() if k != "trace"}
                              for r in results]}
     else:
         radius = RADIUS if args.radius is None else args.radius
         budget = args.expansions or 20_000
         verdicts = plan_flights(args.split, args.flights, seed=args.seed, expansions=budget,
-                                radius=radius, progress=progress)
+                                radius=radius, progress=progress, turn_deg=turn_deg)
         s = summary(verdicts)
         print(f"{args.split}, {s['flights']} flights (seed {args.seed}), an ideal drone of "
-              f"{radius:g} m radius with the 13 actions: flyable {s['flyable']:.1f} %, "
+              f"{radius:g} m radius with the 13 actions{_turns(turn_deg)}: "
+              f"flyable {s['flyable']:.1f} %, "
               f"unflyable {s['unflyable']:.1f} %, undecided {s['undecided']:.1f} %; "
               f"the paths found take {s['path_steps_mean']:.1f} steps on average")
-        record = {"mode": "plan", "radius_m": radius, "expansions": budget, **s,
+        record = {"mode": "plan", "radius_m": radius, "expansions": budget,
+                  "turn_deg": turn_deg, **s,
                   "verdicts": [asdict(v) for v in verdicts]}
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -35,7 +35,7 @@ from common.network import (
 )
 from common.protocol import routes
 from common.protocol.checkpoint import PolicyCheckpoint, combine, load_policy
-from common.spec import DEFAULT_CAMERA, FORWARD, MAX_STEPS
+from common.spec import DEFAULT_CAMERA, FORWARD, MAX_STEPS, TURN_DEG
 
 BASELINES = ("navigator", "untrained")
 
@@ -58,6 +58,8 @@ class Policy:
     navigator_climb: float = 0.0
     """The navigator climb it was trained with, m/s (0: the altitude is the DQN's alone); its
     flights fly with it, as the network expects."""
+    turn_deg: float = TURN_DEG
+    """The wide turn of the actions it was trained with (`common.spec.action_table`)."""
     service: str | None = None
     """The Zenoh endpoint of a policy service (`quadnav serve`) that chooses the actions."""
     namespace: str = routes.DEFAULT_NAMESPACE
@@ -151,7 +153,8 @@ def from_policy(members: list[PolicyCheckpoint]) -> Policy:
     return Policy(name=ensemble_name(str(c.path.resolve()), len(members)), weights=c.weights,
                   flights_trained=c.flights_trained, camera=c.camera, max_steps=c.max_steps,
                   weights_version=c.weights_version, env_steps=c.env_steps,
-                  navigator_climb=c.navigator_climb, ensemble_with=c.ensemble_with)
+                  navigator_climb=c.navigator_climb, turn_deg=c.turn_deg,
+                  ensemble_with=c.ensemble_with)
 
 
 def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Policy:
@@ -167,7 +170,8 @@ def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Po
                   flights_trained=card["flights_trained"], camera=card["camera"]["mode"],
                   max_steps=card["max_steps"], weights_version=card["weights_version"],
                   navigator_climb=float(card.get("navigator_climb_m_s", 0.0)),
-                  service=endpoint, namespace=namespace)
+                  turn_deg=float(card.get("turn_deg", TURN_DEG)), service=endpoint,
+                  namespace=namespace)
 
 
 def ensemble_name(name: str, k: int) -> str:

@@ -39,7 +39,7 @@ import torch
 from tqdm import tqdm
 
 from common.sim.navigator import navigator_turn_deg
-from common.spec import DEFAULT_CAMERA, MAX_STEPS, NUM_ACTIONS
+from common.spec import DEFAULT_CAMERA, MAX_STEPS, NUM_ACTIONS, TURN_DEG
 from evaluator.metrics import FlightResult
 from evaluator.policy import Pilot, Policy
 from evaluator.trace import FlightTrace
@@ -80,6 +80,8 @@ class FlightSettings:
     navigator_climb: float = 0.0
     """The navigator's climb towards the goal's altitude, m/s at most (`QuadNavEnv`'s); the
     evaluator takes the policy's training one."""
+    turn_deg: float = TURN_DEG
+    """The actions' wide turn (`QuadNavEnv`'s); the evaluator takes the policy's training one."""
     trace: bool = False
     """Record every step of every flight (`evaluator.trace`); changes nothing that is flown."""
 
@@ -95,7 +97,7 @@ def fly(env: QuadNavEnv, pilot: Pilot, settings: FlightSettings, index: int) -> 
     the same), until goal, collision or step limit."""
     env_seed, rng = flight_seeds(settings.seed, index)
     obs, info = env.reset(seed=env_seed)
-    trace = FlightTrace(env.scene, info) if settings.trace else None
+    trace = FlightTrace(env.scene, info, env.turn_deg) if settings.trace else None
     total, steps = 0.0, 0
     while True:
         turn = navigator_turn_deg(info["position"], math.radians(info["yaw_deg"]), env.scene.goal)
@@ -127,7 +129,8 @@ class _Worker:
         self.env = QuadNavEnv(split=settings.split, scene=settings.scene,
                               camera=settings.camera, max_steps=settings.max_steps,
                               depth_noise=settings.depth_noise, dropout=settings.dropout,
-                              navigator_climb=settings.navigator_climb)
+                              navigator_climb=settings.navigator_climb,
+                              turn_deg=settings.turn_deg)
         self.pilot = policy.pilot(settings.device)
 
     def run(self, indices: range) -> list[FlightResult]:

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from common.runtime import atomic_write
+from common.spec import TURN_DEG
 from evaluator.metrics import (
     PROTOCOL_KEYS,
     Evaluation,
@@ -50,7 +51,7 @@ def make_evaluation(policy: Policy, settings: FlightSettings, results: Sequence[
         env_steps=policy.env_steps, workers=workers, elapsed_s=round(elapsed_s, 3),
         flights_per_s=round(len(results) / max(elapsed_s, 1e-9), 3),
         depth_noise=settings.depth_noise, dropout=settings.dropout,
-        navigator_climb=settings.navigator_climb)
+        navigator_climb=settings.navigator_climb, turn_deg=settings.turn_deg)
 
 
 def load_evaluations(out_dir: str | Path) -> list[Evaluation]:
@@ -140,8 +141,9 @@ def _protocol_line(e: Evaluation) -> str:
     sensor = (f", depth noise {e.depth_noise:g}, dropout {e.dropout:g}"
               if e.depth_noise or e.dropout else "")
     climb = f", navigator climb {e.navigator_climb:g} m/s" if e.navigator_climb else ""
+    turns = f", turns {e.turn_deg:g}°" if e.turn_deg != TURN_DEG else ""
     return (f"{e.flights} flights per checkpoint on {where}, ε = {e.epsilon:g}, "
-            f"seed {e.seed}, camera {e.camera}{sensor}, step limit {e.max_steps}{climb}")
+            f"seed {e.seed}, camera {e.camera}{sensor}, step limit {e.max_steps}{climb}{turns}")
 
 
 def markdown(evaluations: Sequence[Evaluation]) -> str:

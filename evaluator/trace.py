@@ -7,7 +7,8 @@ step what the pilot saw and did:
 
 - ``position`` (x, y, z, m; one more than the steps: the start, then after each step),
 - ``yaw_deg`` (the heading at each decision), ``navigator_turn_deg`` (the navigator's turn then),
-- ``action`` (the index into `common.spec.ACTIONS`) and ``q_values`` (the network's Q-values it
+- ``turn_deg`` (the actions' wide turn, `common.spec.action_table`),
+- ``action`` (the index into that table) and ``q_values`` (the network's Q-values it
   was chosen from, or, at a step where ``--epsilon`` drew a random action, those it was not;
   absent for the navigator and for a policy service),
 - ``clearance_m`` (after the step, to the nearest solid, horizontally at the drone's height)
@@ -43,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from common.sim.navigator import wrap_deg
-from common.spec import ACTIONS
+from common.spec import ACTIONS, TURN_DEG, action_table
 
 LAST = 4
 """Decisions before a collision that the summary shows (4: the last 4 m of flight)."""
@@ -52,8 +53,9 @@ LAST = 4
 class FlightTrace:
     """Collects one flight's steps as it is flown (`evaluator.protocol.fly`)."""
 
-    def __init__(self, scene: Any, info: dict[str, Any]) -> None:
+    def __init__(self, scene: Any, info: dict[str, Any], turn_deg: float = TURN_DEG) -> None:
         self.scene = json.loads(json.dumps(scene.to_dict()))  # lists, as read back from a file
+        self.turn_deg = turn_deg
         self.start = [float(v) for v in info["position"]]  # unrounded: `flight_scene` flies it
         self.steps: dict[str, list[Any]] = {
             "position": [_rounded(info["position"])], "yaw_deg": [], "navigator_turn_deg": [],
@@ -79,7 +81,7 @@ class FlightTrace:
 
     def record(self) -> dict[str, Any]:
         steps = {k: v for k, v in self.steps.items() if v or k != "q_values"}
-        return {"scene": self.scene, "start": self.start, **steps}
+        return {"scene": self.scene, "start": self.start, "turn_deg": self.turn_deg, **steps}
 
 
 def _rounded(values: Iterable[float]) -> list[float]:
@@ -139,9 +141,10 @@ def flight_scene(flight: dict[str, Any]) -> dict[str, Any]:
 # --- what the collisions did
 
 
-def turn_label(action: int) -> str:
-    """An action as its altitude's initial and the network's turn: ``L+5``, ``U-15``, ``L0``."""
-    a = ACTIONS[action]
+def turn_label(action: int, turn_deg: float = TURN_DEG) -> str:
+    """An action as its altitude's initial and the network's turn: ``L+5``, ``U-15``, ``L0``
+    (of the actions with the wide turn `turn_deg`)."""
+    a = action_table(turn_deg)[action]
     return f"{a.altitude.name[0]}{a.turn_deg:+.0f}" if a.turn_deg else f"{a.altitude.name[0]}0"
 
 
@@ -173,8 +176,8 @@ def collisions(flights: Iterable[dict[str, Any]], last: int = LAST) -> list[Coll
     for f in flights:
         if f["outcome"] != "collision":
             continue
-        actions = f["action"][-last:]
-        turns = [ACTIONS[a].turn_deg for a in actions]
+        actions, turn_deg = f["action"][-last:], f.get("turn_deg", TURN_DEG)
+        turns = [action_table(turn_deg)[a].turn_deg for a in actions]
         nav = f["navigator_turn_deg"][-last:]
         where = f["position"][-last - 1:-1]
         yaw = f["yaw_deg"][-last:]
@@ -184,7 +187,7 @@ def collisions(flights: Iterable[dict[str, Any]], last: int = LAST) -> list[Coll
              round(math.hypot(obstacle[0] - p[0], obstacle[1] - p[1]), 1))
             for p, h in zip(where, yaw, strict=True))
         out.append(Collision(index=f["index"], hit=f["hit"], steps=f["steps"],
-                             actions=tuple(turn_label(a) for a in actions),
+                             actions=tuple(turn_label(a, turn_deg) for a in actions),
                              net_turn_deg=round(sum(nav) + sum(turns), 1),
                              sightings=sightings, weave=weaves(turns)))
     return out
@@ -254,8 +257,9 @@ def plot(flights: Sequence[dict[str, Any]], path: str | Path, *, limit: int = 12
                     "tab:red" if turn < 0 else "k")
         ax.plot(*p[-1, :2], "x", color="k", ms=8)
         ax.plot(*scene["goal"][:2], "*", color="gold", ms=12, mec="k")
-        ax.set_title(f"flight {f['index']}: {f['hit']} after {f['steps']} steps "
-                     f"({' '.join(turn_label(a) for a in f['action'][-last:])})", fontsize=9)
+        labels = " ".join(turn_label(a, f.get("turn_deg", TURN_DEG)) for a in f["action"][-last:])
+        ax.set_title(f"flight {f['index']}: {f['hit']} after {f['steps']} steps ({labels})",
+                     fontsize=9)
         ax.set_aspect("equal")
         half = scene["street_width"] / 2
         ax.set_xlim(min(p[:, 0].min(), 0) - 2, scene["goal"][0] + 3)

@@ -45,8 +45,10 @@ from common.runtime import atomic_file, atomic_write
 from common.spec import (
     DEFAULT_CAMERA,
     MAX_STEPS,
+    TURN_DEG,
     check_camera,
     check_navigator_climb,
+    check_turn,
     policy_card,
 )
 
@@ -201,6 +203,8 @@ class PolicyCheckpoint:
     env_steps: int
     navigator_climb: float = 0.0
     """The navigator climb it was trained with (m/s; 0: the altitude is the DQN's alone)."""
+    turn_deg: float = TURN_DEG
+    """The wide turn of its actions (`common.spec.action_table`)."""
     ensemble_with: tuple[dict[str, np.ndarray], ...] = ()
     """Earlier networks of its run flying with `weights` as one, oldest first: each action is
     the argmax of the mean of their Q-values (`combine`; a file of `export_ensemble`);
@@ -224,7 +228,7 @@ class PolicyCheckpoint:
     def card(self) -> dict[str, Any]:
         """How to fly it elsewhere (`common.spec.policy_card`) and where it came from."""
         return {**policy_card(self.camera, self.max_steps, self.navigator_climb,
-                              self.flight_state),
+                              self.flight_state, self.turn_deg),
                 "checkpoint": self.path.name,
                 "flights_trained": self.flights_trained,
                 "weights_version": self.weights_version,
@@ -234,17 +238,17 @@ class PolicyCheckpoint:
 def combine(members: Sequence[PolicyCheckpoint]) -> PolicyCheckpoint:
     """`members` (in training order) flying as one: the last one's path, counts and training
     settings, with every earlier network in `ensemble_with`. `ValueError` if they were not
-    trained to fly alike (camera, step limit, navigator climb, the flight state)."""
+    trained to fly alike (camera, step limit, navigator climb, the flight state, turns)."""
     if not members:
         raise ValueError("an ensemble needs at least one network")
     last = members[-1]
-    ours = (last.camera, last.max_steps, last.navigator_climb, last.flight_state)
+    ours = (last.camera, last.max_steps, last.navigator_climb, last.flight_state, last.turn_deg)
     for m in members:
-        theirs = (m.camera, m.max_steps, m.navigator_climb, m.flight_state)
+        theirs = (m.camera, m.max_steps, m.navigator_climb, m.flight_state, m.turn_deg)
         if theirs != ours:
             raise ValueError(f"{m.path.name} was trained with camera, step limit, navigator "
-                             f"climb and flight state {theirs}, {last.path.name} with {ours}: "
-                             "they cannot fly as one")
+                             f"climb, flight state and turn {theirs}, {last.path.name} with "
+                             f"{ours}: they cannot fly as one")
     earlier = tuple(w for m in members[:-1] for w in (*m.ensemble_with, m.weights))
     return replace(last, ensemble_with=earlier + last.ensemble_with)
 
@@ -297,9 +301,9 @@ def load_policy(path: str | Path) -> PolicyCheckpoint:
     ensemble_with = tuple(_flying(path, f"ensemble_with[{i}]", w) for i, w in enumerate(earlier))
     if any(takes_flight_state(w) != takes_flight_state(weights) for w in ensemble_with):
         raise CheckpointError(f"{path}: its networks must all take the flight state, or none")
-    camera, max_steps, navigator_climb = _trained_env(path, state.get("config"))
+    camera, max_steps, navigator_climb, turn_deg = _trained_env(path, state.get("config"))
     return PolicyCheckpoint(path=path, weights=weights, camera=camera, max_steps=max_steps,
-                            navigator_climb=navigator_climb,
+                            navigator_climb=navigator_climb, turn_deg=turn_deg,
                             flights_trained=_count(path, state, "flights"),
                             weights_version=_count(path, state, "weights_version"),
                             env_steps=_count(path, state, "env_steps"),
@@ -333,17 +337,18 @@ def _count(path: Path, state: dict[str, Any], key: str) -> int:
     return value
 
 
-def _trained_env(path: Path, config: Any) -> tuple[str, int, float]:
-    """(camera, max_steps, navigator_climb) of the checkpoint's `TrainConfig` dict; the
-    defaults where absent (those of baselines, too)."""
+def _trained_env(path: Path, config: Any) -> tuple[str, int, float, float]:
+    """(camera, max_steps, navigator_climb, turn_deg) of the checkpoint's `TrainConfig` dict;
+    the defaults where absent (those of baselines, too)."""
     config = config if isinstance(config, dict) else {}
     camera = config.get("camera", DEFAULT_CAMERA)
     max_steps = config.get("max_steps", MAX_STEPS)
     try:
         check_camera(camera)
         navigator_climb = check_navigator_climb(config.get("navigator_climb", 0.0))
+        turn_deg = check_turn(config.get("turn_deg", TURN_DEG))
     except ValueError as e:
         raise CheckpointError(f"{path}: config {e}") from None
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise CheckpointError(f"{path}: config max_steps must be an int >= 1, got {max_steps!r}")
-    return camera, max_steps, navigator_climb
+    return camera, max_steps, navigator_climb, turn_deg

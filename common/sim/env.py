@@ -33,9 +33,11 @@ from common.spec import (
     NUM_ACTIONS,
     OBS_SHAPE,
     STACK,
+    TURN_DEG,
     check_clearance,
     check_navigator_climb,
     check_sensor,
+    check_turn,
     command,
 )
 
@@ -74,6 +76,8 @@ class QuadNavEnv(gym.Env):
     is reproducible and the layouts and starts stay those without them.
     `navigator_climb` (m/s, 0: off, the paper) adds the navigator's glide to the goal's
     altitude, at most that fast, to the action's climb (`navigator.navigator_climb_m_s`).
+    `turn_deg` is the DQN's wide turn (`common.spec.action_table`: 15°, the paper's, by
+    default; the narrow turn is a third of it).
     `clearance_penalty` (0: off, the paper) takes that much reward per metre that a step ends
     nearer than `clearance_margin` metres to a solid (horizontally, at the body's height;
     `solids.Solids`), so that passes close by cost something before they end in a collision.
@@ -86,8 +90,10 @@ class QuadNavEnv(gym.Env):
                  camera: str = DEFAULT_CAMERA, max_steps: int = MAX_STEPS,
                  render_mode: str | None = None, depth_noise: float = 0.0,
                  dropout: float = 0.0, navigator_climb: float = 0.0,
-                 clearance_penalty: float = 0.0, clearance_margin: float = 1.0) -> None:
+                 clearance_penalty: float = 0.0, clearance_margin: float = 1.0,
+                 turn_deg: float = TURN_DEG) -> None:
         check_split(split)
+        self.turn_deg = check_turn(turn_deg)
         check_sensor(depth_noise, dropout)
         check_clearance(clearance_penalty, clearance_margin)
         self.clearance_penalty = float(clearance_penalty)
@@ -175,7 +181,7 @@ class QuadNavEnv(gym.Env):
         s = self.state
         s.navigator_turn_deg = navigator_turn_deg(s.position, s.yaw, self.scene.goal)
         climb = navigator_climb_m_s(s.position, self.scene.goal, self.navigator_climb)
-        c = command(action, s.navigator_turn_deg, climb)
+        c = command(action, s.navigator_turn_deg, climb, self.turn_deg)
         yaw_des = s.yaw + math.radians(c.turn_deg)
         v_des = (c.forward_m_s * math.cos(yaw_des), c.forward_m_s * math.sin(yaw_des),
                  c.climb_m_s)

@@ -2,14 +2,15 @@
 `python -m evaluator.oracle`, and a pilot that flies it on the real drone.
 
 `plan` asks whether *any* sequence of the actions flies an ideal drone from a position to the
-goal without touching anything, by a best-first search with the layout known (the state
-nearest the goal first). The navigator makes every step's heading the goal's bearing plus the
-action's turn (at most 15° either way; docs/design.md §1.5), and the drone planned for is
-ideal: it turns to each step's heading at once and flies the step's velocity exactly (2 m/s
-along it, ±1 m/s up or down, for 0.5 s), a disc of 0.25 m radius (the 0.5 m body's inscribed
-circle) and 0.12 m high unless `radius` says otherwise. The search keeps one state per cell of
-0.1 m × 0.1 m × 0.25 m and gives up after `expansions` states, so a flight is flyable (a path
-found), unflyable (every reachable cell tried) or undecided (the budget ran out).
+goal without touching anything, by a best-first search with the layout known (the state nearest
+the goal first). The navigator makes every step's heading the goal's bearing plus the action's
+turn (at most 15° either way, or a run's `turn_deg`; docs/design.md §1.5), and the drone
+planned for is ideal: it turns to each step's heading at once and flies the step's velocity
+exactly (2 m/s along it, ±1 m/s up or down, for 0.5 s), a disc of 0.25 m radius (the 0.5 m
+body's inscribed circle) and 0.12 m high unless `radius` says otherwise. The search keeps one
+state per cell of 0.1 m × 0.1 m × 0.25 m and gives up after `expansions` states, so a flight is
+flyable (a path found), unflyable (every reachable cell tried) or undecided (the budget ran
+out).
 
 Given the drone's velocity, `plan` models the real drone instead: a first-order lag of each
 step's velocity behind the one commanded, with the velocity loop's time constant (1/3 s), so
@@ -40,7 +41,9 @@ from common.spec import (
     FORWARD_SPEED,
     GOAL_RADIUS,
     MAX_STEPS,
+    TURN_DEG,
     VERTICAL_SPEED,
+    action_table,
 )
 
 CELL = np.array([0.1, 0.1, 0.25])
@@ -58,7 +61,6 @@ FLY_EXPANSIONS = 6_000
 ahead and the pilot flew level into it (100 `train` flights: 7 collisions, 3 with 6,000)."""
 MARGIN_COST = 5.0
 """Steps of cost per metre a planned step passes nearer to a solid than `margin`."""
-_TURNS = np.radians([a.turn_deg for a in ACTIONS])
 _CLIMBS = np.array([VERTICAL_SPEED * int(a.altitude) for a in ACTIONS]) * DECISION_PERIOD
 _T = np.linspace(1.0 / SAMPLES, 1.0, SAMPLES)
 LAG = 1.0 / Gains().velocity
@@ -85,7 +87,8 @@ class Verdict:
 def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MAX_STEPS,
          expansions: int = 20_000, radius: float = RADIUS, margin: float = 0.0,
          above: float = 0.0, index: int = 0,
-         velocity: tuple[float, float, float] | None = None) -> Verdict:
+         velocity: tuple[float, float, float] | None = None,
+         turn_deg: float = TURN_DEG) -> Verdict:
     """Whether some sequence of the actions flies the ideal drone from `start` to the goal
     within `max_steps` without touching anything (best-first over the actions; the module).
     With a `margin` (m), each step passing nearer than that to a solid costs
@@ -93,8 +96,10 @@ def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MA
     `above` (m) is the height it keeps over the tops of cubes, walls and houses. With the
     drone's `velocity` (m/s, world frame), the drone planned for is the real one's first-order
     model instead: its velocity goes to each step's with the controller's time constant
-    (`LAG`), from that velocity on, so a climb or a turn takes effect as late as it does."""
+    (`LAG`), from that velocity on, so a climb or a turn takes effect as late as it does.
+    `turn_deg` is the actions' wide turn (`common.spec.action_table`)."""
     solids, goal = Solids(scene, radius, above), np.asarray(scene.goal, float)
+    turns = np.radians([a.turn_deg for a in action_table(turn_deg)])
 
     def h(p: np.ndarray) -> float:
         return max(0.0, float(np.linalg.norm(p - goal)) - GOAL_RADIUS) / _STEP_3D
@@ -113,7 +118,7 @@ def plan(scene: Scene, start: tuple[float, float, float], *, max_steps: int = MA
             continue
         here = np.asarray(p)
         bearing = math.atan2(goal[1] - here[1], goal[0] - here[0])
-        heading = bearing + _TURNS
+        heading = bearing + turns
         step = np.stack([FORWARD_SPEED * DECISION_PERIOD * np.cos(heading),
                          FORWARD_SPEED * DECISION_PERIOD * np.sin(heading), _CLIMBS], -1)
         if v is None:  # the ideal drone: each step's velocity at once
@@ -177,10 +182,10 @@ class PlannerPilot:
         velocity = env.velocity()
         verdict = plan(env.scene, where, max_steps=left, expansions=self.expansions,
                        radius=self.radius, margin=self.margin, above=self.above,
-                       velocity=velocity)
+                       velocity=velocity, turn_deg=env.turn_deg)
         if verdict.first_action is None:
             verdict = plan(env.scene, where, max_steps=left, expansions=self.expansions,
-                           velocity=velocity)
+                           velocity=velocity, turn_deg=env.turn_deg)
         return verdict.first_action
 
     def close(self) -> None:

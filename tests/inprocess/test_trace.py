@@ -47,6 +47,7 @@ def test_a_trace_holds_every_step_and_the_q_values_each_action_came_from(traced)
         assert (q.argmax(axis=1) == np.asarray(t["action"])).all()  # greedy: ε = 0
         assert sum(t["reward"]) == pytest.approx(r.total_reward, abs=1e-3 * r.steps)
         assert Scene.from_dict(t["scene"]).goal[0] > t["position"][0][0]
+        assert t["turn_deg"] == 15.0  # the actions' turns, as the checkpoint flies them
     # the last position is where the flight ended: these collisions are with the ground
     collided = [r for r in traced[1] if r.outcome == "collision"]
     assert collided and {r.hit for r in collided} == {"ground"}

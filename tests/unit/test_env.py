@@ -15,7 +15,17 @@ from common.sim.camera import FAR, to_metres
 from common.sim.env import CAMERA_OFFSET, COLLISION_PENALTY, QuadNavEnv
 from common.sim.navigator import navigator_climb_m_s
 from common.sim.scene import Obstacle, Scene, Start
-from common.spec import ACTIONS, FORWARD, NUM_ACTIONS, Altitude, command, policy_card
+from common.spec import (
+    ACTIONS,
+    FORWARD,
+    NUM_ACTIONS,
+    Action,
+    Altitude,
+    action_table,
+    check_turn,
+    command,
+    policy_card,
+)
 
 
 def open_street(goal=(30.0, 0.0, 2.0), obstacles=()) -> Scene:
@@ -103,6 +113,35 @@ def test_action_table():
     assert ACTIONS[FORWARD].turn_deg == 0 and ACTIONS[FORWARD].altitude is Altitude.LEVEL
     grid = {(a.altitude, a.turn_deg) for a in ACTIONS[:12]}
     assert grid == {(alt, t) for alt in Altitude for t in (15.0, 5.0, -5.0, -15.0)}
+    assert action_table() == ACTIONS
+    wide = action_table(30.0)  # the same indices, each turn twice as wide
+    assert [a.altitude for a in wide] == [a.altitude for a in ACTIONS]
+    assert [a.turn_deg for a in wide] == [2 * a.turn_deg for a in ACTIONS]
+    assert [a.name for a in wide[4:8]] == ["level-left30", "level-left10", "level-right10",
+                                           "level-right30"]
+    assert command(4, 2.0, turn_deg=30.0).turn_deg == 32.0 and command(4, 2.0).turn_deg == 17.0
+    for bad in (0, -15.0, 46.0, "30", True, None):
+        with pytest.raises(ValueError, match="turn_deg"):
+            check_turn(bad)
+
+
+def test_a_wider_turn_turns_the_drone_further_off_the_goals_bearing(make_env):
+    """Holding the wide left turn, the drone's heading settles the turn off the goal's bearing:
+    15° by default, 30° with `turn_deg=30`, and it drifts that much further to the left."""
+    def hold_left(turn_deg: float) -> tuple[float, float]:
+        env = make_env(scene=open_street(goal=(200.0, 0.0, 2.0)), max_steps=8,
+                       turn_deg=turn_deg)
+        env.reset(seed=0)
+        _, infos, _, _ = fly(env, ACTIONS.index(Action(Altitude.LEVEL, 15.0)))
+        x, y, _ = infos[-1]["position"]
+        bearing = math.degrees(math.atan2(-y, 200.0 - x))
+        return infos[-1]["yaw_deg"] - bearing, y
+
+    (off15, y15), (off30, y30) = hold_left(15.0), hold_left(30.0)
+    assert off15 == pytest.approx(15.0, abs=3.0) and off30 == pytest.approx(30.0, abs=5.0)
+    assert y30 > 1.7 * y15 > 0
+    with pytest.raises(ValueError, match="turn_deg"):
+        QuadNavEnv(turn_deg=60.0)
 
 
 @pytest.mark.parametrize("obstacle", [

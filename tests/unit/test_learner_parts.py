@@ -219,6 +219,27 @@ def test_a_checkpoint_trained_with_a_navigator_climb_flies_with_it(cfg, tmp_path
         dataclasses.replace(cfg, navigator_climb=-0.1)
 
 
+def test_a_checkpoint_trained_with_wider_turns_flies_with_them(cfg, tmp_path):
+    from evaluator.evaluate import EvalOptions
+    from evaluator.metrics import PROTOCOL_KEYS
+    from evaluator.policy import from_checkpoint
+
+    wide = dataclasses.replace(cfg, turn_deg=30.0)
+    trainer, ledger = Trainer(wide, seed=0), Ledger(wide.checkpoint_every)
+    saved = state.save(tmp_path, 1, trainer, ledger, weights_version=2, cfg=wide)
+    card = ckpt.load_policy(saved.path).card()
+    assert card["turn_deg"] == 30.0
+    assert [a["turn_deg"] for a in card["actions"][4:8]] == [30.0, 10.0, -10.0, -30.0]
+    settings = EvalOptions().settings_for(from_checkpoint(saved.path))
+    assert settings.turn_deg == 30.0 and "turn_deg" in PROTOCOL_KEYS
+    paper = state.save(tmp_path / "paper", 1, trainer, ledger, weights_version=2, cfg=cfg)
+    assert EvalOptions().settings_for(from_checkpoint(paper.path)).turn_deg == 15.0
+    with pytest.raises(ValueError, match="turn"):  # they fly different actions
+        ckpt.combine([ckpt.load_policy(paper.path), ckpt.load_policy(saved.path)])
+    with pytest.raises(ValueError, match="turn_deg"):
+        dataclasses.replace(cfg, turn_deg=90.0)
+
+
 def test_a_dueling_trainers_checkpoint_flies_as_a_dueling_network(cfg, tmp_path):
     dueling = dataclasses.replace(cfg, dueling=True)
     trainer, ledger = Trainer(dueling, seed=0), Ledger(dueling.checkpoint_every)

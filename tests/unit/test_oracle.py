@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from common.sim import planner
 from common.sim.scene import Obstacle, Scene, Start
@@ -32,6 +33,8 @@ def test_a_wide_column_just_ahead_cannot_be_turned_around_within_15_degrees() ->
     # goal's bearing gives 3 m * tan 15° = 0.8 m; the column reaches the ceiling
     near = street(Obstacle("column", (3.0, 0.0), radius=1.0))
     assert planner.plan(near, START).outcome == "unflyable"
+    # 30° off it gives 3 m * tan 30° = 1.7 m: the wider turns of a run's turn_deg = 30 pass it
+    assert planner.plan(near, START, turn_deg=30.0).outcome == "flyable"
     far = street(Obstacle("column", (10.0, 0.0), radius=1.0))
     verdict = planner.plan(far, START)
     assert verdict.outcome == "flyable" and verdict.steps > 18
@@ -105,7 +108,15 @@ def test_the_command_line_writes_each_flights_outcome(tmp_path, capsys) -> None:
                         "--out", str(out)]) == 0
     record = json.loads(out.read_text())
     assert record["mode"] == "fly" and len(record["flights"]) == 2
+    assert record["turn_deg"] == 15.0
     assert "the planner flying the drone" in capsys.readouterr().out
+    assert oracle.main(["--split", "test", "--flights", "1", "--no-progress", "--turn-deg", "30",
+                        "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["turn_deg"] == 30.0
+    assert "(turns 30° and 10°)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        oracle.main(["--turn-deg", "60"])
+    assert "turn_deg must be a number in (0, 45]" in capsys.readouterr().err
 
 
 def test_the_pilot_falls_back_to_its_inscribed_radius_where_the_careful_plan_has_no_path() -> None:

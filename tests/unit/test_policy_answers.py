@@ -35,10 +35,10 @@ class Recorder:
         return q
 
 
-def server(q_values=None, weights=None) -> PolicyServer:
+def server(q_values=None, weights=None, turn_deg: float = 15.0) -> PolicyServer:
     policy = PolicyCheckpoint(path=__import__("pathlib").Path("x.pt"), weights=weights or {},
                               camera="fast", max_steps=40, flights_trained=300,
-                              weights_version=7, env_steps=0)
+                              weights_version=7, env_steps=0, turn_deg=turn_deg)
     return PolicyServer(policy, q_values or Recorder(), InMemoryTransport(InMemoryBus()),
                         namespace="s")
 
@@ -59,6 +59,9 @@ def test_a_whole_stack_gets_the_best_action_and_its_commands():
     assert reply.turn_deg == 10.0 + ACTIONS[2].turn_deg == 5.0
     assert reply.yaw_rate_deg_s == 5.0 / DECISION_PERIOD
     assert reply.climb_m_s == VERTICAL_SPEED and reply.forward_m_s == 2.0
+    wide = ask(server(Recorder(best=2), turn_deg=30.0), frames=frames(1, 2, 3, 4),
+               navigator_turn_deg=10.0)
+    assert wide.turn_deg == 10.0 - 10.0  # right 10°: a third of the policy's 30°
 
 
 def test_a_stream_keeps_its_stack_as_the_environment_does():

@@ -45,6 +45,8 @@ def test_a_committed_turn_is_not_a_weave_and_bearings_are_from_the_heading():
     f["yaw_deg"] = [0.0, -45.0]
     [c] = trace.collisions([f])
     assert not c.weave and c.net_turn_deg == 0.0
+    [wide] = trace.collisions([{**f, "turn_deg": 30.0}])  # a run's wider turns: right 30° each
+    assert wide.actions == ("L-30", "L-30") and wide.net_turn_deg == -30.0
     assert c.sightings[0] == (0.0, 5.0)  # (5, 0) seen from the start, dead ahead...
     # ...and from (1, -1) with the heading 45° right: 14° left of the street, 59° of the heading
     assert c.sightings[1] == (pytest.approx(59.0, abs=0.5), 4.1)
