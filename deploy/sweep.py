@@ -34,6 +34,10 @@ them with their mean and 95 % bootstrap band over the seeds (`evaluator.compare`
 OUT/compare_collision.png and OUT/compare_reward_per_step.png, and each seed's final
 checkpoint as a dot (OUT/compare_runs.png).
 
+With `--trace`, each seed's test flights are recorded step by step (`evaluator --trace`,
+OUT/seed-N/eval-SPLIT/traces/), for `python -m evaluator.trace`; a test already flown is not
+flown again to trace it.
+
 `kill -USR1 PID` (the sweep's own process) asks it to stop after the seed it is on: that seed
 is trained and tested, no other starts, and the summary covers the seeds done; the same
 command goes on with the next. Ctrl-C stops at once (the seed under way is taken up again).
@@ -97,6 +101,8 @@ class SweepSpec:
     """Keep each seed's replay buffer after its training (by default it is deleted)."""
     ensemble: int = 1
     """Test each seed's final checkpoint with the `ensemble` - 1 before it as one network."""
+    trace: bool = False
+    """Record every step of the test flights (`evaluator --trace`)."""
 
     @cached_property
     def cfg(self) -> TrainConfig:
@@ -141,6 +147,10 @@ def add_sweep_args(parser: argparse.ArgumentParser) -> None:
                         help="also test every checkpoint written each checkpoint_every "
                              "flights on the first split, and draw the curves over training "
                              "with a band over the seeds")
+    parser.add_argument("--trace", action="store_true",
+                        help="record every step of each seed's test flights (evaluator "
+                             "--trace: OUT/seed-N/eval-SPLIT/traces/), for python -m "
+                             "evaluator.trace")
     parser.add_argument("--keep-replay", action="store_true",
                         help="keep each seed's replay buffer once trained (about 390 MB a "
                              "seed with improved), to train it further with quadnav up "
@@ -242,7 +252,7 @@ def test(spec: SweepSpec, seed: int, checkpoint: Path, split: str) -> Evaluation
     """The checkpoint's evaluation on `split`, with the ones before it for an ensemble
     (flown unless it is there already)."""
     return _evaluation(spec, seed, checkpoint, eval_dir(spec, seed, split), split,
-                       spec.flights, 0, spec.ensemble)
+                       spec.flights, 0, spec.ensemble, spec.trace)
 
 
 def tested_as(checkpoint: Path, ensemble: int) -> Path:
@@ -280,7 +290,8 @@ def curve(spec: SweepSpec, seed: int) -> list[Evaluation]:
 
 
 def _evaluation(spec: SweepSpec, seed: int, checkpoint: Path, out: Path, split: str,
-                flights: int, flight_seed: int, ensemble: int = 1) -> Evaluation:
+                flights: int, flight_seed: int, ensemble: int = 1,
+                trace: bool = False) -> Evaluation:
     # `out` holds the evaluations of this seed's checkpoints only, so the file name names one
     # (the path they were flown from may be another, if the sweep has moved since)
     name = tested_as(checkpoint, ensemble).name
@@ -293,7 +304,8 @@ def _evaluation(spec: SweepSpec, seed: int, checkpoint: Path, out: Path, split: 
         subprocess.run(python_module("evaluator.main", "--ckpt", str(checkpoint),
                                      "--ensemble", str(ensemble), "--flights", str(flights),
                                      "--workers", str(spec.workers), "--split", split,
-                                     "--seed", str(flight_seed), "--out", str(out)),
+                                     "--seed", str(flight_seed), "--out", str(out),
+                                     *(["--trace"] if trace else [])),
                        check=True)
         found = flown()
     if not found or (found[0].flights, found[0].seed) != (flights, flight_seed):
@@ -461,7 +473,7 @@ def main(args: argparse.Namespace) -> int:
                      tuple(args.splits or ("test", "test-hard")), args.workers, args.actors,
                      args.precision, args.select or 0,
                      tuple(args.select_splits or ("train",)), args.curves, args.keep_replay,
-                     args.ensemble)
+                     args.ensemble, args.trace)
     try:
         spec.cfg  # noqa: B018  (loads and checks it, once)
     except ValueError as e:

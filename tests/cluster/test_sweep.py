@@ -35,7 +35,7 @@ def sweep(out: Path, *extra: str, fields: str = "checkpoint_every = 6\nhard_frac
 
 def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
     out = tmp_path / "sweep"
-    done = sweep(out, "--precision", "fp32")
+    done = sweep(out, "--precision", "fp32", "--trace")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     summary = json.loads((out / "sweep.json").read_text())
     assert [s["seed"] for s in summary["seeds"]] == [0, 1]
@@ -56,6 +56,9 @@ def test_sweep_trains_each_seed_tests_both_splits_and_resumes(tmp_path):
             (e,) = report["evaluations"]
             assert (e["split"], e["flights"]) == (split, 6)
             assert seed[split]["collision_rate"] == e["collision_rate"]
+            traced = (out / f"seed-{seed['seed']}" / f"eval-{split}" / "traces" /
+                      Path(seed["checkpoint"]).with_suffix(".jsonl").name)
+            assert len(traced.read_text().splitlines()) == 6  # one line per test flight
     collisions = [s["test"]["collision_rate"] for s in summary["seeds"]]
     over = summary["over_seeds"]["test"]["collision_rate"]
     assert over["mean"] == pytest.approx(sum(collisions) / 2)
