@@ -20,10 +20,10 @@ The action table (paper §III-C, §III-D; the turns and speeds are our choice):
 
 A run may set a wider turn (`turn_deg`, `action_table`): its actions turn by it and a third
 of it instead of 15° and 5°, the indices staying the same. Every action flies forward at
-`FORWARD_SPEED` for `DECISION_PERIOD`; "up" and "down" add
-±`VERTICAL_SPEED`. Left is a positive (counter-clockwise) yaw in the ENU frame. The turn a
-step flies is the navigator's turn (which faces the goal) plus the DQN's turn; the altitude is
-the DQN's alone (paper §III-D).
+`FORWARD_SPEED` for `DECISION_PERIOD`; "up" and "down" add ±`VERTICAL_SPEED`. Left is a
+positive (counter-clockwise) yaw in the ENU frame. The turn a step flies is the navigator's
+turn (which faces the goal) plus the DQN's turn; the altitude is the DQN's alone (paper
+§III-D).
 """
 
 from __future__ import annotations

@@ -5,10 +5,10 @@
 The DQN steers with 13 actions, and the navigator makes every step's heading the goal's
 bearing plus the DQN's turn (at most 15° either way, or `--turn-deg` as a run's `turn_deg`
 sets it; docs/design.md §1.5). So no policy can turn away from the goal by more than that,
-whatever it sees. This module asks, for each of
-the evaluator's flights (the same layouts and starts, seeded per index), whether *any*
-sequence of those actions reaches the goal without touching anything: `common.sim.planner.plan`,
-a best-first search over the actions with the layout known, for an ideal drone.
+whatever it sees. This module asks, for each of the evaluator's flights (the same layouts and
+starts, seeded per index), whether *any* sequence of those actions reaches the goal without
+touching anything: `common.sim.planner.plan`, a best-first search over the actions with the
+layout known, for an ideal drone.
 
 The drone it plans for is ideal, so the answer is a floor for every policy: a flight it cannot
 fly is, to the search's resolution, out of reach of every policy with the real, slower-turning
