@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from common.sim.navigator import wrap_deg
-from common.spec import ACTIONS, TURN_DEG, action_table
+from common.spec import TURN_DEG, action_table
 
 LAST = 4
 """Decisions before a collision that the summary shows (4: the last 4 m of flight)."""
@@ -141,6 +141,11 @@ def flight_scene(flight: dict[str, Any]) -> dict[str, Any]:
 # --- what the collisions did
 
 
+def flight_turn_deg(flight: dict[str, Any]) -> float:
+    """The wide turn of the actions a traced flight flew (15° in traces made before it)."""
+    return flight.get("turn_deg", TURN_DEG)
+
+
 def turn_label(action: int, turn_deg: float = TURN_DEG) -> str:
     """An action as its altitude's initial and the network's turn: ``L+5``, ``U-15``, ``L0``
     (of the actions with the wide turn `turn_deg`)."""
@@ -176,7 +181,7 @@ def collisions(flights: Iterable[dict[str, Any]], last: int = LAST) -> list[Coll
     for f in flights:
         if f["outcome"] != "collision":
             continue
-        actions, turn_deg = f["action"][-last:], f.get("turn_deg", TURN_DEG)
+        actions, turn_deg = f["action"][-last:], flight_turn_deg(f)
         turns = [action_table(turn_deg)[a].turn_deg for a in actions]
         nav = f["navigator_turn_deg"][-last:]
         where = f["position"][-last - 1:-1]
@@ -249,15 +254,15 @@ def plot(flights: Sequence[dict[str, Any]], path: str | Path, *, limit: int = 12
             ax.add_patch(patches.Rectangle((x - sx / 2, y - sy / 2), sx, sy, color="0.85"))
         for o in scene["obstacles"]:
             ax.add_patch(_obstacle_patch(o, patches))
-        p = np.asarray(f["position"])
+        p, turn_deg = np.asarray(f["position"]), flight_turn_deg(f)
         ax.plot(p[:, 0], p[:, 1], "-", color="tab:blue", lw=1)
         for k in range(max(0, len(f["action"]) - last), len(f["action"])):
-            turn = ACTIONS[f["action"][k]].turn_deg
+            turn = action_table(turn_deg)[f["action"][k]].turn_deg
             ax.plot(*p[k, :2], "o", ms=3, color="tab:green" if turn > 0 else
                     "tab:red" if turn < 0 else "k")
         ax.plot(*p[-1, :2], "x", color="k", ms=8)
         ax.plot(*scene["goal"][:2], "*", color="gold", ms=12, mec="k")
-        labels = " ".join(turn_label(a, f.get("turn_deg", TURN_DEG)) for a in f["action"][-last:])
+        labels = " ".join(turn_label(a, turn_deg) for a in f["action"][-last:])
         ax.set_title(f"flight {f['index']}: {f['hit']} after {f['steps']} steps ({labels})",
                      fontsize=9)
         ax.set_aspect("equal")
