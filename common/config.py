@@ -200,6 +200,12 @@ class TrainConfig:
     al. 2018), here online, so the network's first own flights start from weights trained on
     demonstrations only. The count is the learner's (carried by its weights), so a restarted
     actor does not fly them again. 0 (the paper) flies none. Our choice."""
+    demo_updates: int = 0
+    """Updates the learner makes on top of the replay ratio once it has counted `demo_steps`
+    env steps, while the paced actors wait (`common.schedule.ReplayRatio`): DQfD's
+    pre-training, counted in updates on the demonstrations as Hester et al. 2018 count it,
+    not only in the env steps the planner flies. Needs `demo_steps` and `pace_actors`. 0
+    (the paper) makes none. Our choice."""
     expert_labels: float = 0.0
     """Share of the steps of the network's training flights on which the actor asks the same
     planner what it would do there (`PlannerPilot.advise`, each step drawn) and sends that
@@ -224,7 +230,7 @@ class TrainConfig:
         if self.lr <= 0 or self.lr_end < 0 or self.adam_eps <= 0:
             raise ValueError("need lr > 0, lr_end >= 0 and adam_eps > 0")
         for name in ("augment_shift", "keep_checkpoints", "reset_every", "policy_every",
-                     "demo_loss", "demo_steps"):
+                     "demo_loss", "demo_steps", "demo_updates"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:
@@ -238,6 +244,9 @@ class TrainConfig:
         if self.init_seed < -1:
             raise ValueError(f"init_seed must be -1 (the run's seed) or >= 0, got {self.init_seed}")
         check_weight_init(self.weight_init)
+        if self.demo_updates and not (self.demo_steps and self.pace_actors):
+            raise ValueError("demo_updates needs demo_steps > 0 and pace_actors (the actors "
+                             "wait while the learner makes them)")
         for name in ("hard_fraction", "demo_fraction", "expert_labels"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")

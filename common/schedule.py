@@ -12,6 +12,10 @@ actors do not run ahead of it either:
 - *learner half* (`ReplayRatio.env_steps_allowed`): every weights message carries the
   cluster's env-step count beyond which training would be more than `2 * publish_every`
   updates behind the clock;
+- *pre-training* (`demo_updates`): once the cluster has counted `demo_steps` env steps (the
+  planner's flights, DQfD's pre-training phase), the clock allows `demo_updates` updates more,
+  so the paced actors wait while the learner makes them on the demonstrations alone, and the
+  network's first own flights start from weights trained that much longer;
 - *actor half* (`Pacer`): an actor estimates the cluster's count as the learner's count at
   the weights it runs plus `cluster_size` times its own steps since then. Before a step that
   would reach the limit, it flushes its batch and waits for newer weights.
@@ -91,19 +95,26 @@ class ReplayRatio:
     lag: int
     """Updates training may be behind the clock before paced actors wait."""
     pace: bool
+    demo_steps: int = 0
+    demo_updates: int = 0
+    """Updates the clock allows on top once the cluster has counted `demo_steps` env steps."""
 
     @classmethod
     def of(cls, cfg: TrainConfig) -> ReplayRatio:
         return cls(cfg.update_every, cfg.learning_starts, 2 * cfg.publish_every,
-                   cfg.pace_actors)
+                   cfg.pace_actors, cfg.demo_steps, cfg.demo_updates)
+
+    def pretraining(self, env_steps: int) -> int:
+        """The pre-training updates the clock allows after `env_steps` of the cluster's."""
+        return self.demo_updates if env_steps >= self.demo_steps else 0
 
     def is_trainable(self, replay_size: int) -> bool:
         """Whether env steps received now count on the clock."""
         return replay_size >= self.learning_starts
 
-    def updates_due(self, trainable_steps: int, updates: int) -> int:
+    def updates_due(self, trainable_steps: int, updates: int, env_steps: int) -> int:
         """Updates the clock allows now, less those made (negative: ahead, never happens)."""
-        return trainable_steps // self.update_every - updates
+        return trainable_steps // self.update_every + self.pretraining(env_steps) - updates
 
     def usual_lag(self, actors: int, transition_batch: int) -> int:
         """Updates training is behind the clock in a healthy run: `lag` when paced, plus
@@ -114,12 +125,13 @@ class ReplayRatio:
     def env_steps_allowed(self, env_steps: int, trainable_steps: int, updates: int,
                           replay_size: int) -> int:
         """The cluster's env-step count beyond which training would be more than `lag`
-        updates behind (`NO_LIMIT` without pacing). Before learning starts, the steps the
-        replay still lacks are allowed on top."""
+        updates behind (`NO_LIMIT` without pacing; 0 at least). Before learning starts, the
+        steps the replay still lacks are allowed on top."""
         if not self.pace:
             return NO_LIMIT
         missing = max(0, self.learning_starts - replay_size)
-        return env_steps + missing + (updates + self.lag) * self.update_every - trainable_steps
+        owed = updates + self.lag - self.pretraining(env_steps)
+        return max(0, env_steps + missing + owed * self.update_every - trainable_steps)
 
 
 class Pacer:

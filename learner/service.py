@@ -91,6 +91,7 @@ class Learner:
         self.health_timeout = 60.0
         """`health` fails after this many seconds without an update that was due."""
         self._updated_at = self._received_at = time.monotonic()
+        self._pretraining_until = 0  # the updates count that ends `demo_updates`, once begun
         self._log = RateLimitedLog(log)
         self._inbox: queue.Queue[wire.TransitionBatch | wire.EpisodeSummary | Future[Path]
                                  | None] = queue.Queue(INBOX_SIZE)
@@ -291,15 +292,22 @@ class Learner:
 
     def updates_due(self) -> int:
         """Updates the replay ratio allows now, minus those made."""
-        return self.ratio.updates_due(self.ledger.counters.trainable_steps,
-                                      self.trainer.updates)
+        c = self.ledger.counters
+        return self.ratio.updates_due(c.trainable_steps, self.trainer.updates, c.env_steps)
 
     def _maybe_train(self) -> bool:
         due = self.updates_due()
         if due <= 0 or len(self.replay) < self.cfg.learning_starts:
             return False
-        if due > BEHIND_WARNING + self.ratio.usual_lag(len(self.ledger.alive),
-                                                       self.cfg.transition_batch):
+        owed = self.ratio.pretraining(self.ledger.counters.env_steps)
+        if not self._pretraining_until and 0 < owed <= due:  # (a resumed run has made them)
+            self._pretraining_until = self.trainer.updates + due
+            log.info("pre-training: %d updates on the demonstrations while the actors wait "
+                     "(demo_updates)", due)
+        # the pre-training's updates are due by design, not a learner falling behind
+        pretraining = self.trainer.updates < self._pretraining_until
+        if not pretraining and due > BEHIND_WARNING + self.ratio.usual_lag(len(self.ledger.alive),
+                                                         self.cfg.transition_batch):
             self._log.warning("behind", "training is %d updates behind the replay ratio "
                               "(1 per %d env steps)", due, self.cfg.update_every)
         flights = self.ledger.counters.flights
@@ -387,8 +395,8 @@ class Learner:
         return {**books, "updates": updates, "weights_version": self.weights.version,
                 "target_syncs": self.trainer.target_syncs, "resets": self.trainer.resets,
                 "replay_size": len(self.replay),
-                "updates_behind": max(0, self.ratio.updates_due(books["trainable_steps"],
-                                                                updates)),
+                "updates_behind": max(0, self.ratio.updates_due(
+                    books["trainable_steps"], updates, books["env_steps"])),
                 "epsilon": self.epsilon(), "loss": self.trainer.loss,
                 "q_mean": self.trainer.q_mean, "finished": self.finished}
 

@@ -651,6 +651,41 @@ def test_paced_cluster_holds_the_replay_ratio(tmp_path, caplog):
     assert any(a.stats.paused_s > 0 for a in team)
 
 
+def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, caplog,
+                                                                   monkeypatch):
+    """`demo_updates`: when the cluster has counted `demo_steps` env steps, the learner makes
+    that many updates more before the actors step on (beyond the pacing's usual slack)."""
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, flights=12,
+                              publish_every=10, transition_batch=16, update_every=2,
+                              demo_steps=150, demo_updates=200)
+    seen: list[tuple[int, int]] = []  # (the learner's env steps, its updates) at each update
+    maybe_train = Learner._maybe_train
+
+    def record(self):
+        made = maybe_train(self)
+        if made:
+            seen.append((self.ledger.counters.env_steps, self.trainer.updates))
+        return made
+
+    monkeypatch.setattr(Learner, "_maybe_train", record)
+    caplog.set_level("INFO", logger="quadnav.learner")
+    learner, team, _ = run_cluster(tmp_path, cfg)
+    assert learner.finished
+    stats = learner.stats()
+    slack = ReplayRatio.of(cfg).usual_lag(len(team), cfg.transition_batch)
+    due = stats["trainable_steps"] // cfg.update_every + cfg.demo_updates
+    assert due - slack - 1 <= stats["updates"] <= due
+    begun = next(i for i, (env, _) in enumerate(seen) if env >= cfg.demo_steps)
+    env_at, updates_at = seen[begun]
+    during = [env for env, updates in seen[begun:]
+              if updates <= updates_at + cfg.demo_updates - slack]
+    assert len(during) >= cfg.demo_updates - slack
+    assert max(during) - env_at <= slack * cfg.update_every  # the actors waited
+    assert seen[-1][0] > env_at + 2 * slack * cfg.update_every  # and flew on after
+    assert caplog.text.count("pre-training: ") == 1
+    assert "updates behind" not in caplog.text
+
+
 def test_ranks_follow_actors_joining_and_leaving(tmp_path):
     """The learner's weights list the live actors; each actor's rank and cluster size follow
     as actors come and go (no actor is told the cluster's size)."""

@@ -97,3 +97,13 @@ def test_the_pre_training_phase_is_off_by_default_and_not_negative(tmp_path):
     (tmp_path / "s.toml").write_text("demo_steps = -1\n")
     with pytest.raises(ValueError, match="demo_steps must be >= 0"):
         load_config("improved", tmp_path / "s.toml")
+
+
+def test_pre_training_updates_need_the_planners_phase_and_paced_actors(tmp_path):
+    assert load_config("taught").demo_updates == 0
+    (tmp_path / "s.toml").write_text("demo_updates = 3000\n")
+    assert load_config("taught", tmp_path / "s.toml").demo_updates == 3000
+    for preset, extra in (("improved", ""), ("taught", "pace_actors = false\n")):
+        (tmp_path / "s.toml").write_text("demo_updates = 3000\n" + extra)
+        with pytest.raises(ValueError, match="demo_updates needs demo_steps > 0 and pace"):
+            load_config(preset, tmp_path / "s.toml")

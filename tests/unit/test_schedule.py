@@ -87,9 +87,9 @@ def test_ape_x_epsilon_per_rank():
 
 def test_updates_due_follow_the_clock():
     ratio = ReplayRatio(update_every=50, learning_starts=500, lag=20, pace=False)
-    assert ratio.updates_due(trainable_steps=0, updates=0) == 0
-    assert ratio.updates_due(trainable_steps=149, updates=0) == 2
-    assert ratio.updates_due(trainable_steps=149, updates=2) == 0
+    assert ratio.updates_due(trainable_steps=0, updates=0, env_steps=0) == 0
+    assert ratio.updates_due(trainable_steps=149, updates=0, env_steps=649) == 2
+    assert ratio.updates_due(trainable_steps=149, updates=2, env_steps=649) == 0
     assert not ratio.is_trainable(499) and ratio.is_trainable(500)
     assert ratio.env_steps_allowed(1000, 900, 10, 5000) == NO_LIMIT  # no pacing asked
 
@@ -103,6 +103,25 @@ def test_pacing_allows_the_lag_and_the_warm_up():
     assert ratio.env_steps_allowed(1000, 900, 440, 5000) == 1020
     # the replay still lacks 30 transitions before learning starts: those on top
     assert ratio.env_steps_allowed(70, 0, 0, 70) == 70 + 30 + 40
+
+
+def test_pretraining_owes_updates_and_holds_the_actors_until_made():
+    ratio = ReplayRatio(update_every=2, learning_starts=100, lag=20, pace=True,
+                        demo_steps=1000, demo_updates=300)
+    # before the planner's phase ends: the ratio alone
+    assert ratio.updates_due(trainable_steps=898, updates=449, env_steps=998) == 0
+    assert ratio.env_steps_allowed(998, 898, 449, 998) == 998 + 40
+    # the cluster reaches demo_steps: 300 updates more are due, and no step is allowed
+    # until all but the lag's worth of them are made
+    assert ratio.updates_due(900, 450, env_steps=1000) == 300
+    assert ratio.env_steps_allowed(1000, 900, 450, 1000) == 1000 - 280 * 2
+    assert ratio.env_steps_allowed(1000, 900, 450 + 280, 1000) == 1000
+    # made: the ratio again, the 300 counted on top for the rest of the run
+    assert ratio.updates_due(900, 750, env_steps=1000) == 0
+    assert ratio.env_steps_allowed(1000, 900, 750, 1000) == 1040
+    assert ratio.updates_due(1900, 1250, env_steps=2000) == 0
+    assert ratio.env_steps_allowed(1000, 900, 0, 1000) == 0  # more owed than flown: none
+    assert ReplayRatio.of(load_config("taught")).pretraining(10**6) == 0  # off by default
 
 
 def test_the_usual_lag_is_pacings_plus_one_batch_from_every_actor():
