@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -82,9 +82,8 @@ class Actor:
         self.max_episodes = max_episodes
         """Stop after this many flights (None: fly until stopped)."""
         self.ns = routes.check_namespace(namespace)
-        self.env = QuadNavEnv(split="train", camera=cfg.camera, max_steps=cfg.max_steps,
+        self.env = QuadNavEnv(split="train", **asdict(cfg.policy_env),
                               depth_noise=cfg.depth_noise, dropout=cfg.dropout,
-                              navigator_climb=cfg.navigator_climb, turn_deg=cfg.turn_deg,
                               clearance_penalty=cfg.clearance_penalty,
                               clearance_margin=cfg.clearance_margin)
         self.model = QNetwork.of(cfg).eval()

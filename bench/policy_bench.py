@@ -41,7 +41,7 @@ def run(quick: bool = False) -> dict[str, float | str]:
     per_block = 20 if quick else 200
     policy = load_policy(SHIPPED)
     model = policy.network()
-    frames = _frames(policy.camera, 64)
+    frames = _frames(policy.env.camera, 64)
     ns, ports = f"pbench{free_port()}", {"torch": free_port(), "onnx": free_port()}
     procs = [subprocess.Popen(
         [sys.executable, "-m", "deploy.cli", "serve", "--ckpt", str(SHIPPED), "--listen",

@@ -21,6 +21,7 @@ from common.spec import (
     FRAME_SHAPE,
     MAX_STEPS,
     TURN_DEG,
+    PolicyEnv,
     check_camera,
     check_clearance,
     check_navigator_climb,
@@ -259,6 +260,11 @@ class TrainConfig:
         check_navigator_climb(self.navigator_climb)
         check_turn(self.turn_deg)
         check_clearance(self.clearance_penalty, self.clearance_margin)
+
+    @property
+    def policy_env(self) -> PolicyEnv:
+        """The env settings its policies are trained in, and so fly in."""
+        return PolicyEnv(self.camera, self.max_steps, self.navigator_climb, self.turn_deg)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:

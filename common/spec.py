@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import IntEnum
 from typing import Any
 
@@ -252,19 +252,52 @@ def check_clearance(penalty: object, margin: object) -> None:
         raise ValueError(f"clearance_margin must be a finite number in (0, inf), not {margin!r}")
 
 
+@dataclass(frozen=True)
+class PolicyEnv:
+    """The env settings a policy flies in: those it was trained in (a checkpoint's config
+    carries them), since its network expects that camera, that step limit, that navigator
+    and those turns. Carried as one from the checkpoint to the policy card, the evaluator's
+    flights and their report; `ValueError` for a value the env would refuse."""
+
+    camera: str = DEFAULT_CAMERA
+    max_steps: int = MAX_STEPS
+    navigator_climb: float = 0.0
+    """The navigator's climb towards the goal's altitude, m/s at most (0: the DQN's alone)."""
+    turn_deg: float = TURN_DEG
+    """The actions' wide turn (`action_table`)."""
+
+    def __post_init__(self) -> None:
+        check_camera(self.camera)
+        if (isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int)
+                or self.max_steps < 1):
+            raise ValueError(f"max_steps must be an int >= 1, not {self.max_steps!r}")
+        object.__setattr__(self, "navigator_climb", check_navigator_climb(self.navigator_climb))
+        object.__setattr__(self, "turn_deg", check_turn(self.turn_deg))
+
+    @classmethod
+    def of(cls, config: Any) -> PolicyEnv:
+        """Those of a `TrainConfig` as a dict (a checkpoint's `config`); the defaults where
+        a key is absent, as in checkpoints from before it (and baselines, which have none)."""
+        config = config if isinstance(config, dict) else {}
+        return cls(**{f: config[f] for f in POLICY_ENV_KEYS if f in config})
+
+
+POLICY_ENV_KEYS = tuple(f.name for f in fields(PolicyEnv))
+"""`PolicyEnv`'s fields: the names a `TrainConfig`, the env and a report give them too."""
+
+
 _TO_FRAME = {"area": "area-average resize (OpenCV INTER_AREA)",
              "min": "each block's nearest depth (the minimum over blocks of image_px / 80 "
                     "pixels), before quantisation"}
 
 
-def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0,
-                flight_state: bool = False, turn_deg: float = TURN_DEG) -> dict[str, Any]:
-    """How to fly a policy trained with `camera`, `max_steps`, `navigator_climb`, (or
-    without) the flight state and the wide turn `turn_deg` outside this code base: what its
-    network takes and gives, what each action commands, how the navigator's turn (and climb)
-    joins in. The JSON sidecar of an exported network, and what `quadnav serve` tells its
-    clients."""
-    mode = CAMERAS[check_camera(camera)]
+def policy_card(env: PolicyEnv, flight_state: bool = False) -> dict[str, Any]:
+    """How to fly a policy trained in `env`, with (or without) the flight state, outside this
+    code base: what its network takes and gives, what each action commands, how the
+    navigator's turn (and climb) joins in. The JSON sidecar of an exported network, and what
+    `quadnav serve` tells its clients."""
+    camera, navigator_climb, turn_deg = env.camera, env.navigator_climb, env.turn_deg
+    mode = CAMERAS[camera]
     return {
         "format": 1,
         "input": {"name": "obs", "dtype": "uint8", "shape": ["batch", STACK, *FRAME_SHAPE],
@@ -299,6 +332,6 @@ def policy_card(camera: str, max_steps: int, navigator_climb: float = 0.0,
                                   "distance to the goal"),
         "navigator_climb_m_s": navigator_climb,
         "turn_deg": turn_deg,
-        "max_steps": max_steps,
+        "max_steps": env.max_steps,
         "goal_radius_m": GOAL_RADIUS,
     }

@@ -82,7 +82,7 @@ class PolicyServer:
     def __init__(self, policy: PolicyCheckpoint, q_values: QValues, transport: Transport, *,
                  namespace: str = routes.DEFAULT_NAMESPACE, backend: str = "torch") -> None:
         self.q_values, self.transport = q_values, transport
-        self.flight_state, self.turn_deg = policy.flight_state, policy.turn_deg
+        self.flight_state, self.turn_deg = policy.flight_state, policy.env.turn_deg
         self.ns = routes.check_namespace(namespace)
         self.version = policy.weights_version
         self.info = wire.encode(wire.PolicyInfo(json.dumps({**policy.card(),

@@ -43,12 +43,12 @@ from typing import Any
 
 from common.cli import run_main
 from common.sim.scene import SPLITS
+from common.spec import POLICY_ENV_KEYS
 from evaluator.intervals import bootstrap, bootstrap_difference, bootstrap_paired_difference
 from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
 from evaluator.report import load_evaluations, markdown_table
 
-COMPARED = tuple(k for k in PROTOCOL_KEYS
-                 if k not in ("camera", "max_steps", "navigator_climb", "turn_deg"))
+COMPARED = tuple(k for k in PROTOCOL_KEYS if k not in POLICY_ENV_KEYS)
 """The report's protocol, less what each checkpoint flies with from its own training."""
 Series = dict[str, list[list[Evaluation]]]
 """label -> one list of evaluations (by training flights) per run."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from evaluator import report, trace
@@ -55,13 +55,12 @@ class EvalOptions:
     def settings_for(self, policy: Policy) -> FlightSettings:
         # The navigator baseline has no network to be ε-greedy with: it always goes forward.
         epsilon = 0.0 if policy.weights is None else self.epsilon
-        return FlightSettings(split=self.split, scene=self.scene,
-                              camera=self.camera or policy.camera,
-                              max_steps=self.max_steps or policy.max_steps,
-                              epsilon=epsilon, seed=self.seed, device=self.device,
+        env = replace(policy.env, camera=self.camera or policy.env.camera,
+                      max_steps=self.max_steps or policy.env.max_steps)
+        return FlightSettings(split=self.split, scene=self.scene, env=env, epsilon=epsilon,
+                              seed=self.seed, device=self.device,
                               depth_noise=self.depth_noise, dropout=self.dropout,
-                              navigator_climb=policy.navigator_climb,
-                              turn_deg=policy.turn_deg, trace=self.trace)
+                              trace=self.trace)
 
 
 def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,
@@ -75,8 +74,8 @@ def evaluate(policy: Policy, options: EvalOptions, out_dir: str | Path,
     label = short_name(policy.name)
     log.info("%s: %d test flights on the %s, %d worker(s), camera %s, step limit %d, ε %g",
              label, options.flights, f"scene {settings.scene}" if settings.scene
-             else f"{settings.split} split", options.workers, settings.camera,
-             settings.max_steps, settings.epsilon)
+             else f"{settings.split} split", options.workers, settings.env.camera,
+             settings.env.max_steps, settings.epsilon)
     start = time.monotonic()
     results = run_flights(policy, settings, options.flights, options.workers, stop=stop,
                           progress=options.progress, desc=label)

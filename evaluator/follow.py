@@ -37,7 +37,7 @@ from common.protocol.checkpoint import CheckpointError, checkpoint_dir, list_che
 from common.runtime import RateLimitedLog
 from evaluator import report
 from evaluator.evaluate import EvalOptions, evaluate
-from evaluator.metrics import METRIC_KEYS, PROTOCOL_KEYS, Evaluation
+from evaluator.metrics import METRIC_KEYS, Evaluation
 from evaluator.policy import from_checkpoint
 from evaluator.protocol import EvaluationInterrupted
 
@@ -210,8 +210,7 @@ class Follower:
                 log.error("%s", e)
                 continue
             settings = self.options.settings_for(policy)
-            wanted = {"flights": self.options.flights,
-                      **{k: getattr(settings, k) for k in PROTOCOL_KEYS if k != "flights"}}
+            wanted = settings.protocol(self.options.flights)
             if any(e.checkpoint == policy.name and e.weights_version == policy.weights_version
                    and e.protocol() == wanted for e in report.load_evaluations(self.out_dir)):
                 continue  # already in the report (a restarted evaluator resumes)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from common.spec import DEFAULT_CAMERA, MAX_STEPS, TURN_DEG
+from common.spec import DEFAULT_CAMERA, MAX_STEPS, POLICY_ENV_KEYS, TURN_DEG
 
 Outcome = Literal["collision", "goal", "timeout"]
 OUTCOMES: tuple[Outcome, ...] = ("collision", "goal", "timeout")
@@ -113,8 +113,8 @@ def short_name(checkpoint: str) -> str:
 
 
 #: Evaluations are comparable (one curve) only when these agree.
-PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", "camera", "max_steps",
-                 "depth_noise", "dropout", "navigator_climb", "turn_deg")
+PROTOCOL_KEYS = ("flights", "split", "scene", "seed", "epsilon", *POLICY_ENV_KEYS,
+                 "depth_noise", "dropout")
 
 
 @dataclass(frozen=True)

@@ -99,8 +99,7 @@ def fly_planned(env: QuadNavEnv, index: int, *, seed: int = 0, radius: float = F
     `PlannerPilot` on the real drone: what knowing the layout achieves with the 13 actions
     and the drone's own dynamics, for this planner."""
     pilot = PlannerPilot(env, radius=radius, margin=margin, above=above, expansions=expansions)
-    settings = FlightSettings(split=env.split, max_steps=env.max_steps, seed=seed,
-                              turn_deg=env.turn_deg)
+    settings = FlightSettings(split=env.split, env=env.policy_env, seed=seed)
     return fly(env, pilot, settings, index)
 
 

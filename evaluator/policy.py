@@ -35,7 +35,7 @@ from common.network import (
 )
 from common.protocol import routes
 from common.protocol.checkpoint import PolicyCheckpoint, combine, load_policy
-from common.spec import DEFAULT_CAMERA, FORWARD, MAX_STEPS, TURN_DEG
+from common.spec import FORWARD, TURN_DEG, PolicyEnv
 
 BASELINES = ("navigator", "untrained")
 
@@ -49,17 +49,11 @@ class Policy:
     weights: dict[str, np.ndarray] | None
     flights_trained: int
     """Training flights behind the weights (0 for baselines)."""
-    camera: str
-    """The camera the network was trained with (the evaluation's default)."""
-    max_steps: int
-    """The step limit it was trained with (the evaluation's default)."""
+    env: PolicyEnv = PolicyEnv()
+    """The env settings it was trained in: its flights fly in them, as its network expects
+    (the evaluator may be told another camera or step limit)."""
     weights_version: int = -1
     env_steps: int = 0
-    navigator_climb: float = 0.0
-    """The navigator climb it was trained with, m/s (0: the altitude is the DQN's alone); its
-    flights fly with it, as the network expects."""
-    turn_deg: float = TURN_DEG
-    """The wide turn of the actions it was trained with (`common.spec.action_table`)."""
     service: str | None = None
     """The Zenoh endpoint of a policy service (`quadnav serve`) that chooses the actions."""
     namespace: str = routes.DEFAULT_NAMESPACE
@@ -124,8 +118,8 @@ class NetworkPilot:
 
 
 def baseline(name: str, seed: int = 0) -> Policy:
-    """The `navigator` or `untrained` baseline, with the default camera and step limit (the
-    ones of checkpoints whose config lacks them, too)."""
+    """The `navigator` or `untrained` baseline, in the default `PolicyEnv` (that of checkpoints
+    whose config lacks them, too)."""
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})")
     weights = None
@@ -133,8 +127,7 @@ def baseline(name: str, seed: int = 0) -> Policy:
         with torch.random.fork_rng(devices=[]):  # leave the caller's RNG alone
             torch.manual_seed(seed)
             weights = named_arrays(QNetwork())
-    return Policy(name=f"baseline:{name}", weights=weights, flights_trained=0,
-                  camera=DEFAULT_CAMERA, max_steps=MAX_STEPS)
+    return Policy(name=f"baseline:{name}", weights=weights, flights_trained=0)
 
 
 def from_checkpoint(*paths: str | Path) -> Policy:
@@ -151,10 +144,8 @@ def from_policy(members: list[PolicyCheckpoint]) -> Policy:
     several); `ValueError` when they were not trained to fly alike."""
     c = combine(members)
     return Policy(name=ensemble_name(str(c.path.resolve()), len(members)), weights=c.weights,
-                  flights_trained=c.flights_trained, camera=c.camera, max_steps=c.max_steps,
-                  weights_version=c.weights_version, env_steps=c.env_steps,
-                  navigator_climb=c.navigator_climb, turn_deg=c.turn_deg,
-                  ensemble_with=c.ensemble_with)
+                  flights_trained=c.flights_trained, env=c.env, weights_version=c.weights_version,
+                  env_steps=c.env_steps, ensemble_with=c.ensemble_with)
 
 
 def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Policy:
@@ -166,11 +157,12 @@ def from_service(endpoint: str, namespace: str = routes.DEFAULT_NAMESPACE) -> Po
         card = pilot.card()
     finally:
         pilot.close()
+    env = PolicyEnv(camera=card["camera"]["mode"], max_steps=card["max_steps"],
+                    navigator_climb=card.get("navigator_climb_m_s", 0.0),
+                    turn_deg=card.get("turn_deg", TURN_DEG))
     return Policy(name=f"service:{endpoint}", weights=None,
-                  flights_trained=card["flights_trained"], camera=card["camera"]["mode"],
-                  max_steps=card["max_steps"], weights_version=card["weights_version"],
-                  navigator_climb=float(card.get("navigator_climb_m_s", 0.0)),
-                  turn_deg=float(card.get("turn_deg", TURN_DEG)), service=endpoint,
+                  flights_trained=card["flights_trained"], env=env,
+                  weights_version=card["weights_version"], service=endpoint,
                   namespace=namespace)
 
 

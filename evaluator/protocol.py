@@ -30,7 +30,7 @@ import signal
 import tempfile
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -39,8 +39,8 @@ import torch
 from tqdm import tqdm
 
 from common.sim.navigator import navigator_turn_deg
-from common.spec import DEFAULT_CAMERA, MAX_STEPS, NUM_ACTIONS, TURN_DEG
-from evaluator.metrics import FlightResult
+from common.spec import NUM_ACTIONS, PolicyEnv
+from evaluator.metrics import PROTOCOL_KEYS, FlightResult
 from evaluator.policy import Pilot, Policy
 from evaluator.trace import FlightTrace
 
@@ -63,10 +63,9 @@ class FlightSettings:
     """Places to fly: "test" never appear in training (paper §IV-A)."""
     scene: str | None = None
     """A scene file to fly instead of procedural places."""
-    camera: str = DEFAULT_CAMERA
-    """Camera mode; the evaluator defaults it to the checkpoint's training camera."""
-    max_steps: int = MAX_STEPS
-    """Step limit; the evaluator defaults it to the checkpoint's training limit."""
+    env: PolicyEnv = PolicyEnv()
+    """Camera, step limit, navigator and turns: the evaluator takes the policy's training
+    ones (its camera and step limit may be told others)."""
     epsilon: float = 0.0
     """Chance of a uniformly random action per step (our choice: 0, greedy)."""
     seed: int = 0
@@ -77,13 +76,13 @@ class FlightSettings:
     """Depth noise of the camera, relative (`QuadNavEnv`'s `depth_noise`); 0: clean frames."""
     dropout: float = 0.0
     """Chance a pixel has no return (`QuadNavEnv`'s `dropout`); 0: none."""
-    navigator_climb: float = 0.0
-    """The navigator's climb towards the goal's altitude, m/s at most (`QuadNavEnv`'s); the
-    evaluator takes the policy's training one."""
-    turn_deg: float = TURN_DEG
-    """The actions' wide turn (`QuadNavEnv`'s); the evaluator takes the policy's training one."""
     trace: bool = False
     """Record every step of every flight (`evaluator.trace`); changes nothing that is flown."""
+
+    def protocol(self, flights: int) -> dict[str, object]:
+        """What `Evaluation.protocol` of `flights` flown so will say."""
+        flat = {**asdict(self), **asdict(self.env), "flights": flights}
+        return {k: flat[k] for k in PROTOCOL_KEYS}
 
 
 def flight_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
@@ -126,11 +125,8 @@ class _Worker:
         from common.sim.env import QuadNavEnv
 
         self.settings = settings
-        self.env = QuadNavEnv(split=settings.split, scene=settings.scene,
-                              camera=settings.camera, max_steps=settings.max_steps,
-                              depth_noise=settings.depth_noise, dropout=settings.dropout,
-                              navigator_climb=settings.navigator_climb,
-                              turn_deg=settings.turn_deg)
+        self.env = QuadNavEnv(split=settings.split, scene=settings.scene, **asdict(settings.env),
+                              depth_noise=settings.depth_noise, dropout=settings.dropout)
         self.pilot = policy.pilot(settings.device)
 
     def run(self, indices: range) -> list[FlightResult]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Iterable, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -46,12 +47,10 @@ def make_evaluation(policy: Policy, settings: FlightSettings, results: Sequence[
         checkpoint=policy.name, flights_trained=policy.flights_trained, flights=len(results),
         split=settings.split, seed=settings.seed, epsilon=settings.epsilon,
         **compute_metrics(results), **failures(results), scene=settings.scene,
-        camera=settings.camera, max_steps=settings.max_steps,
-        weights_version=policy.weights_version,
+        **asdict(settings.env), weights_version=policy.weights_version,
         env_steps=policy.env_steps, workers=workers, elapsed_s=round(elapsed_s, 3),
         flights_per_s=round(len(results) / max(elapsed_s, 1e-9), 3),
-        depth_noise=settings.depth_noise, dropout=settings.dropout,
-        navigator_climb=settings.navigator_climb, turn_deg=settings.turn_deg)
+        depth_noise=settings.depth_noise, dropout=settings.dropout)
 
 
 def load_evaluations(out_dir: str | Path) -> list[Evaluation]:

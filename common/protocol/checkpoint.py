@@ -42,15 +42,7 @@ import torch
 
 from common.network import QEnsemble, QNetwork, flying, named_arrays, takes_flight_state
 from common.runtime import atomic_file, atomic_write
-from common.spec import (
-    DEFAULT_CAMERA,
-    MAX_STEPS,
-    TURN_DEG,
-    check_camera,
-    check_navigator_climb,
-    check_turn,
-    policy_card,
-)
+from common.spec import PolicyEnv, policy_card
 
 FORMAT = 1
 POLICY_KEYS = frozenset({"online", "config", "flights"})
@@ -196,15 +188,11 @@ class PolicyCheckpoint:
     weights: dict[str, np.ndarray]
     """The network that flies, as named float32 arrays (the wire's tensors): the `ema` one
     where the run kept one (`policy_ema`), else `online`."""
-    camera: str
-    max_steps: int
+    env: PolicyEnv
+    """The env settings it was trained in, and flies in."""
     flights_trained: int
     weights_version: int
     env_steps: int
-    navigator_climb: float = 0.0
-    """The navigator climb it was trained with (m/s; 0: the altitude is the DQN's alone)."""
-    turn_deg: float = TURN_DEG
-    """The wide turn of its actions (`common.spec.action_table`)."""
     ensemble_with: tuple[dict[str, np.ndarray], ...] = ()
     """Earlier networks of its run flying with `weights` as one, oldest first: each action is
     the argmax of the mean of their Q-values (`combine`; a file of `export_ensemble`);
@@ -227,8 +215,7 @@ class PolicyCheckpoint:
 
     def card(self) -> dict[str, Any]:
         """How to fly it elsewhere (`common.spec.policy_card`) and where it came from."""
-        return {**policy_card(self.camera, self.max_steps, self.navigator_climb,
-                              self.flight_state, self.turn_deg),
+        return {**policy_card(self.env, self.flight_state),
                 "checkpoint": self.path.name,
                 "flights_trained": self.flights_trained,
                 "weights_version": self.weights_version,
@@ -238,17 +225,16 @@ class PolicyCheckpoint:
 def combine(members: Sequence[PolicyCheckpoint]) -> PolicyCheckpoint:
     """`members` (in training order) flying as one: the last one's path, counts and training
     settings, with every earlier network in `ensemble_with`. `ValueError` if they were not
-    trained to fly alike (camera, step limit, navigator climb, the flight state, turns)."""
+    trained to fly alike (the env's settings, the flight state)."""
     if not members:
         raise ValueError("an ensemble needs at least one network")
     last = members[-1]
-    ours = (last.camera, last.max_steps, last.navigator_climb, last.flight_state, last.turn_deg)
     for m in members:
-        theirs = (m.camera, m.max_steps, m.navigator_climb, m.flight_state, m.turn_deg)
-        if theirs != ours:
-            raise ValueError(f"{m.path.name} was trained with camera, step limit, navigator "
-                             f"climb, flight state and turn {theirs}, {last.path.name} with "
-                             f"{ours}: they cannot fly as one")
+        if (m.env, m.flight_state) != (last.env, last.flight_state):
+            raise ValueError(f"{m.path.name} was trained in {m.env} with"
+                             f"{'' if m.flight_state else 'out'} the flight state, "
+                             f"{last.path.name} in {last.env} with"
+                             f"{'' if last.flight_state else 'out'} it: they cannot fly as one")
     earlier = tuple(w for m in members[:-1] for w in (*m.ensemble_with, m.weights))
     return replace(last, ensemble_with=earlier + last.ensemble_with)
 
@@ -301,9 +287,11 @@ def load_policy(path: str | Path) -> PolicyCheckpoint:
     ensemble_with = tuple(_flying(path, f"ensemble_with[{i}]", w) for i, w in enumerate(earlier))
     if any(takes_flight_state(w) != takes_flight_state(weights) for w in ensemble_with):
         raise CheckpointError(f"{path}: its networks must all take the flight state, or none")
-    camera, max_steps, navigator_climb, turn_deg = _trained_env(path, state.get("config"))
-    return PolicyCheckpoint(path=path, weights=weights, camera=camera, max_steps=max_steps,
-                            navigator_climb=navigator_climb, turn_deg=turn_deg,
+    try:
+        env = PolicyEnv.of(state.get("config"))
+    except ValueError as e:
+        raise CheckpointError(f"{path}: config {e}") from None
+    return PolicyCheckpoint(path=path, weights=weights, env=env,
                             flights_trained=_count(path, state, "flights"),
                             weights_version=_count(path, state, "weights_version"),
                             env_steps=_count(path, state, "env_steps"),
@@ -335,20 +323,3 @@ def _count(path: Path, state: dict[str, Any], key: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise CheckpointError(f"{path}: {key} must be an int >= 0, got {value!r}")
     return value
-
-
-def _trained_env(path: Path, config: Any) -> tuple[str, int, float, float]:
-    """(camera, max_steps, navigator_climb, turn_deg) of the checkpoint's `TrainConfig` dict;
-    the defaults where absent (those of baselines, too)."""
-    config = config if isinstance(config, dict) else {}
-    camera = config.get("camera", DEFAULT_CAMERA)
-    max_steps = config.get("max_steps", MAX_STEPS)
-    try:
-        check_camera(camera)
-        navigator_climb = check_navigator_climb(config.get("navigator_climb", 0.0))
-        turn_deg = check_turn(config.get("turn_deg", TURN_DEG))
-    except ValueError as e:
-        raise CheckpointError(f"{path}: config {e}") from None
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-        raise CheckpointError(f"{path}: config max_steps must be an int >= 1, got {max_steps!r}")
-    return camera, max_steps, navigator_climb, turn_deg

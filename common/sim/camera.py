@@ -72,7 +72,7 @@ class DepthCamera:
 
     def __init__(self, client: int, mode: str = "default") -> None:
         spec = CAMERAS[check_camera(mode)]
-        self.client = client
+        self.client, self.mode = client, mode
         self.size = spec.image_px
         self._reduce = spec.reduce
         self._projection = p.computeProjectionMatrixFOV(spec.vfov_deg, IMAGE_RATIO, NEAR, FAR)

@@ -34,6 +34,7 @@ from common.spec import (
     OBS_SHAPE,
     STACK,
     TURN_DEG,
+    PolicyEnv,
     check_clearance,
     check_navigator_climb,
     check_sensor,
@@ -240,6 +241,12 @@ class QuadNavEnv(gym.Env):
             short = self.clearance_margin - self.clearance()
             reward -= self.clearance_penalty * max(short, 0.0)
         return float(reward)
+
+    @property
+    def policy_env(self) -> PolicyEnv:
+        """The settings a policy flying here must have been trained in."""
+        return PolicyEnv(camera=self.camera.mode, max_steps=self.max_steps,
+                         navigator_climb=self.navigator_climb, turn_deg=self.turn_deg)
 
     def clearance(self) -> float:
         """Metres from the drone's centre to the nearest solid, horizontally at its height

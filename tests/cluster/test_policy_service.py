@@ -79,7 +79,7 @@ def test_the_test_protocol_through_the_service_gives_the_in_process_report(proce
 def test_bad_requests_get_an_error_while_other_clients_are_served(processes):
     policy = load_policy(SHIPPED)
     model = policy.network()
-    want = recorded_observations(model, policy.camera, 24)
+    want = recorded_observations(model, policy.env.camera, 24)
     with torch.inference_mode():
         best = model(torch.from_numpy(want)).numpy().argmax(1)
     assert len(set(best.tolist())) > 1, "the observations all want one action"
@@ -115,7 +115,7 @@ def test_bad_requests_get_an_error_while_other_clients_are_served(processes):
 
 def test_the_onnx_service_answers_as_the_torch_one(processes):
     policy = load_policy(SHIPPED)
-    observations = recorded_observations(policy.network(), policy.camera, 10)
+    observations = recorded_observations(policy.network(), policy.env.camera, 10)
     torch_service = Service(processes, SHIPPED, name="serve-torch")
     onnx_service = Service(processes, SHIPPED, "--onnx", name="serve-onnx")
     try:

@@ -24,6 +24,7 @@ from common.protocol.checkpoint import (
     load_policy,
     policy_path,
 )
+from common.spec import PolicyEnv
 from deploy.inprocess import run_in_process
 from evaluator import main as cli_main
 from evaluator.policy import baseline, from_checkpoint
@@ -34,18 +35,18 @@ from evaluator.protocol import (
     run_flights,
 )
 
-FAST = FlightSettings(camera="fast", max_steps=40)
+FAST = FlightSettings(env=PolicyEnv("fast", 40))
 
 
 def test_two_workers_give_exactly_the_numbers_of_one():
     policy = baseline("untrained", seed=0)  # collides on some flights, reaches the goal on others
-    settings = FlightSettings(camera="fast", max_steps=40, epsilon=0.1, seed=3)
+    settings = FlightSettings(env=PolicyEnv("fast", 40), epsilon=0.1, seed=3)
     one = run_flights(policy, settings, 12, workers=1, progress=False)
     two = run_flights(policy, settings, 12, workers=2, progress=False)
     assert one == two
     assert [r.index for r in two] == list(range(12))
     assert len({r.outcome for r in one}) > 1, "a test that cannot tell outcomes apart"
-    other_seed = run_flights(policy, FlightSettings(camera="fast", max_steps=40, seed=4), 12,
+    other_seed = run_flights(policy, FlightSettings(env=PolicyEnv("fast", 40), seed=4), 12,
                              progress=False)
     assert other_seed != one
 
@@ -68,7 +69,7 @@ def test_a_flight_does_not_depend_on_the_flights_before_it(tmp_path, one_torch_t
              "obstacles": [{"kind": "column", "center": [12.0, 0.0], "radius": 0.4}],
              "houses": [{"center": [10.0, 16.0], "size": [8.0, 8.0, 6.0]}]}
     (tmp_path / "scene.json").write_text(json.dumps(scene))
-    settings = FlightSettings(scene=str(tmp_path / "scene.json"), camera="fast", max_steps=40,
+    settings = FlightSettings(scene=str(tmp_path / "scene.json"), env=PolicyEnv("fast", 40),
                               epsilon=0.3)
     pilot = baseline("untrained").pilot()
     envs = [QuadNavEnv(scene=settings.scene, camera="fast", max_steps=40) for _ in range(2)]
@@ -90,13 +91,14 @@ def test_a_set_stop_event_abandons_the_flights():
 
 WORKERS_THAT_DIE = """
 import multiprocessing, sys, threading
+from common.spec import PolicyEnv
 from evaluator.policy import baseline
 from evaluator.protocol import EvaluationInterrupted, FlightSettings, run_flights
 multiprocessing.get_context("spawn").set_executable(sys.argv[1])
 stop = threading.Event()
 threading.Timer(2.0, stop.set).start()
 try:
-    run_flights(baseline("untrained"), FlightSettings(camera="fast"), 4, 2, stop=stop,
+    run_flights(baseline("untrained"), FlightSettings(env=PolicyEnv("fast")), 4, 2, stop=stop,
                 progress=False)
 except EvaluationInterrupted:
     print("stopped")
@@ -141,10 +143,10 @@ def test_checkpoint_policy_keeps_its_training_settings(smoke_run_dir):
     path = smoke_run_dir / "checkpoints" / "flights-000003.pt"
     policy = from_checkpoint(path)
     assert policy.flights_trained == 3 and policy.name == str(path.resolve())
-    assert (policy.camera, policy.max_steps) == ("fast", 40)  # the smoke preset's
+    assert (policy.env.camera, policy.env.max_steps) == ("fast", 40)  # the smoke preset's
     assert policy.weights_version >= 1
-    assert cli_main.EvalOptions().settings_for(policy).camera == "fast"
-    assert cli_main.EvalOptions(camera="default").settings_for(policy).camera == "default"
+    assert cli_main.EvalOptions().settings_for(policy).env.camera == "fast"
+    assert cli_main.EvalOptions(camera="default").settings_for(policy).env.camera == "default"
 
 
 def test_an_exported_policy_flies_like_its_checkpoint_and_cannot_resume(smoke_run_dir,
@@ -158,8 +160,8 @@ def test_an_exported_policy_flies_like_its_checkpoint_and_cannot_resume(smoke_ru
     assert checkpoint_tool(["export", str(full), str(exported)]) == 0
     assert exported.stat().st_size < 0.4 * full.stat().st_size  # no target, no Adam state
     a, b = from_checkpoint(full), from_checkpoint(exported)
-    assert (b.flights_trained, b.camera, b.max_steps, b.weights_version) == (
-        a.flights_trained, a.camera, a.max_steps, a.weights_version)
+    assert (b.flights_trained, b.env, b.weights_version) == (
+        a.flights_trained, a.env, a.weights_version)
     assert all(np.array_equal(a.weights[k], b.weights[k]) for k in a.weights)
     with pytest.raises(CheckpointError, match="cannot resume training"):
         ckpt.resume_state(exported)
@@ -221,7 +223,7 @@ def test_an_ensemble_is_a_checkpoint_and_those_before_it_flying_as_one(smoke_run
         torch.testing.assert_close(both.network()(x), (a.network()(x) + b.network()(x)) / 2)
     one, other = load_policy(first), load_policy(last)
     with pytest.raises(ValueError, match="cannot fly as one"):
-        combine([replace(one, camera="default"), other])
+        combine([replace(one, env=replace(one.env, camera="default")), other])
 
     with pytest.raises(SystemExit) as exit_info:
         cli_main.main(["--ckpt", str(last), "--ensemble", "2", "--flights", "3", "--workers",

@@ -35,7 +35,7 @@ def test_the_exported_network_acts_as_the_checkpoint(tmp_path):
     assert checkpoint_tool(["export-onnx", str(src), str(out)]) == 0
     policy = load_policy(src)
     model = policy.network()
-    obs = recorded_observations(model, policy.camera, 60)
+    obs = recorded_observations(model, policy.env.camera, 60)
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     (inp,), (outp,) = session.get_inputs(), session.get_outputs()
     assert (inp.name, inp.type, inp.shape[1:]) == ("obs", "tensor(uint8)", [4, 80, 80])
@@ -48,7 +48,7 @@ def test_the_exported_network_acts_as_the_checkpoint(tmp_path):
         assert (got.argmax(1) == expected.argmax(1)).all()
     assert len({int(a) for a in want.argmax(1)}) > 1, "the observations all want one action"
     card = json.loads(out.with_suffix(".json").read_text())
-    assert card["camera"]["mode"] == policy.camera == "wide" and card["max_steps"] == 150
+    assert card["camera"]["mode"] == policy.env.camera == "wide" and card["max_steps"] == 150
     assert card["flights_trained"] == 300 and card["weights_version"] == policy.weights_version
     assert [(a["turn_deg"], a["climb_m_s"]) for a in card["actions"]] == [
         (a.turn_deg, float(int(a.altitude))) for a in ACTIONS]

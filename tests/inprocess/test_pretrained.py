@@ -24,8 +24,8 @@ SHIPPED = Path(__file__).resolve().parents[2] / "pretrained" / "taught-300.pt"
 
 def test_the_shipped_checkpoint_is_the_taught_preset_at_300_flights():
     policy = from_checkpoint(SHIPPED)
-    assert policy.flights_trained == 300 and policy.navigator_climb == 0.0
-    assert (policy.camera, policy.max_steps) == ("wide", 150)
+    assert policy.flights_trained == 300 and policy.env.navigator_climb == 0.0
+    assert (policy.env.camera, policy.env.max_steps) == ("wide", 150)
     assert not load_policy(SHIPPED).flight_state  # its frames alone: the ONNX file's one input
     # trained with the taught preset; options added since are at their defaults (off)
     assert TrainConfig.from_dict(load_checkpoint(SHIPPED)["config"]) == load_config("taught")
@@ -35,7 +35,7 @@ def test_the_shipped_checkpoint_is_the_taught_preset_at_300_flights():
 @pytest.mark.slow
 def test_the_shipped_checkpoint_avoids_obstacles_on_unseen_places():
     policy = from_checkpoint(SHIPPED)
-    settings = FlightSettings(split="test", camera=policy.camera, max_steps=policy.max_steps)
+    settings = FlightSettings(split="test", env=policy.env)
     metrics = compute_metrics(run_flights(policy, settings, 100, workers=2, progress=False))
     assert metrics["collision_rate"] <= 0.12
     assert metrics["success_rate"] >= 0.88

@@ -18,7 +18,7 @@ from common.network import QNetwork, named_arrays
 from common.protocol import checkpoint as ckpt
 from common.protocol import routes, wire
 from common.schedule import ReplayRatio
-from common.spec import NO_ACTION, NUM_ACTIONS
+from common.spec import NO_ACTION, NUM_ACTIONS, PolicyEnv
 from common.transport.memory import InMemoryBus, InMemoryTransport
 from deploy.inprocess import run_in_process
 from learner.service import Learner
@@ -89,7 +89,7 @@ def test_a_flight_state_cluster_trains_and_its_policy_flies_with_the_flight_stat
     path = ckpt.list_checkpoints(tmp_path)[-1]
     assert ckpt.load_policy(path).flight_state
     assert ckpt.load_policy(path).card()["flight_state"]["name"] == "flight_state"
-    flights = run_flights(from_checkpoint(path), FlightSettings(camera="fast", max_steps=20), 2,
+    flights = run_flights(from_checkpoint(path), FlightSettings(env=PolicyEnv("fast", 20)), 2,
                           progress=False)
     assert len(flights) == 2
 

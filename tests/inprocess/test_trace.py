@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from common.sim.scene import Scene
-from common.spec import NUM_ACTIONS
+from common.spec import NUM_ACTIONS, PolicyEnv
 from evaluator import main as cli_main
 from evaluator import trace
 from evaluator.policy import baseline
 from evaluator.protocol import FlightSettings, run_flights
 
-SETTINGS = FlightSettings(camera="fast", max_steps=40, seed=3)
+SETTINGS = FlightSettings(env=PolicyEnv("fast", 40), seed=3)
 
 
 @pytest.fixture(scope="module")

@@ -21,6 +21,7 @@ from common.spec import (
     NUM_ACTIONS,
     Action,
     Altitude,
+    PolicyEnv,
     action_table,
     check_turn,
     command,
@@ -98,7 +99,7 @@ def test_the_navigator_glides_to_the_goal_and_joins_the_actions_climb_up_to_its_
 
 def test_the_policy_cards_glide_is_the_navigators():
     """docs/policy.md's client formula, from the card's fields alone, is the env's glide."""
-    card = policy_card("fast", 150, navigator_climb=0.5)
+    card = policy_card(PolicyEnv("fast", 150, navigator_climb=0.5))
     assert "navigator_climb_m_s" in card["navigator"]
     cap, goal = card["navigator_climb_m_s"], (30.0, 4.0, 2.0)
     for x, y, z in [(0.0, 0.0, 6.0), (25.0, 3.0, 1.0), (30.0, 4.0, 3.5), (29.9, 4.0, 2.05)]:
@@ -275,8 +276,8 @@ def test_the_wide_camera_sees_a_column_the_90_degree_one_does_not(make_env):
                                     abs=0.1)
     # the column is in the left columns of the frame, and the wide card says 120°
     assert np.unravel_index(horizon["wide"].argmin(), horizon["wide"].shape)[1] < 20
-    assert policy_card("wide", 150)["camera"]["hfov_deg"] == 120.0
-    assert policy_card("fast", 150)["camera"]["hfov_deg"] == 90.0
+    assert policy_card(PolicyEnv("wide", 150))["camera"]["hfov_deg"] == 120.0
+    assert policy_card(PolicyEnv("fast", 150))["camera"]["hfov_deg"] == 90.0
 
 
 
@@ -326,7 +327,7 @@ def test_the_min_reduced_wide_camera_does_not_miss_a_thin_column(make_env):
     assert max(nearest["wide"]) == pytest.approx(FAR)  # missed between pixel centres
     assert nearest["wide-min"] == pytest.approx(
         [math.hypot(10.0, y) - CAMERA_OFFSET - 0.1 for y in offsets], abs=0.1)
-    card = policy_card("wide-min", 150)["camera"]
+    card = policy_card(PolicyEnv("wide-min", 150))["camera"]
     assert card["image_px"] == [240, 80] and "nearest" in card["to_80x80"]
 
 

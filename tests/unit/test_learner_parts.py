@@ -211,10 +211,10 @@ def test_a_checkpoint_trained_with_a_navigator_climb_flies_with_it(cfg, tmp_path
     saved = state.save(tmp_path, 1, trainer, ledger, weights_version=2, cfg=climbing)
     assert ckpt.load_policy(saved.path).card()["navigator_climb_m_s"] == 0.5
     policy = from_checkpoint(saved.path)
-    assert policy.navigator_climb == 0.5
-    assert EvalOptions().settings_for(policy).navigator_climb == 0.5
+    assert policy.env.navigator_climb == 0.5
+    assert EvalOptions().settings_for(policy).env.navigator_climb == 0.5
     paper = state.save(tmp_path / "paper", 1, trainer, ledger, weights_version=2, cfg=cfg)
-    assert EvalOptions().settings_for(from_checkpoint(paper.path)).navigator_climb == 0.0
+    assert EvalOptions().settings_for(from_checkpoint(paper.path)).env.navigator_climb == 0.0
     with pytest.raises(ValueError, match="navigator_climb"):
         dataclasses.replace(cfg, navigator_climb=-0.1)
 
@@ -231,9 +231,9 @@ def test_a_checkpoint_trained_with_wider_turns_flies_with_them(cfg, tmp_path):
     assert card["turn_deg"] == 30.0
     assert [a["turn_deg"] for a in card["actions"][4:8]] == [30.0, 10.0, -10.0, -30.0]
     settings = EvalOptions().settings_for(from_checkpoint(saved.path))
-    assert settings.turn_deg == 30.0 and "turn_deg" in PROTOCOL_KEYS
+    assert settings.env.turn_deg == 30.0 and "turn_deg" in PROTOCOL_KEYS
     paper = state.save(tmp_path / "paper", 1, trainer, ledger, weights_version=2, cfg=cfg)
-    assert EvalOptions().settings_for(from_checkpoint(paper.path)).turn_deg == 15.0
+    assert EvalOptions().settings_for(from_checkpoint(paper.path)).env.turn_deg == 15.0
     with pytest.raises(ValueError, match="turn"):  # they fly different actions
         ckpt.combine([ckpt.load_policy(paper.path), ckpt.load_policy(saved.path)])
     with pytest.raises(ValueError, match="turn_deg"):

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from common.protocol import wire
 from common.protocol.checkpoint import PolicyCheckpoint
-from common.spec import ACTIONS, DECISION_PERIOD, FORWARD, STACK, VERTICAL_SPEED
+from common.spec import ACTIONS, DECISION_PERIOD, FORWARD, STACK, VERTICAL_SPEED, PolicyEnv
 from common.transport.memory import InMemoryBus, InMemoryTransport
 from deploy import policy_service
 from deploy.policy_service import PolicyServer
@@ -37,8 +37,8 @@ class Recorder:
 
 def server(q_values=None, weights=None, turn_deg: float = 15.0) -> PolicyServer:
     policy = PolicyCheckpoint(path=__import__("pathlib").Path("x.pt"), weights=weights or {},
-                              camera="fast", max_steps=40, flights_trained=300,
-                              weights_version=7, env_steps=0, turn_deg=turn_deg)
+                              env=PolicyEnv("fast", 40, turn_deg=turn_deg),
+                              flights_trained=300, weights_version=7, env_steps=0)
     return PolicyServer(policy, q_values or Recorder(), InMemoryTransport(InMemoryBus()),
                         namespace="s")
 
