@@ -92,6 +92,7 @@ class Learner:
         """`health` fails after this many seconds without an update that was due."""
         self._updated_at = self._received_at = time.monotonic()
         self._pretraining_until = 0  # the updates count that ends `demo_updates`, once begun
+        self._pretraining_since = 0.0
         self._log = RateLimitedLog(log)
         self._inbox: queue.Queue[wire.TransitionBatch | wire.EpisodeSummary | Future[Path]
                                  | None] = queue.Queue(INBOX_SIZE)
@@ -299,13 +300,7 @@ class Learner:
         due = self.updates_due()
         if due <= 0 or len(self.replay) < self.cfg.learning_starts:
             return False
-        owed = self.ratio.pretraining(self.ledger.counters.env_steps)
-        if not self._pretraining_until and 0 < owed <= due:  # (a resumed run has made them)
-            self._pretraining_until = self.trainer.updates + due
-            log.info("pre-training: %d updates on the demonstrations while the actors wait "
-                     "(demo_updates)", due)
-        # the pre-training's updates are due by design, not a learner falling behind
-        pretraining = self.trainer.updates < self._pretraining_until
+        pretraining = self._pretraining(due)  # due by design, not a learner falling behind
         if not pretraining and due > BEHIND_WARNING + self.ratio.usual_lag(len(self.ledger.alive),
                                                          self.cfg.transition_batch):
             self._log.warning("behind", "training is %d updates behind the replay ratio "
@@ -318,6 +313,9 @@ class Learner:
             log.info("reset %d of the networks at %d training flights (%d updates)",
                      self.trainer.resets, flights, self.trainer.updates)
         batch, out = self.trainer.step(self._sample)
+        if pretraining and self.trainer.updates == self._pretraining_until:
+            log.info("pre-training done in %.0f s: the actors fly on",
+                     time.monotonic() - self._pretraining_since)
         if "td_errors" in out:  # prioritized replay: the batch's new priorities
             self.replay.update_priorities(batch.indices, out["td_errors"], batch.stamps)
         self._updated_at = time.monotonic()
@@ -325,6 +323,16 @@ class Learner:
         if self.trainer.updates % self.cfg.publish_every == 0:
             self._publish_weights()
         return True
+
+    def _pretraining(self, due: int) -> bool:
+        """Whether the next update is one of `demo_updates`' (logged as they begin)."""
+        owed = self.ratio.pretraining(self.ledger.counters.env_steps)
+        if not self._pretraining_until and 0 < owed <= due:  # (a resumed run has made them)
+            self._pretraining_until = self.trainer.updates + due
+            self._pretraining_since = time.monotonic()
+            log.info("pre-training: %d updates on the demonstrations while the actors wait "
+                     "(demo_updates)", due)
+        return self.trainer.updates < self._pretraining_until
 
     def _sample(self) -> Batch:
         return self.replay.sample(self.cfg.batch_size, beta=self.cfg.per_beta)
