@@ -301,8 +301,8 @@ class Learner:
         if due <= 0 or len(self.replay) < self.cfg.learning_starts:
             return False
         pretraining = self._pretraining(due)  # due by design, not a learner falling behind
-        if not pretraining and due > BEHIND_WARNING + self.ratio.usual_lag(len(self.ledger.alive),
-                                                         self.cfg.transition_batch):
+        lag = self.ratio.usual_lag(len(self.ledger.alive), self.cfg.transition_batch)
+        if not pretraining and due > BEHIND_WARNING + lag:
             self._log.warning("behind", "training is %d updates behind the replay ratio "
                               "(1 per %d env steps)", due, self.cfg.update_every)
         flights = self.ledger.counters.flights
