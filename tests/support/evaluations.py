@@ -21,7 +21,8 @@ REPORT_KEYS = {"checkpoint", "flights_trained", "flights", "split", "collision_r
 
 def bad_checkpoints(good: Path, directory: Path) -> list[str]:
     """Checkpoints a user might hand the evaluator, made from `good` in `directory`: missing,
-    truncated, random bytes, a wrong shape, a missing tensor, a NaN. Returns their names."""
+    truncated, random bytes, a wrong shape, a missing tensor, a NaN, a step limit the env
+    would refuse. Returns their names."""
     data = good.read_bytes()
     (directory / "truncated.pt").write_bytes(data[: len(data) // 3])
     (directory / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
@@ -34,8 +35,11 @@ def bad_checkpoints(good: Path, directory: Path) -> list[str]:
     state = load_checkpoint(good)
     state["online"]["conv1.bias"][0] = float("nan")
     save_checkpoint(directory / "nan.pt", state)
+    state = load_checkpoint(good)
+    state["config"]["max_steps"] = 0
+    save_checkpoint(directory / "bad-env.pt", state)
     return ["missing.pt", "truncated.pt", "random.pt", "wrong-shape.pt", "missing-tensor.pt",
-            "nan.pt"]
+            "nan.pt", "bad-env.pt"]
 
 
 def announce(transport: Transport, ns: str, path: Path | str, flights: int) -> None:

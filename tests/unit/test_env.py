@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -11,6 +12,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common.sim
+from common.config import load_config
 from common.sim.camera import FAR, to_metres
 from common.sim.env import CAMERA_OFFSET, COLLISION_PENALTY, QuadNavEnv
 from common.sim.navigator import navigator_climb_m_s
@@ -107,6 +109,25 @@ def test_the_policy_cards_glide_is_the_navigators():
         glide = (goal[2] - z) / max(d / card["forward_m_s"], card["decision_period_s"])
         assert max(-cap, min(cap, glide)) == pytest.approx(
             navigator_climb_m_s((x, y, z), goal, 0.5))
+
+
+def test_a_policy_env_is_read_from_a_training_config_and_checked():
+    cfg = dataclasses.replace(load_config("taught"), turn_deg=30.0, navigator_climb=0.5)
+    assert PolicyEnv.of(dataclasses.asdict(cfg)) == cfg.policy_env == PolicyEnv("wide", 150,
+                                                                                  0.5, 30.0)
+    assert PolicyEnv.of({}) == PolicyEnv.of(None) == PolicyEnv()  # a config from before them
+    assert PolicyEnv(turn_deg=30).turn_deg == 30.0 and isinstance(PolicyEnv(turn_deg=30).turn_deg,
+                                                                  float)
+    env = QuadNavEnv(camera="fast", max_steps=40, turn_deg=30.0)
+    try:
+        assert env.policy_env == PolicyEnv("fast", 40, turn_deg=30.0)
+    finally:
+        env.close()
+    for bad, field in (({"camera": "fisheye"}, "camera"), ({"max_steps": 0}, "max_steps"),
+                       ({"max_steps": True}, "max_steps"), ({"turn_deg": 90}, "turn_deg"),
+                       ({"navigator_climb": -1}, "navigator_climb")):
+        with pytest.raises(ValueError, match=field):
+            PolicyEnv.of(bad)
 
 
 def test_action_table():
