@@ -206,8 +206,11 @@ def _watch_training(cluster: Cluster, flights: int) -> int:
 def _progress(stats: dict[str, Any], cluster: Cluster) -> str:
     """The bar's figures: rates, updates, the network's recent training collisions (ε
     included), the planner's on its demonstrations if it flies any and, when an evaluator
-    follows, the latest checkpoint's test collisions."""
+    follows, the latest checkpoint's test collisions; while the pre-training's updates are made
+    (`demo_updates`), that the actors wait for them."""
     text = f"{stats['env_steps_per_s']:.0f} env steps/s, {stats['updates']} updates"
+    if left := stats.get("pretraining_left"):
+        text += f" (pre-training: {left} more while the actors wait)"
     if (recent := stats.get("recent_collision_rate")) is not None:
         text += f", training collisions {recent:.0%}"
     if (planner := stats.get("recent_planner_collision_rate")) is not None:

@@ -405,6 +405,7 @@ class Learner:
                 "replay_size": len(self.replay),
                 "updates_behind": max(0, self.ratio.updates_due(
                     books["trainable_steps"], updates, books["env_steps"])),
+                "pretraining_left": max(0, self._pretraining_until - updates),
                 "epsilon": self.epsilon(), "loss": self.trainer.loss,
                 "q_mean": self.trainer.q_mean, "finished": self.finished}
 

@@ -659,12 +659,14 @@ def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, capl
                               publish_every=10, transition_batch=16, update_every=2,
                               demo_steps=150, demo_updates=200)
     seen: list[tuple[int, int]] = []  # (the learner's env steps, its updates) at each update
+    left: list[int] = []  # the stats' pre-training updates still to make, at each update
     maybe_train = Learner._maybe_train
 
     def record(self):
         made = maybe_train(self)
         if made:
             seen.append((self.ledger.counters.env_steps, self.trainer.updates))
+            left.append(self.figures()["pretraining_left"])
         return made
 
     monkeypatch.setattr(Learner, "_maybe_train", record)
@@ -675,14 +677,16 @@ def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, capl
     slack = ReplayRatio.of(cfg).usual_lag(len(team), cfg.transition_batch)
     due = stats["trainable_steps"] // cfg.update_every + cfg.demo_updates
     assert due - slack - 1 <= stats["updates"] <= due
-    begun = next(i for i, (env, _) in enumerate(seen) if env >= cfg.demo_steps)
+    begun = next(i for i, n in enumerate(left) if n > 0)  # the pre-training's first update
     env_at, updates_at = seen[begun]
+    assert env_at >= cfg.demo_steps and left[begun] >= cfg.demo_updates - 1
     during = [env for env, updates in seen[begun:]
               if updates <= updates_at + cfg.demo_updates - slack]
     assert len(during) >= cfg.demo_updates - slack
     assert max(during) - env_at <= slack * cfg.update_every  # the actors waited
     assert seen[-1][0] > env_at + 2 * slack * cfg.update_every  # and flew on after
     assert caplog.text.count("pre-training: ") == caplog.text.count("pre-training done") == 1
+    assert left[-1] == 0 and max(left) == left[begun]
     assert "updates behind" not in caplog.text
 
 

@@ -447,6 +447,9 @@ def test_quadnav_ups_bar_shows_training_collisions_and_the_latest_test_ones():
     tested = [SimpleNamespace(collision_rate=0.5), SimpleNamespace(collision_rate=0.08)]
     followed.evaluations = lambda: tested
     assert _progress(stats, followed).endswith(", test collisions 8%")
+    stats["pretraining_left"] = 1200
+    assert _progress(stats, alone).startswith(
+        "181 env steps/s, 90 updates (pre-training: 1200 more while the actors wait), training")
 
 
 def test_learner_health_fails_only_when_due_updates_stall_while_actors_send(cfg, tmp_path):
