@@ -27,6 +27,8 @@ _GAUGES = (
     ("weights_version", "The newest weights version published."),
     ("actors_alive", "Actors whose liveliness token the learner sees."),
     ("updates_behind", "Updates the replay ratio allows that are not made yet."),
+    ("pretraining_left", "Pre-training updates (demo_updates) still to make while the actors "
+     "wait."),
     ("epsilon", "The exploration rate of the schedule now."),
 )
 
