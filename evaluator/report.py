@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -44,13 +43,11 @@ def make_evaluation(policy: Policy, settings: FlightSettings, results: Sequence[
                     *, workers: int, elapsed_s: float) -> Evaluation:
     """The report entry of one policy's test flights."""
     return Evaluation(
-        checkpoint=policy.name, flights_trained=policy.flights_trained, flights=len(results),
-        split=settings.split, seed=settings.seed, epsilon=settings.epsilon,
-        **compute_metrics(results), **failures(results), scene=settings.scene,
-        **asdict(settings.env), weights_version=policy.weights_version,
-        env_steps=policy.env_steps, workers=workers, elapsed_s=round(elapsed_s, 3),
-        flights_per_s=round(len(results) / max(elapsed_s, 1e-9), 3),
-        depth_noise=settings.depth_noise, dropout=settings.dropout)
+        checkpoint=policy.name, flights_trained=policy.flights_trained,
+        **settings.protocol(len(results)), **compute_metrics(results), **failures(results),
+        weights_version=policy.weights_version, env_steps=policy.env_steps, workers=workers,
+        elapsed_s=round(elapsed_s, 3),
+        flights_per_s=round(len(results) / max(elapsed_s, 1e-9), 3))
 
 
 def load_evaluations(out_dir: str | Path) -> list[Evaluation]:
