@@ -8,11 +8,27 @@ is started), `inprocess/` (a whole cluster in one process over the in-memory tra
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import pytest
 from support.netns import Hosts, netns_capable
 from support.procs import Processes
+
+
+@pytest.fixture(autouse=True)
+def _signal_handlers():
+    """Put back SIGINT's and SIGTERM's handlers after each test: a role's `main` run in this
+    process (the evaluator's, in-process tests) installs `cli.stop_on_signals`, which would
+    otherwise turn every later Ctrl-C into a stop event nobody waits on, and pytest could not
+    be interrupted for the rest of the session."""
+    from common import cli
+
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for sig, handler in saved.items():
+        signal.signal(sig, handler)
+    cli._stop_event = None
 
 
 @pytest.fixture
