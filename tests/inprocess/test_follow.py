@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from support.evaluations import announce, evaluated
@@ -14,7 +15,7 @@ from support.waits import read_json, wait_for
 from common.protocol import routes, wire
 from common.protocol.checkpoint import load_checkpoint, save_checkpoint
 from common.transport.memory import InMemoryBus, InMemoryTransport
-from evaluator import report
+from evaluator import report, trace
 from evaluator.evaluate import EvalOptions, evaluate
 from evaluator.follow import Follower
 from evaluator.metrics import METRIC_KEYS
@@ -101,6 +102,21 @@ def test_follow_resumes_polls_and_reevaluates_rewritten_checkpoints(smoke_run_di
                  "the corrupt checkpoint rejected")
         assert running.thread.is_alive()
         assert running.follower.stats.evaluated == 2 and len(running.reports) == 2
+    finally:
+        running.close()
+
+
+def test_follow_with_trace_writes_each_checkpoints_flights_beside_the_report(smoke_run_dir,
+                                                                           tmp_path):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    running = _Running(run, poll_interval=0.2, options=replace(OPTIONS, trace=True))
+    try:
+        shutil.copy(smoke_run_dir / "checkpoints" / "flights-000003.pt", run / "checkpoints")
+        wait_for(lambda: running.follower.stats.evaluated == 1, 30, "the polled checkpoint flown")
+        flights = trace.load(run / "eval" / "traces" / "flights-000003.jsonl")
+        assert [f["index"] for f in flights] == list(range(OPTIONS.flights))
+        assert all(len(f["action"]) == f["steps"] > 0 for f in flights)
     finally:
         running.close()
 
