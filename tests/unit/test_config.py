@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from common import config
 from common.config import load_config
 
-DEMO_PRETRAIN = config.PRESET_DIR.parents[1] / "docs" / "ablations" / "demo-pretrain.toml"
+ABLATION_DIR = config.PRESET_DIR.parents[1] / "docs" / "ablations"
 
 
 def test_quickstart_is_taught_for_200_flights():
@@ -18,13 +20,15 @@ def test_quickstart_is_taught_for_200_flights():
 
 
 def test_taught_is_improved_with_the_planner_teaching_as_its_runs_were():
-    """The `taught` preset's figures are `demo-pretrain`'s ten runs (docs/results.md): it must
-    stay the configuration they trained with."""
+    """The `taught` preset's figures are the ten runs of `demo-pretrain` with `demo-updates` on
+    top (docs/results.md): it must stay the configuration they trained with."""
     taught = load_config("taught")
-    runs = load_config("improved", DEMO_PRETRAIN)
+    updates = load_config("improved", ABLATION_DIR / "demo-updates.toml").demo_updates
+    runs = dataclasses.replace(load_config("improved", ABLATION_DIR / "demo-pretrain.toml"),
+                               demo_updates=updates)
     assert taught == runs
-    assert (taught.flights, taught.demo_steps, taught.demo_fraction, taught.demo_loss) == \
-        (300, 3000, 0.5, 1.0)
+    assert (taught.flights, taught.demo_steps, taught.demo_updates, taught.demo_fraction,
+            taught.demo_loss) == (300, 3000, 3000, 0.5, 1.0)
 
 
 def test_extends_chains_and_a_loop_is_an_error(tmp_path, monkeypatch):
@@ -100,9 +104,9 @@ def test_the_pre_training_phase_is_off_by_default_and_not_negative(tmp_path):
 
 
 def test_pre_training_updates_need_the_planners_phase_and_paced_actors(tmp_path):
-    assert load_config("taught").demo_updates == 0
-    (tmp_path / "s.toml").write_text("demo_updates = 3000\n")
-    assert load_config("taught", tmp_path / "s.toml").demo_updates == 3000
+    assert (load_config("improved").demo_updates, load_config("taught").demo_updates) == (0, 3000)
+    (tmp_path / "s.toml").write_text("demo_updates = 1000\n")
+    assert load_config("taught", tmp_path / "s.toml").demo_updates == 1000
     for preset, extra in (("improved", ""), ("taught", "pace_actors = false\n")):
         (tmp_path / "s.toml").write_text("demo_updates = 3000\n" + extra)
         with pytest.raises(ValueError, match="demo_updates needs demo_steps > 0 and pace"):

@@ -121,7 +121,9 @@ def test_pretraining_owes_updates_and_holds_the_actors_until_made():
     assert ratio.env_steps_allowed(1000, 900, 750, 1000) == 1040
     assert ratio.updates_due(1900, 1250, env_steps=2000) == 0
     assert ratio.env_steps_allowed(1000, 900, 0, 1000) == 0  # more owed than flown: none
-    assert ReplayRatio.of(load_config("taught")).pretraining(10**6) == 0  # off by default
+    assert ReplayRatio.of(load_config("improved")).pretraining(10**6) == 0  # off by default
+    assert ReplayRatio.of(load_config("taught")).pretraining(2999) == 0
+    assert ReplayRatio.of(load_config("taught")).pretraining(3000) == 3000
 
 
 def test_the_usual_lag_is_pacings_plus_one_batch_from_every_actor():
