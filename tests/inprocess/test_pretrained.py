@@ -1,11 +1,12 @@
 """The shipped checkpoint: it loads, keeps its training settings, and still flies.
 
 It is the `taught` preset's median seed of ten at 300 flights (`improved` with the planner
-teaching in training; it flies from its frames alone), chosen by the rule of docs/results.md.
-docs/results.md has its full 1,000-flight evaluation (7.1 % collisions, 92.9 % successes);
-here its first 100 test flights, the same flights (7 % and 93 % when it was shipped), as a
-regression guard with room for the sampling error of 100 flights (about 3 points for either
-rate).
+teaching in training and its pre-training updates; it flies from its frames alone), chosen by
+the rule of docs/results.md. docs/results.md has its full 1,000-flight evaluation (4.6 %
+collisions, 95.4 % successes); here its first 100 test flights, the same flights (none
+collided when it was shipped, on the AMD EPYC), as a regression guard with room for the
+sampling error of 100 flights at the 1,000 flights' rate (about 2 points for either rate) and
+for another CPU's rounding.
 """
 from __future__ import annotations
 
@@ -37,5 +38,5 @@ def test_the_shipped_checkpoint_avoids_obstacles_on_unseen_places():
     policy = from_checkpoint(SHIPPED)
     settings = FlightSettings(split="test", env=policy.env)
     metrics = compute_metrics(run_flights(policy, settings, 100, workers=2, progress=False))
-    assert metrics["collision_rate"] <= 0.12
-    assert metrics["success_rate"] >= 0.88
+    assert metrics["collision_rate"] <= 0.08
+    assert metrics["success_rate"] >= 0.92
