@@ -207,6 +207,12 @@ class TrainConfig:
     pre-training, counted in updates on the demonstrations as Hester et al. 2018 count it,
     not only in the env steps the planner flies. Needs `demo_steps` and `pace_actors`. 0
     (the paper) makes none. Our choice."""
+    demo_target_every: int = 0
+    """Copy the value network into the target network every this many of the `demo_updates`
+    updates. `target_every` counts env steps, and none are flown while the actors wait, so 0
+    (every preset) holds the target through them; DQfD copies its target every 10,000 of
+    its pre-training updates (Hester et al. 2018). Needs `demo_updates` and a copied target
+    (`target_tau` 0). Our choice."""
     expert_labels: float = 0.0
     """Share of the steps of the network's training flights on which the actor asks the same
     planner what it would do there (`PlannerPilot.advise`, each step drawn) and sends that
@@ -231,7 +237,7 @@ class TrainConfig:
         if self.lr <= 0 or self.lr_end < 0 or self.adam_eps <= 0:
             raise ValueError("need lr > 0, lr_end >= 0 and adam_eps > 0")
         for name in ("augment_shift", "keep_checkpoints", "reset_every", "policy_every",
-                     "demo_loss", "demo_steps", "demo_updates"):
+                     "demo_loss", "demo_steps", "demo_updates", "demo_target_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         if self.per_alpha < 0 or not 0.0 <= self.per_beta <= 1.0:
@@ -248,6 +254,9 @@ class TrainConfig:
         if self.demo_updates and not (self.demo_steps and self.pace_actors):
             raise ValueError("demo_updates needs demo_steps > 0 and pace_actors (the actors "
                              "wait while the learner makes them)")
+        if self.demo_target_every and not (self.demo_updates and not self.target_tau):
+            raise ValueError("demo_target_every needs demo_updates > 0 and a copied target "
+                             "(target_tau = 0)")
         for name in ("hard_fraction", "demo_fraction", "expert_labels"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")

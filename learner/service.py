@@ -92,6 +92,7 @@ class Learner:
         """`health` fails after this many seconds without an update that was due."""
         self._updated_at = self._received_at = time.monotonic()
         self._pretraining_until = 0  # the updates count that ends `demo_updates`, once begun
+        self._pretraining_from = 0  # and the one it began at
         self._pretraining_since = 0.0
         self._log = RateLimitedLog(log)
         self._inbox: queue.Queue[wire.TransitionBatch | wire.EpisodeSummary | Future[Path]
@@ -313,6 +314,10 @@ class Learner:
             log.info("reset %d of the networks at %d training flights (%d updates)",
                      self.trainer.resets, flights, self.trainer.updates)
         batch, out = self.trainer.step(self._sample)
+        made = self.trainer.updates - self._pretraining_from
+        if pretraining and self.cfg.demo_target_every and made % self.cfg.demo_target_every == 0:
+            self.trainer.copy_target()
+            log.debug("target copied after %d pre-training updates", made)
         if pretraining and self.trainer.updates == self._pretraining_until:
             log.info("pre-training done in %.0f s: the actors fly on",
                      time.monotonic() - self._pretraining_since)
@@ -328,6 +333,7 @@ class Learner:
         """Whether the next update is one of `demo_updates`' (logged as they begin)."""
         owed = self.ratio.pretraining(self.ledger.counters.env_steps)
         if not self._pretraining_until and 0 < owed <= due:  # (a resumed run has made them)
+            self._pretraining_from = self.trainer.updates
             self._pretraining_until = self.trainer.updates + due
             self._pretraining_since = time.monotonic()
             log.info("pre-training: %d updates on the demonstrations while the actors wait "

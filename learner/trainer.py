@@ -252,11 +252,15 @@ class Trainer:
         syncs = env_steps // self.cfg.target_every
         if self.cfg.target_tau or syncs <= self.target_syncs:
             return False
+        self.copy_target()
+        self.target_syncs = syncs
+        return True
+
+    def copy_target(self) -> None:
+        """The target network takes the value network's weights now."""
         with self.lock, self._target_lock:
             self.target.load_state_dict(self.online.state_dict())
-            self.target_syncs = syncs
             self._target_version += 1
-        return True
 
     def reset(self) -> None:
         """BBF's reset (`reset_every`): the value network shrinks and perturbs towards a fresh

@@ -22,6 +22,7 @@ from common.spec import NO_ACTION, NUM_ACTIONS, PolicyEnv
 from common.transport.memory import InMemoryBus, InMemoryTransport
 from deploy.inprocess import run_in_process
 from learner.service import Learner
+from learner.trainer import Trainer
 
 
 def run_cluster(tmp_path, cfg, actors=2):
@@ -688,6 +689,51 @@ def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, capl
     assert caplog.text.count("pre-training: ") == caplog.text.count("pre-training done") == 1
     assert left[-1] == 0 and max(left) == left[begun]
     assert "updates behind" not in caplog.text
+
+
+@pytest.mark.parametrize("every", [0, 50])
+def test_the_target_is_copied_every_demo_target_every_pretraining_updates(tmp_path, monkeypatch,
+                                                                          every):
+    """`demo_target_every`: while the actors wait for the pre-training's updates no env step
+    is flown, so `target_every`'s copies stop; with it, the target is copied every that many
+    of them (counted from the first), and only during them. 0 holds the target."""
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, flights=12,
+                              publish_every=10, transition_batch=16, update_every=2,
+                              demo_steps=150, demo_updates=200, demo_target_every=every)
+    copies: list[int] = []  # the updates made at each copy of the target
+    synced: list[int] = []  # those of them `target_every`'s (env steps)
+    pretraining: list[tuple[int, int]] = []  # the updates count each burst began and ends at
+    copy, sync, begin = Trainer.copy_target, Trainer.sync_target, Learner._pretraining
+
+    def record_copy(self):
+        copies.append(self.updates)
+        copy(self)
+
+    def record_sync(self, env_steps):
+        done = sync(self, env_steps)
+        if done:
+            synced.append(self.updates)
+        return done
+
+    def record_begin(self, due):
+        made = begin(self, due)
+        if self._pretraining_until and not pretraining:
+            pretraining.append((self._pretraining_from, self._pretraining_until))
+        return made
+
+    monkeypatch.setattr(Trainer, "copy_target", record_copy)
+    monkeypatch.setattr(Trainer, "sync_target", record_sync)
+    monkeypatch.setattr(Learner, "_pretraining", record_begin)
+    learner, _, _ = run_cluster(tmp_path, cfg)
+    assert learner.finished and len(pretraining) == 1
+    start, end = pretraining[0]
+    assert end - start >= cfg.demo_updates
+    during = [u for u in copies if u not in synced]
+    if every:
+        assert during == list(range(start + every, end + 1, every))
+    else:
+        assert during == []
+    assert synced  # target_every's copies go on around them
 
 
 def test_ranks_follow_actors_joining_and_leaving(tmp_path):

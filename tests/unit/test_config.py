@@ -111,3 +111,15 @@ def test_pre_training_updates_need_the_planners_phase_and_paced_actors(tmp_path)
         (tmp_path / "s.toml").write_text("demo_updates = 3000\n" + extra)
         with pytest.raises(ValueError, match="demo_updates needs demo_steps > 0 and pace"):
             load_config(preset, tmp_path / "s.toml")
+
+
+def test_target_copies_in_the_pre_training_need_its_updates_and_a_copied_target(tmp_path):
+    assert load_config("taught").demo_target_every == 0  # taught holds the target (measured so)
+    (tmp_path / "s.toml").write_text("demo_target_every = 1000\n")
+    assert load_config("taught", tmp_path / "s.toml").demo_target_every == 1000
+    for preset, text in (("improved", "demo_target_every = 1000\n"),
+                         ("taught", "demo_target_every = 1000\ntarget_tau = 0.005\n"),
+                         ("taught", "demo_target_every = -1\n")):
+        (tmp_path / "s.toml").write_text(text)
+        with pytest.raises(ValueError, match="demo_target_every"):
+            load_config(preset, tmp_path / "s.toml")
