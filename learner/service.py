@@ -314,10 +314,11 @@ class Learner:
             log.info("reset %d of the networks at %d training flights (%d updates)",
                      self.trainer.resets, flights, self.trainer.updates)
         batch, out = self.trainer.step(self._sample)
-        made = self.trainer.updates - self._pretraining_from
-        if pretraining and self.cfg.demo_target_every and made % self.cfg.demo_target_every == 0:
-            self.trainer.copy_target()
-            log.debug("target copied after %d pre-training updates", made)
+        if pretraining and self.cfg.demo_target_every:
+            made = self.trainer.updates - self._pretraining_from
+            if made % self.cfg.demo_target_every == 0:
+                self.trainer.copy_target()
+                log.debug("target copied after %d pre-training updates", made)
         if pretraining and self.trainer.updates == self._pretraining_until:
             log.info("pre-training done in %.0f s: the actors fly on",
                      time.monotonic() - self._pretraining_since)
