@@ -318,7 +318,7 @@ class Learner:
             made = self.trainer.updates - self._pretraining_from
             if made % self.cfg.demo_target_every == 0:
                 self.trainer.copy_target()
-                log.debug("target copied after %d pre-training updates", made)
+                log.info("target copied after %d pre-training updates", made)
         if pretraining and self.trainer.updates == self._pretraining_until:
             log.info("pre-training done in %.0f s: the actors fly on",
                      time.monotonic() - self._pretraining_since)
