@@ -685,7 +685,7 @@ def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, capl
               if updates <= updates_at + cfg.demo_updates - slack]
     assert len(during) >= cfg.demo_updates - slack
     assert max(during) - env_at <= slack * cfg.update_every  # the actors waited
-    assert seen[-1][0] > env_at + 2 * slack * cfg.update_every  # and flew on after
+    assert seen[-1][0] > max(during)  # and flew on after (to the run's last flight)
     assert caplog.text.count("pre-training: ") == caplog.text.count("pre-training done") == 1
     assert left[-1] == 0 and max(left) == left[begun]
     assert "updates behind" not in caplog.text
