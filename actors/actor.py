@@ -3,7 +3,8 @@
 An actor flies training-split flights (a share `hard_fraction` of them, drawn per flight, on
 the `train-hard` layouts), a share `demo_fraction` of them (drawn per flight) piloted by the
 planner that knows the layout instead of its network: demonstrations, sent like any flight;
-every flight is, until the learner has counted `demo_steps` env steps (pre-training).
+every flight is, until the learner has counted `demo_steps` env steps (pre-training). With
+`demo_hard_fraction`, the planner's flights draw their layouts' split by it instead.
 On a share `expert_labels` of its network's steps it asks the same planner what it would do
 and sends that action with the transition (DAgger's labels on the learner's own states).
 Each env step's new 80x80 frame travels once, in small batches of one episode
@@ -132,7 +133,7 @@ class Actor:
         `max_episodes` flights are flown; then send what is pending."""
         if not self.wait_for_weights(stop):
             return
-        obs, info = self.env.reset(seed=self._env_seed, options=self._next_split())
+        obs, info = self.env.reset(seed=self._env_seed, options=self._next_flight())
         self._begin_episode(obs, info)
         episode_return, steps = 0.0, 0
         while not (stop.is_set() or self._finished.is_set()):
@@ -154,7 +155,7 @@ class Actor:
                 self._summarise(steps, episode_return, info, truncated)
                 if self.max_episodes is not None and self.stats.episodes >= self.max_episodes:
                     break
-                obs, info = self.env.reset(options=self._next_split())
+                obs, info = self.env.reset(options=self._next_flight())
                 self._begin_episode(obs, info)
                 episode_return, steps = 0.0, 0
         self._flush()
@@ -273,19 +274,24 @@ class Actor:
 
     # --- publishing ----------------------------------------------------------------------
 
-    def _next_split(self) -> dict[str, str] | None:
-        """The reset options of the next flight: its split, when some flights are hard."""
-        if self.cfg.hard_fraction <= 0.0:
-            return None  # draws nothing: the actor's stream stays the paper's
-        hard = self._rng.random() < self.cfg.hard_fraction
+    def _next_flight(self) -> dict[str, str] | None:
+        """Who flies the next flight, and the reset options of its split.
+
+        The planner flies it until the learner has counted `demo_steps` env steps, then for a
+        share `demo_fraction`; a share `hard_fraction` of the flights are on `train-hard`, or
+        `demo_hard_fraction` of the planner's where it is set. Each share draws only where it
+        is on, in that order, so a run without one keeps the random stream it had without it."""
+        hard = self.cfg.hard_fraction > 0.0 and self._rng.random() < self.cfg.hard_fraction
+        drawn = self.pilot is not None and self._rng.random() < self.cfg.demo_fraction
+        self._demo = drawn or self._learner_steps < self.cfg.demo_steps
+        if self._demo and self.cfg.demo_hard_fraction > 0.0:
+            hard = self._rng.random() < self.cfg.demo_hard_fraction
+        if self.cfg.hard_fraction <= 0.0 and self.cfg.demo_hard_fraction <= 0.0:
+            return None  # the paper's: every flight on `train`
         return {"split": "train-hard" if hard else "train"}
 
     def _begin_episode(self, obs: np.ndarray, info: dict[str, Any]) -> None:
-        """A new flight: its first observation, and who flies it (the planner until the
-        learner has counted `demo_steps` env steps, then for a share `demo_fraction`; no draw
-        without demonstrations, so the random stream stays as it was)."""
-        drawn = self.pilot is not None and self._rng.random() < self.cfg.demo_fraction
-        self._demo = drawn or self._learner_steps < self.cfg.demo_steps
+        """A new flight (`_next_flight` chose who flies it): its first observation."""
         self._first_frame, self._first_state = obs[-1], info["flight_state"]
         self._batch.clear()
 

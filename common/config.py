@@ -195,6 +195,12 @@ class TrainConfig:
     its actor; their transitions go to the replay like any other, as R2D3's demonstrations
     do (Paine et al. 2019), here flown online. They count among `flights`. 0 (the paper)
     flies none. Our choice."""
+    demo_hard_fraction: float = 0.0
+    """Share of the planner's flights (`demo_steps`' and `demo_fraction`'s) flown on the
+    `train-hard` layouts, each drawn by its actor, instead of by `hard_fraction`: the network
+    sees the planner pass the hard split's slaloms and column fields while its own flights
+    keep to theirs. 0 (every preset) leaves the planner's flights to `hard_fraction`. Our
+    choice."""
     demo_steps: int = 0
     """Every flight that begins before the learner has counted this many env steps is flown
     by the same planner, whatever `demo_fraction` draws: DQfD's pre-training phase (Hester et
@@ -257,7 +263,10 @@ class TrainConfig:
         if self.demo_target_every and not (self.demo_updates and not self.target_tau):
             raise ValueError("demo_target_every needs demo_updates > 0 and a copied target "
                              "(target_tau = 0)")
-        for name in ("hard_fraction", "demo_fraction", "expert_labels"):
+        if self.demo_hard_fraction and not (self.demo_steps or self.demo_fraction):
+            raise ValueError("demo_hard_fraction needs the planner's flights (demo_steps > 0 "
+                             "or demo_fraction > 0)")
+        for name in ("hard_fraction", "demo_fraction", "demo_hard_fraction", "expert_labels"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         check_camera(self.camera)

@@ -344,7 +344,7 @@ def test_actor_mixes_hard_layouts_in_by_share(hard_fraction):
     cfg = dataclasses.replace(load_config("smoke"), hard_fraction=hard_fraction)
     actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="h", max_episodes=1)
     try:
-        draws = [actor._next_split() for _ in range(400)]
+        draws = [actor._next_flight() for _ in range(400)]
         if hard_fraction == 0.0:
             assert draws == [None] * 400  # no draw: the actor's random stream is untouched
         else:
@@ -386,10 +386,9 @@ def test_actor_lets_the_planner_fly_a_share_of_its_flights(tmp_path, demo_fracti
             assert actor.pilot is None
         else:
             state = actor._rng.bit_generator.state
-            obs, info = actor.env.reset(seed=0)
             draws = []
             for _ in range(400):
-                actor._begin_episode(obs, info)
+                assert actor._next_flight() is None  # every flight on `train`
                 draws.append(actor._demo)
             assert np.mean(draws) == pytest.approx(demo_fraction, abs=0.07)
             actor._rng.bit_generator.state = state
@@ -439,13 +438,40 @@ def test_actor_lets_the_planner_fly_until_the_learner_counts_demo_steps():
     actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="p", max_episodes=1)
     try:
         assert actor.pilot is not None
-        obs, info = actor.env.reset(seed=0)
         flown_by = []
         for learner_steps in (0, 99, 100, 5000):
             actor._learner_steps = learner_steps
-            actor._begin_episode(obs, info)
+            actor._next_flight()
             flown_by.append(actor._demo)
         assert flown_by == [True, True, False, False]
+    finally:
+        actor.close()
+
+
+@pytest.mark.parametrize("demo_hard_fraction", [0.5, 1.0])
+def test_the_planners_flights_take_the_hard_layouts_by_demo_hard_fraction(demo_hard_fraction):
+    """`demo_hard_fraction`: the planner's flights (the pre-training phase's and
+    `demo_fraction`'s) are on `train-hard` by that share, the network's stay on `train`
+    (no `hard_fraction`); the first flight flown takes the split drawn for it."""
+    cfg = dataclasses.replace(load_config("smoke"), demo_steps=100, demo_fraction=0.5,
+                              demo_hard_fraction=demo_hard_fraction)
+    actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="dh", max_episodes=1)
+    try:
+        flights = {True: [], False: []}  # the planner's, the network's
+        for learner_steps in (0,) * 200 + (5000,) * 400:  # the phase, then demo_fraction's
+            actor._learner_steps = learner_steps
+            split = actor._next_flight()["split"]
+            flights[actor._demo].append(split == "train-hard")
+        assert not any(flights[False]) and len(flights[False]) > 150
+        assert np.mean(flights[True]) == pytest.approx(demo_hard_fraction, abs=0.07)
+        with InMemoryTransport(actor.transport.bus) as learner_side:
+            actor.start()
+            learner_side.publish(routes.WEIGHTS.key("dh"), wire.encode(wire.Weights(
+                version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=0.1)))
+        actor.run(threading.Event())
+        assert actor.stats.episodes == actor.stats.demo_flights == 1  # within the phase
+        if demo_hard_fraction == 1.0:
+            assert actor.env.split == "train-hard"
     finally:
         actor.close()
 

@@ -82,16 +82,27 @@ def test_each_ablation_file_sets_known_fields_on_improved_and_is_documented(path
     assert f"`{path.stem}`" in pages or path.name in pages
 
 
-@pytest.mark.parametrize("name", ["hard_fraction", "demo_fraction"])
+@pytest.mark.parametrize("name", ["hard_fraction", "demo_fraction", "demo_hard_fraction"])
 def test_a_share_of_the_flights_is_off_by_default_and_within_0_and_1(tmp_path, name):
     assert getattr(load_config("improved"), name) == 0.0
+    assert getattr(load_config("taught"), name) == (0.5 if name == "demo_fraction" else 0.0)
     for value, ok in ((0.25, True), (1.0, True), (-0.1, False), (1.5, False)):
-        (tmp_path / "s.toml").write_text(f"{name} = {value}\n")
+        planner = "" if name == "demo_fraction" else "demo_fraction = 0.5\n"
+        (tmp_path / "s.toml").write_text(f"{name} = {value}\n{planner}")
         if ok:
             assert getattr(load_config("improved", tmp_path / "s.toml"), name) == value
         else:
             with pytest.raises(ValueError, match=f"{name} must be in"):
                 load_config("improved", tmp_path / "s.toml")
+
+
+def test_the_planners_hard_layouts_need_the_planners_flights(tmp_path):
+    (tmp_path / "s.toml").write_text("demo_hard_fraction = 0.5\n")
+    with pytest.raises(ValueError, match="demo_hard_fraction needs the planner's flights"):
+        load_config("improved", tmp_path / "s.toml")
+    for planner in ("demo_steps = 3000", "demo_fraction = 0.25"):
+        (tmp_path / "s.toml").write_text(f"demo_hard_fraction = 0.5\n{planner}\n")
+        assert load_config("improved", tmp_path / "s.toml").demo_hard_fraction == 0.5
 
 
 def test_the_pre_training_phase_is_off_by_default_and_not_negative(tmp_path):
