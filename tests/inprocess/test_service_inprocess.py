@@ -681,10 +681,12 @@ def test_paced_cluster_holds_the_replay_ratio(tmp_path, caplog):
 def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, caplog,
                                                                    monkeypatch):
     """`demo_updates`: when the cluster has counted `demo_steps` env steps, the learner makes
-    that many updates more before the actors step on (beyond the pacing's usual slack)."""
+    that many updates more before the actors step on (beyond the pacing's usual slack), and
+    holds the target through them (no `demo_target_every`)."""
     cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, flights=12,
                               publish_every=10, transition_batch=16, update_every=2,
                               demo_steps=150, demo_updates=200)
+    copies, synced, pretraining = _record_target_copies(monkeypatch)
     seen: list[tuple[int, int]] = []  # (the learner's env steps, its updates) at each update
     left: list[int] = []  # the stats' pre-training updates still to make, at each update
     maybe_train = Learner._maybe_train
@@ -715,20 +717,17 @@ def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, capl
     assert caplog.text.count("pre-training: ") == caplog.text.count("pre-training done") == 1
     assert left[-1] == 0 and max(left) == left[begun]
     assert "updates behind" not in caplog.text
+    assert len(pretraining) == 1 and pretraining[0][1] - pretraining[0][0] >= cfg.demo_updates
+    assert [u for u in copies if u not in synced] == [] and synced  # env steps' copies only
 
 
-@pytest.mark.parametrize("every", [0, 50])
-def test_the_target_is_copied_every_demo_target_every_pretraining_updates(tmp_path, monkeypatch,
-                                                                          every):
-    """`demo_target_every`: while the actors wait for the pre-training's updates no env step
-    is flown, so `target_every`'s copies stop; with it, the target is copied every that many
-    of them (counted from the first), and only during them. 0 holds the target."""
-    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, flights=12,
-                              publish_every=10, transition_batch=16, update_every=2,
-                              demo_steps=150, demo_updates=200, demo_target_every=every)
-    copies: list[int] = []  # the updates made at each copy of the target
-    synced: list[int] = []  # those of them `target_every`'s (env steps)
-    pretraining: list[tuple[int, int]] = []  # the updates count each burst began and ends at
+def _record_target_copies(monkeypatch) -> tuple[list[int], list[int], list[tuple[int, int]]]:
+    """Records the learner's target copies: the updates made at each copy, those of them that
+    were `target_every`'s (env steps), and the updates count the first pre-training burst
+    began and ends at."""
+    copies: list[int] = []
+    synced: list[int] = []
+    pretraining: list[tuple[int, int]] = []
     copy, sync, begin = Trainer.copy_target, Trainer.sync_target, Learner._pretraining
 
     def record_copy(self):
@@ -750,15 +749,24 @@ def test_the_target_is_copied_every_demo_target_every_pretraining_updates(tmp_pa
     monkeypatch.setattr(Trainer, "copy_target", record_copy)
     monkeypatch.setattr(Trainer, "sync_target", record_sync)
     monkeypatch.setattr(Learner, "_pretraining", record_begin)
+    return copies, synced, pretraining
+
+
+def test_the_target_is_copied_every_demo_target_every_pretraining_updates(tmp_path, monkeypatch):
+    """`demo_target_every`: while the actors wait for the pre-training's updates no env step
+    is flown, so `target_every`'s copies stop; with it, the target is copied every that many
+    of them (counted from the first), and only during them. Without it (0) the target is held
+    through them: the test above."""
+    every = 50
+    cfg = dataclasses.replace(load_config("smoke"), pace_actors=True, flights=12,
+                              publish_every=10, transition_batch=16, update_every=2,
+                              demo_steps=150, demo_updates=200, demo_target_every=every)
+    copies, synced, pretraining = _record_target_copies(monkeypatch)
     learner, _, _ = run_cluster(tmp_path, cfg)
     assert learner.finished and len(pretraining) == 1
     start, end = pretraining[0]
     assert end - start >= cfg.demo_updates
-    during = [u for u in copies if u not in synced]
-    if every:
-        assert during == list(range(start + every, end + 1, every))
-    else:
-        assert during == []
+    assert [u for u in copies if u not in synced] == list(range(start + every, end + 1, every))
     assert synced  # target_every's copies go on around them
 
 
