@@ -678,6 +678,37 @@ def test_paced_cluster_holds_the_replay_ratio(tmp_path, caplog):
     assert any(a.stats.paused_s > 0 for a in team)
 
 
+def _record_target_copies(monkeypatch) -> tuple[list[int], list[int], list[tuple[int, int]]]:
+    """Records the learner's target copies: the updates made at each copy, those of them that
+    were `target_every`'s (env steps), and the updates count the first pre-training burst
+    began and ends at."""
+    copies: list[int] = []
+    synced: list[int] = []
+    pretraining: list[tuple[int, int]] = []
+    copy, sync, begin = Trainer.copy_target, Trainer.sync_target, Learner._pretraining
+
+    def record_copy(self):
+        copies.append(self.updates)
+        copy(self)
+
+    def record_sync(self, env_steps):
+        done = sync(self, env_steps)
+        if done:
+            synced.append(self.updates)
+        return done
+
+    def record_begin(self, due):
+        made = begin(self, due)
+        if self._pretraining_until and not pretraining:
+            pretraining.append((self._pretraining_from, self._pretraining_until))
+        return made
+
+    monkeypatch.setattr(Trainer, "copy_target", record_copy)
+    monkeypatch.setattr(Trainer, "sync_target", record_sync)
+    monkeypatch.setattr(Learner, "_pretraining", record_begin)
+    return copies, synced, pretraining
+
+
 def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, caplog,
                                                                    monkeypatch):
     """`demo_updates`: when the cluster has counted `demo_steps` env steps, the learner makes
@@ -719,37 +750,6 @@ def test_pretraining_updates_are_made_while_the_paced_actors_wait(tmp_path, capl
     assert "updates behind" not in caplog.text
     assert len(pretraining) == 1 and pretraining[0][1] - pretraining[0][0] >= cfg.demo_updates
     assert [u for u in copies if u not in synced] == [] and synced  # env steps' copies only
-
-
-def _record_target_copies(monkeypatch) -> tuple[list[int], list[int], list[tuple[int, int]]]:
-    """Records the learner's target copies: the updates made at each copy, those of them that
-    were `target_every`'s (env steps), and the updates count the first pre-training burst
-    began and ends at."""
-    copies: list[int] = []
-    synced: list[int] = []
-    pretraining: list[tuple[int, int]] = []
-    copy, sync, begin = Trainer.copy_target, Trainer.sync_target, Learner._pretraining
-
-    def record_copy(self):
-        copies.append(self.updates)
-        copy(self)
-
-    def record_sync(self, env_steps):
-        done = sync(self, env_steps)
-        if done:
-            synced.append(self.updates)
-        return done
-
-    def record_begin(self, due):
-        made = begin(self, due)
-        if self._pretraining_until and not pretraining:
-            pretraining.append((self._pretraining_from, self._pretraining_until))
-        return made
-
-    monkeypatch.setattr(Trainer, "copy_target", record_copy)
-    monkeypatch.setattr(Trainer, "sync_target", record_sync)
-    monkeypatch.setattr(Learner, "_pretraining", record_begin)
-    return copies, synced, pretraining
 
 
 def test_the_target_is_copied_every_demo_target_every_pretraining_updates(tmp_path, monkeypatch):

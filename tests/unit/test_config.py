@@ -87,7 +87,7 @@ def test_a_share_of_the_flights_is_off_by_default_and_within_0_and_1(tmp_path, n
     assert getattr(load_config("improved"), name) == 0.0
     assert getattr(load_config("taught"), name) == (0.5 if name == "demo_fraction" else 0.0)
     for value, ok in ((0.25, True), (1.0, True), (-0.1, False), (1.5, False)):
-        planner = "" if name == "demo_fraction" else "demo_fraction = 0.5\n"
+        planner = "demo_fraction = 0.5\n" if name == "demo_hard_fraction" else ""
         (tmp_path / "s.toml").write_text(f"{name} = {value}\n{planner}")
         if ok:
             assert getattr(load_config("improved", tmp_path / "s.toml"), name) == value
