@@ -272,8 +272,6 @@ class Actor:
         with self._model_lock:
             return int(greedy_actions(self.model, obs[None], flight_state[None])[0]), expert
 
-    # --- publishing ----------------------------------------------------------------------
-
     def _next_flight(self) -> dict[str, str] | None:
         """Who flies the next flight, and the reset options of its split.
 
@@ -289,6 +287,8 @@ class Actor:
         if self.cfg.hard_fraction <= 0.0 and self.cfg.demo_hard_fraction <= 0.0:
             return None  # the paper's: every flight on `train`
         return {"split": "train-hard" if hard else "train"}
+
+    # --- publishing ----------------------------------------------------------------------
 
     def _begin_episode(self, obs: np.ndarray, info: dict[str, Any]) -> None:
         """A new flight (`_next_flight` chose who flies it): its first observation."""
