@@ -41,7 +41,7 @@ import torch
 from common.config import TrainConfig
 from common.contracts import Closeable, Transport
 from common.metrics import Metric, counter, gauge
-from common.network import QNetwork, greedy_actions, load_named_arrays
+from common.network import greedy_actions, load_named_arrays, network_of
 from common.protocol import routes, wire
 from common.runtime import RateLimitedLog
 from common.schedule import Pacer, actor_epsilon, cluster_epsilon
@@ -87,7 +87,7 @@ class Actor:
                               depth_noise=cfg.depth_noise, dropout=cfg.dropout,
                               clearance_penalty=cfg.clearance_penalty,
                               clearance_margin=cfg.clearance_margin)
-        self.model = QNetwork.of(cfg).eval()
+        self.model = network_of(cfg).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()
         self.pilot = (PlannerPilot(self.env)
@@ -103,7 +103,7 @@ class Actor:
         self._learner_steps = 0  # the learner's env steps at the running weights
         self._new_weights = threading.Event()
         self._finished = threading.Event()
-        self._standby = QNetwork.of(cfg).eval()
+        self._standby = network_of(cfg).eval()
         self._load_lock = threading.Lock()
         self._model_lock = threading.Lock()
         self._weights_at = time.monotonic()

@@ -33,6 +33,12 @@ from common.spec import (
 PRESET_DIR = Path(__file__).with_name("presets")
 
 
+MAX_NETWORKS = 4
+"""The most value networks a run trains (`TrainConfig.networks`): the weights message that
+carries them all to the actors holds at most 16 MiB (`common.protocol.wire.MAX_BYTES`), and
+each network is 3.6 MB of float32."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Hyper-parameters shared by the learner and the actors."""
@@ -97,6 +103,12 @@ class TrainConfig:
     average of the value network's weights, which moves this share of the way to them after
     every update (`learner.trainer.Trainer`); the actors still fly the value network itself.
     0 (the paper) flies the value network. Our choice."""
+    networks: int = 1
+    """How many value networks the learner trains, each with its own first weights and target
+    network, all on the same batches (`learner.trainer.Trainer`); the actors, the evaluator
+    and a policy file fly them as one, each action the argmax of the mean of their Q-values
+    (`common.network.QEnsemble`). A prioritized batch's new priorities are the mean of the
+    networks' TD errors' magnitudes. 1 (the paper): one network. Our choice."""
     flight_state: bool = False
     """The network also takes the flight state beside the frames (`common.spec.FLIGHT_STATE`:
     the goal's height above the drone, the distance to it, the range straight down), which
@@ -237,9 +249,12 @@ class TrainConfig:
             raise ValueError("need 0 <= eps_end <= eps_start <= 1")
         for name in ("batch_size", "update_every", "target_every", "replay_capacity",
                      "n_step", "flights", "checkpoint_every", "publish_every",
-                     "transition_batch", "max_steps"):
+                     "transition_batch", "max_steps", "networks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if self.networks > MAX_NETWORKS:
+            raise ValueError(f"networks must be at most {MAX_NETWORKS} (one weights message "
+                             f"carries them all), got {self.networks}")
         if self.lr <= 0 or self.lr_end < 0 or self.adam_eps <= 0:
             raise ValueError("need lr > 0, lr_end >= 0 and adam_eps > 0")
         for name in ("augment_shift", "keep_checkpoints", "reset_every", "policy_every",

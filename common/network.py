@@ -185,6 +185,38 @@ class QEnsemble(nn.Module):
         return torch.stack([m(x, state) for m in self.members]).mean(dim=0)
 
 
+def network_of(cfg: TrainConfig) -> QNetwork | QEnsemble:
+    """The network a training configuration trains and flies: a `QNetwork`, or for
+    `cfg.networks` > 1 a `QEnsemble` of that many (its tensors named `members.K.*`)."""
+    nets = [QNetwork.of(cfg) for _ in range(cfg.networks)]
+    return nets[0] if len(nets) == 1 else QEnsemble(nets)
+
+
+def members_of(net: QNetwork | QEnsemble) -> list[QNetwork]:
+    """The networks `net` is made of, in order: itself for a `QNetwork`."""
+    return list(net.members) if isinstance(net, QEnsemble) else [net]
+
+
+MEMBER_PREFIX = "members."
+"""How a `QEnsemble`'s state dict names its networks' tensors: members.K.conv1.weight, ..."""
+
+
+def split_members(tensors: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Named tensors (a state dict or wire arrays) per network, in order: those of a
+    `QEnsemble` split by their `members.K.` prefix; one network's as they are."""
+    if not tensors or not all(name.startswith(MEMBER_PREFIX) for name in tensors):
+        return [dict(tensors)]
+    members: dict[int, dict[str, Any]] = {}
+    for name, tensor in tensors.items():
+        index, _, rest = name[len(MEMBER_PREFIX):].partition(".")
+        if not index.isdigit() or not rest:
+            return [dict(tensors)]  # not an ensemble's names: checked as one network's
+        members.setdefault(int(index), {})[rest] = tensor
+    if sorted(members) != list(range(len(members))):
+        return [dict(tensors)]
+    return [members[k] for k in range(len(members))]
+
+
 def flying(*weights: Mapping[str, np.ndarray]) -> QNetwork | QEnsemble:
     """A `QNetwork` in eval mode holding these named arrays; for several, a `QEnsemble` of
     them (in the order given)."""

@@ -30,6 +30,7 @@ Where and how it computes (`--device`, `--precision`, docs/design.md §2.3):
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import threading
@@ -43,7 +44,16 @@ import numpy as np
 import torch
 
 from common.config import TrainConfig
-from common.network import PRECISIONS, QNetwork, initialise, named_arrays, shrink_perturb
+from common.network import (
+    PRECISIONS,
+    QEnsemble,
+    QNetwork,
+    initialise,
+    members_of,
+    named_arrays,
+    network_of,
+    shrink_perturb,
+)
 from learner.augment import random_mirror, random_shift
 from learner.losses import NextQ, next_q_values, train_step
 from learner.replay import Batch, TorchBatch
@@ -104,7 +114,13 @@ def _probe(cfg: TrainConfig, device: torch.device, precision: str, n: int = 4) -
 
 
 class Trainer:
-    """Online and target `QNetwork`s and Adam (paper §III-F), on a device, in a precision."""
+    """Online and target `QNetwork`s and Adam (paper §III-F), on a device, in a precision.
+
+    With `networks` > 1, `online` and `target` are `QEnsemble`s: each value network has its
+    own first weights and its own target network, and each update trains every one of them
+    on the same batch, as a run of its own would (its own loss, its own gradient clip; one
+    Adam over them all is K independent ones, Adam being per parameter). What flies is their
+    mean Q-value."""
 
     def __init__(self, cfg: TrainConfig, seed: int = 0, *,
                  device: torch.device | str = "cpu", precision: str = "fp32",
@@ -117,14 +133,14 @@ class Trainer:
         self._init_seed = seed if cfg.init_seed < 0 else cfg.init_seed
         torch.manual_seed(self._init_seed)  # the first weights
         self._rng = np.random.default_rng([seed, 1])  # the augmentation's draws
-        self.online = initialise(QNetwork.of(cfg), cfg.weight_init).to(self.device)
-        self.target = QNetwork.of(cfg).to(self.device)
+        self.online = self._draw().to(self.device)
+        self.target = network_of(cfg).to(self.device)
         self.target.load_state_dict(self.online.state_dict())
-        self.ema: QNetwork | None = None
+        self.ema: QNetwork | QEnsemble | None = None
         """With `policy_ema`: the moving average of `online` that checkpoints hold as what
         flies (`common.protocol.checkpoint.load_policy`)."""
         if cfg.policy_ema:
-            self.ema = QNetwork.of(cfg).to(self.device).requires_grad_(False)
+            self.ema = network_of(cfg).to(self.device).requires_grad_(False)
             self.ema.load_state_dict(self.online.state_dict())
         # fused: one kernel for the whole step; a bf16 update on 2 threads of an Intel Xeon
         # took 20.3-21.8 ms with it against 23.5 ms with the default (foreach)
@@ -169,12 +185,18 @@ class Trainer:
             online_next = self._helper.submit(self._forward, self.online, ready.tensors)
         self._ahead = self._helper.submit(self._prepare, sample)
 
-        def next_q() -> NextQ:
-            target_q = ready.next_q_target  # from the target of then (-1: none computed)
-            if ready.target_version != self._target_version:
-                target_q = next_q_values(self.target, ready.tensors.next_obs,
-                                         ready.tensors.next_state)
-            return target_q, None if online_next is None else online_next.result()
+        target_q: list[torch.Tensor] = []
+
+        def next_q(k: int) -> NextQ:
+            """Network k's: its target's Q-values of s' and, for Double DQN, its own. Each
+            network's online weights change only in its own step, so those computed before
+            the update are still its own."""
+            if not target_q:
+                computed = ready.next_q_target  # from the target of then (-1: none computed)
+                if ready.target_version != self._target_version:
+                    computed = self._forward(self.target, ready.tensors)
+                target_q.append(computed)
+            return target_q[0][k], None if online_next is None else online_next.result()[k]
 
         return ready.batch, self._train(ready, next_q if self._forwards_alongside else None)
 
@@ -202,15 +224,26 @@ class Trainer:
             return _Ready(drawn, tensors, self._forward(self.target, tensors),
                           self._target_version)
 
-    def _forward(self, net: torch.nn.Module, batch: TorchBatch) -> torch.Tensor:
-        """`net`'s Q-values of the batch's s', in the trainer's precision."""
+    def _forward(self, net: QNetwork | QEnsemble, batch: TorchBatch) -> torch.Tensor:
+        """Each of `net`'s networks' Q-values of the batch's s', (networks, B, A), in the
+        trainer's precision."""
         with self._precision():
-            return next_q_values(net, batch.next_obs, batch.next_state)
+            return torch.stack([next_q_values(m, batch.next_obs, batch.next_state)
+                                for m in members_of(net)])
 
-    def _train(self, ready: _Ready, next_q: Callable[[], NextQ] | None) -> dict[str, Any]:
+    def _draw(self) -> QNetwork | QEnsemble:
+        """Fresh networks of the configuration, drawn from torch's RNG (`weight_init`)."""
+        nets = [initialise(QNetwork.of(self.cfg), self.cfg.weight_init)
+                for _ in range(self.cfg.networks)]
+        return nets[0] if len(nets) == 1 else QEnsemble(nets)
+
+    def _train(self, ready: _Ready, next_q: Callable[[int], NextQ] | None) -> dict[str, Any]:
         with self.lock, self._precision():
-            out = train_step(self.online, self.target, self.optimizer, ready.tensors, self.cfg,
-                             self.scaler, next_q)
+            pairs = zip(members_of(self.online), members_of(self.target), strict=True)
+            outs = [train_step(online, target, self.optimizer, ready.tensors, self.cfg,
+                               self.scaler, _of_network(next_q, k))
+                    for k, (online, target) in enumerate(pairs)]
+            out = outs[0] if len(outs) == 1 else _mean_of(outs)
             self.updates += 1
             if self.cfg.target_tau:
                 self._soft_update()
@@ -270,9 +303,10 @@ class Trainer:
         seed = int(np.random.SeedSequence([self._init_seed, 2, self.resets]).generate_state(1)[0])
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            fresh = initialise(QNetwork.of(self.cfg), self.cfg.weight_init)
+            fresh = self._draw()
         with self.lock, self._target_lock:
-            shrink_perturb(self.online, fresh)
+            for net, drawn in zip(members_of(self.online), members_of(fresh), strict=True):
+                shrink_perturb(net, drawn)
             self.target.load_state_dict(self.online.state_dict())
             self._target_version += 1
             if self.ema is not None:
@@ -322,12 +356,29 @@ class Trainer:
 
 class _Ready(NamedTuple):
     """A batch ready to train on: as drawn (its replay indices), and augmented on the device;
-    the target network's Q-values of its s' if computed ahead, from `target_version`."""
+    the target networks' Q-values of its s' (`Trainer._forward`) if computed ahead, from
+    `target_version`."""
 
     batch: Batch
     tensors: TorchBatch
     next_q_target: torch.Tensor | None
     target_version: int
+
+
+def _of_network(next_q: Callable[[int], NextQ] | None, k: int) -> Callable[[], NextQ] | None:
+    """`next_q` for network k alone (None: the update computes them itself)."""
+    return None if next_q is None else functools.partial(next_q, k)
+
+
+def _mean_of(outs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The networks' `train_step` results as one: the means of their loss, Q-value and
+    gradient norm; for a prioritized batch, the mean of their TD errors' magnitudes (the
+    priorities take magnitudes)."""
+    out: dict[str, Any] = {k: float(np.mean([o[k] for o in outs]))
+                           for k in ("loss", "q_mean", "grad_norm")}
+    if "td_errors" in outs[0]:
+        out["td_errors"] = np.mean([np.abs(o["td_errors"]) for o in outs], axis=0)
+    return out
 
 
 def _helper_thread_setup(threads: int) -> None:

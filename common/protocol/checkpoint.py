@@ -7,7 +7,8 @@ pickle of arbitrary objects ever runs.
 
 - `format` (int, `FORMAT`), `flights`, `env_steps`, `weights_version` (ints);
 - `online`, `target`: state dicts of the value and target networks (`common.network.QNetwork`;
-  the tensors of the wire's weights message); `optimizer`: Adam's;
+  the tensors of the wire's weights message; of a `QEnsemble`, names `members.K.*`, for a run
+  of several networks, `networks`); `optimizer`: Adam's;
 - `counters`: the learner's counters (env_steps, flights, updates, weights_version,
   transitions_received, _lost, _dropped, messages_rejected, trainable_steps, target_syncs, resets);
   `actor_seq`: the next transition number expected from each actor (str id -> int);
@@ -40,7 +41,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.network import QEnsemble, QNetwork, flying, named_arrays, takes_flight_state
+from common.network import (
+    QEnsemble,
+    QNetwork,
+    flying,
+    named_arrays,
+    split_members,
+    takes_flight_state,
+)
 from common.runtime import atomic_file, atomic_write
 from common.spec import PolicyEnv, policy_card
 
@@ -264,12 +272,18 @@ def ensemble_members(path: str | Path, k: int) -> list[Path]:
 def export_ensemble(members: Sequence[str | Path], dst: str | Path) -> Path:
     """Write the policy file of `members` (checkpoints in training order) flying as one
     (`combine`): the last one's policy file (`export_policy`) plus `ensemble_with`, the
-    earlier flying networks, oldest first. `load_policy` reads it back as that ensemble."""
+    earlier flying networks, oldest first. `load_policy` reads it back as that ensemble. Its
+    `online` is the last network that flies (an average, `ema`, where the run kept one; the
+    last of a run's several, `networks`); the rest are in `ensemble_with`."""
     combined = combine([load_policy(p) for p in members])
+    part = {k: v for k, v in _policy_part(load_checkpoint(members[-1])).items() if k != "ema"}
     return save_checkpoint(dst, {
-        **_policy_part(load_checkpoint(members[-1])),
-        "ensemble_with": [{name: torch.from_numpy(a) for name, a in w.items()}
-                          for w in combined.ensemble_with]})
+        **part, "online": _tensors(combined.weights),
+        "ensemble_with": [_tensors(w) for w in combined.ensemble_with]})
+
+
+def _tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {name: torch.from_numpy(a) for name, a in arrays.items()}
 
 
 def load_policy(path: str | Path) -> PolicyCheckpoint:
@@ -280,11 +294,15 @@ def load_policy(path: str | Path) -> PolicyCheckpoint:
     path = Path(path)
     state = load_checkpoint(path)
     key = "ema" if "ema" in state else "online"
-    weights = _flying(path, key, state[key])
+    parts = split_members(state[key]) if isinstance(state[key], dict) else [state[key]]
+    own = [_flying(path, key if len(parts) == 1 else f"{key} network {i}", part)
+           for i, part in enumerate(parts)]  # a run of several networks: each
+    weights = own[-1]
     earlier = state.get("ensemble_with", [])
     if not isinstance(earlier, list):
         raise CheckpointError(f"{path}: ensemble_with is a {type(earlier).__name__}, not a list")
-    ensemble_with = tuple(_flying(path, f"ensemble_with[{i}]", w) for i, w in enumerate(earlier))
+    ensemble_with = (tuple(_flying(path, f"ensemble_with[{i}]", w) for i, w in enumerate(earlier))
+                     + tuple(own[:-1]))
     if any(takes_flight_state(w) != takes_flight_state(weights) for w in ensemble_with):
         raise CheckpointError(f"{path}: its networks must all take the flight state, or none")
     try:

@@ -95,6 +95,23 @@ def test_a_flight_state_cluster_trains_and_its_policy_flies_with_the_flight_stat
     assert len(flights) == 2
 
 
+def test_a_cluster_of_several_networks_flies_them_as_one_in_training_and_evaluation(tmp_path):
+    from common.network import QEnsemble, members_of
+    from evaluator.policy import from_checkpoint
+    from evaluator.protocol import FlightSettings, run_flights
+
+    cfg = dataclasses.replace(load_config("smoke"), networks=2)
+    learner, team, _ = run_cluster(tmp_path, cfg)
+    assert learner.finished and learner.stats()["messages_rejected"] == 0
+    assert all(isinstance(a.model, QEnsemble) and len(members_of(a.model)) == 2 for a in team)
+    assert all(a.stats.weights_version == learner.weights.version > 1 for a in team)
+    path = ckpt.list_checkpoints(tmp_path)[-1]
+    assert ckpt.load_policy(path).networks == 2
+    flights = run_flights(from_checkpoint(path), FlightSettings(env=PolicyEnv("fast", 20)), 2,
+                          progress=False)
+    assert len(flights) == 2
+
+
 def test_a_resetting_cluster_resets_once_before_its_last_flight_and_counts_it(tmp_path):
     cfg = dataclasses.replace(load_config("smoke"), reset_every=3)  # of its 6 flights
     learner, team, _ = run_cluster(tmp_path, cfg)

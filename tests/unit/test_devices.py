@@ -91,13 +91,14 @@ def batches_drawn(drawn: list[int]):
     return sample
 
 
-@pytest.mark.parametrize("target_tau", [0.0, 0.1])
-def test_the_pipelined_trainer_makes_the_serial_updates(cfg, target_tau):
+@pytest.mark.parametrize(("target_tau", "networks"), [(0.0, 1), (0.1, 1), (0.0, 2)])
+def test_the_pipelined_trainer_makes_the_serial_updates(cfg, target_tau, networks):
     """The helper thread computes the Q-values of s' alongside the update, and the next batch
     ahead: the weights come out the same, bit for bit, with DrQ's random shift (its draws in
     the same order) and a target copy in the middle, or a Polyak target that moves after
-    every update (the Q-values computed ahead from the old target are computed again)."""
-    cfg = dataclasses.replace(cfg, augment_shift=4, target_tau=target_tau)
+    every update (the Q-values computed ahead from the old target are computed again), and
+    for several networks, each with its own target's and its own Q-values."""
+    cfg = dataclasses.replace(cfg, augment_shift=4, target_tau=target_tau, networks=networks)
     weights, batches = {}, {}
     for pipeline in (False, True):
         trainer, drawn = Trainer(cfg, seed=3, pipeline=pipeline), []

@@ -255,6 +255,55 @@ def test_a_dueling_trainers_checkpoint_flies_as_a_dueling_network(cfg, tmp_path)
                            trainer.online.eval()(torch.from_numpy(obs)))
 
 
+def test_several_networks_train_apart_on_the_same_batches_and_fly_as_one(cfg, tmp_path):
+    """`networks`: each network starts from its own draw (the first is a single network's) and
+    learns from the batch as a run of its own would; a checkpoint flies them as one, their
+    mean Q-value, and so does a policy file of two such checkpoints, each network once."""
+    from common.network import QEnsemble, split_members
+
+    three = dataclasses.replace(cfg, networks=3)
+    trainer, single = Trainer(three, seed=0), Trainer(cfg, seed=0)
+    first = split_members(trainer.weights())
+    assert len(first) == 3 and all(n.startswith("members.") for n in trainer.weights())
+    assert all(np.array_equal(first[0][k], a) for k, a in single.weights().items())
+    assert not np.array_equal(first[1]["fc2.weight"], first[0]["fc2.weight"])
+    out, alone = trainer.update(a_batch()), single.update(a_batch())
+    after = split_members(trainer.weights())
+    for k, a in single.weights().items():  # the first network learnt what it would alone
+        np.testing.assert_allclose(after[0][k], a, rtol=0, atol=1e-6)
+    assert all(not np.array_equal(after[i]["fc2.bias"], first[i]["fc2.bias"]) for i in range(3))
+    assert out["loss"] != alone["loss"] and np.isfinite(out["loss"])
+
+    ledger = Ledger(three.checkpoint_every)
+    saved = state.save(tmp_path, 1, trainer, ledger, weights_version=2, cfg=three)
+    policy = ckpt.load_policy(saved.path)
+    assert policy.networks == 3 and isinstance(policy.network(), QEnsemble)
+    obs = torch.from_numpy(a_batch().obs)
+    with torch.no_grad():
+        torch.testing.assert_close(policy.network()(obs), trainer.online.eval()(obs))
+    assert ckpt.load_policy(ckpt.export_policy(saved.path, tmp_path / "p.pt")).networks == 3
+    trainer.update(a_batch())
+    later = state.save(tmp_path, 2, trainer, ledger, weights_version=3, cfg=three)
+    both = ckpt.load_policy(ckpt.export_ensemble([saved.path, later.path], tmp_path / "e.pt"))
+    assert both.networks == 6
+    flown = {a.tobytes() for w in (*both.ensemble_with, both.weights) for a in (w["fc2.bias"],)}
+    assert len(flown) == 6  # each network once
+    with pytest.raises(ValueError, match="networks must be at most 4"):
+        dataclasses.replace(cfg, networks=5)
+    with pytest.raises(ValueError, match="networks must be >= 1"):
+        dataclasses.replace(cfg, networks=0)
+
+
+def test_several_networks_weights_fit_one_weights_message(cfg):
+    """The actors get every network in one weights message, within the wire's limit."""
+    from common.config import MAX_NETWORKS
+
+    trainer = Trainer(dataclasses.replace(cfg, networks=MAX_NETWORKS, flight_state=True,
+                                          dueling=True, layer_norm=True))
+    message = wire.Weights(version=1, tensors=trainer.weights(), env_steps=0, epsilon=0.1)
+    assert len(wire.encode(message)) <= wire.MAX_BYTES["weights"]
+
+
 def test_the_trainer_state_is_a_copy(cfg):
     trainer = Trainer(cfg, seed=0)
     trainer.update(a_batch())
