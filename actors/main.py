@@ -22,8 +22,7 @@ from common.protocol import routes
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="actor", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = cli.Parser(prog="actor", description=__doc__)
     parser.add_argument("--id", type=cli.non_negative_int, default=None, metavar="N",
                         help="this actor's id, unique in the cluster (default: a random one; "
                              "a secured cluster's actor takes the id its certificate names)")

@@ -37,6 +37,18 @@ class Stopped(Exception):
     reported in one line, exit code 0 (stopped as asked)."""
 
 
+class Parser(argparse.ArgumentParser):
+    """Every command's parser: its help keeps the docstring's layout, and it takes an option
+    only as spelled in full. argparse's default would take `quadnav up --actor 3` as
+    `--actors 3`, and an option added later that begins alike would change what an old
+    command line means."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 _stop_event: threading.Event | None = None
 """The event `stop_on_signals` made, so that `open_transport` can give up when it is set."""
 

@@ -15,12 +15,11 @@ configuration from several seeds and reports each figure over them with its inte
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
 
-from common.cli import add_network_args, positive_int
+from common.cli import Parser, add_network_args, positive_int
 from common.config import preset_names
 from common.protocol import routes
 from deploy import cluster, router, sweep
@@ -29,9 +28,9 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 """Where `quadnav serve` listens when no endpoint is given."""
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="quadnav", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> Parser:
+    """`quadnav`'s command line: its subcommands and their options."""
+    parser = Parser(prog="quadnav", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     u = sub.add_parser("up", help="run the local cluster: learner, actors, evaluator")
     u.add_argument("--actors", type=positive_int, default=2, help="actor processes (default 2)")
@@ -64,13 +63,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="run the network with ONNX Runtime (the onnx extra)")
     add_network_args(s)
     r = sub.add_parser("router", help="a Zenoh router fanning weights out to many actors",
-                       description=router.__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=router.__doc__)
     router.add_router_args(r)
     w = sub.add_parser("sweep", help="train from several seeds; figures over seeds, intervals",
-                       description=sweep.__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=sweep.__doc__)
     sweep.add_sweep_args(w)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "sweep":
         return sweep.main(args)

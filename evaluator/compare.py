@@ -41,7 +41,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from common.cli import run_main
+from common.cli import Parser, run_main
 from common.sim.scene import SPLITS
 from common.spec import POLICY_ENV_KEYS
 from evaluator.intervals import bootstrap, bootstrap_difference, bootstrap_paired_difference
@@ -302,8 +302,7 @@ def _plot_runs(plt: Any, series: Series, protocol: dict[str, Any], path: Path) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evaluator.compare", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="python -m evaluator.compare", description=__doc__)
     parser.add_argument("--run", type=_labelled, action="append", default=[], required=True,
                         metavar="LABEL=DIR", help="an evaluator output directory (repeatable)")
     parser.add_argument("--baseline", type=_labelled, action="append", default=[],

@@ -52,8 +52,7 @@ log = logging.getLogger("quadnav.evaluator")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="evaluator", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = cli.Parser(prog="evaluator", description=__doc__)
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--ckpt", type=Path, metavar="PATH",
                       help="a checkpoint file, or a run directory (all its checkpoints)")

@@ -27,7 +27,6 @@ bar for the DQN that is not a floor.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Callable
@@ -117,8 +116,7 @@ def _turns(turn_deg: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evaluator.oracle", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = cli.Parser(prog="python -m evaluator.oracle", description=__doc__)
     parser.add_argument("--split", choices=SPLITS, default="test")
     parser.add_argument("--flights", type=cli.positive_int, default=1000)
     parser.add_argument("--seed", type=cli.non_negative_int, default=0,

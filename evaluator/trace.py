@@ -30,7 +30,6 @@ this checkpoint or another).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import re
@@ -43,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from common.cli import Parser
 from common.sim.navigator import wrap_deg
 from common.spec import TURN_DEG, action_table
 
@@ -295,8 +295,7 @@ def _obstacle_patch(o: dict[str, Any], patches: Any) -> Any:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evaluator.trace", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="python -m evaluator.trace", description=__doc__)
     parser.add_argument("trace", type=Path, help="a trace file (evaluator --trace)")
     parser.add_argument("--last", type=int, default=LAST, metavar="N",
                         help=f"decisions before each collision to show (default {LAST})")

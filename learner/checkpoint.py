@@ -16,12 +16,11 @@ camera, the step limit and how the navigator's turn joins the action's (docs/pol
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
-from common.cli import positive_int
+from common.cli import Parser, positive_int
 from common.network import export_onnx
 from common.protocol.checkpoint import (
     ensemble_members,
@@ -43,8 +42,7 @@ def write_onnx(src: str | Path, dst: str | Path) -> tuple[Path, Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m learner.checkpoint", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="python -m learner.checkpoint", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     export = sub.add_parser("export", help="keep only the policy (for evaluator --ckpt)")
     onnx = sub.add_parser("export-onnx", help="the network as ONNX, with a JSON sidecar")

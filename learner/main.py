@@ -23,8 +23,7 @@ from learner.service import Learner
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="learner", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = cli.Parser(prog="learner", description=__doc__)
     parser.add_argument("--run-dir", required=True, metavar="DIR",
                         help="where checkpoints and learner_stats.json go")
     parser.add_argument("--resume", action="store_true",

@@ -1,0 +1,27 @@
+"""Every command takes its options only as spelled in full (`common.cli.Parser`)."""
+
+from __future__ import annotations
+
+import pytest
+
+from actors import main as actor_main
+from deploy import cli
+from learner import main as learner_main
+
+
+@pytest.mark.parametrize(("parse", "argv", "abbreviated"), [
+    (cli.build_parser().parse_args, ["up", "--actor", "3"], "--actor"),
+    (cli.build_parser().parse_args, ["sweep", "--out", "x", "--seed", "2"], "--seed"),
+    (learner_main.parse_args, ["--run-dir", "r", "--pres", "smoke"], "--pres"),
+    (actor_main.parse_args, ["--preset", "smoke", "--epis", "1"], "--epis"),
+])
+def test_an_abbreviated_option_is_refused(parse, argv, abbreviated, capsys):
+    """Parsed only: a regression would otherwise start what the line asks for."""
+    with pytest.raises(SystemExit) as stopped:
+        parse(argv)
+    assert stopped.value.code == 2
+    assert f"unrecognized arguments: {abbreviated}" in capsys.readouterr().err
+
+
+def test_the_options_in_full_still_parse():
+    assert learner_main.parse_args(["--run-dir", "r", "--preset", "smoke"]).preset == "smoke"
