@@ -1,12 +1,12 @@
 """The shipped checkpoint: it loads, keeps its training settings, and still flies.
 
 It is the `taught` preset's median seed of ten at 300 flights (`improved` with the planner
-teaching in training and its pre-training updates; it flies from its frames alone), chosen by
-the rule of docs/results.md. docs/results.md has its full 1,000-flight evaluation (4.6 %
-collisions, 95.4 % successes); here its first 100 test flights, the same flights (none
-collided when it was shipped, on the AMD EPYC), as a regression guard with room for the
-sampling error of 100 flights at the 1,000 flights' rate (about 2 points for either rate) and
-for another CPU's rounding.
+teaching in training, its pre-training updates and its decaying learning rate; it flies from
+its frames alone), chosen by the rule of docs/results.md. docs/results.md has its full
+1,000-flight evaluation (4.1 % collisions, 95.9 % successes); here its first 100 test flights,
+the same flights (none collided when it was shipped, on an AMD EPYC of the Zen 5 generation),
+as a regression guard with room for the sampling error of 100 flights at the 1,000 flights'
+rate (about 2 points for either rate) and for another CPU's rounding.
 """
 from __future__ import annotations
 

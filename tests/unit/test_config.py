@@ -20,15 +20,19 @@ def test_quickstart_is_taught_for_200_flights():
 
 
 def test_taught_is_improved_with_the_planner_teaching_as_its_runs_were():
-    """The `taught` preset's figures are the ten runs of `demo-pretrain` with `demo-updates` on
-    top (docs/results.md): it must stay the configuration they trained with."""
+    """The `taught` preset's figures are the ten runs of `demo-pretrain` with `demo-updates` and
+    `lr-decay` on top (docs/results.md): it must stay the configuration they trained with, and
+    `no-lr-decay` gives back the one before the decay, the reference of those ten."""
     taught = load_config("taught")
     updates = load_config("improved", ABLATION_DIR / "demo-updates.toml").demo_updates
+    lr_end = load_config("improved", ABLATION_DIR / "lr-decay.toml").lr_end
     runs = dataclasses.replace(load_config("improved", ABLATION_DIR / "demo-pretrain.toml"),
-                               demo_updates=updates)
-    assert taught == runs
+                               demo_updates=updates, lr_end=lr_end)
+    assert taught == runs == load_config("taught", ABLATION_DIR / "lr-decay.toml")
     assert (taught.flights, taught.demo_steps, taught.demo_updates, taught.demo_fraction,
-            taught.demo_loss) == (300, 3000, 3000, 0.5, 1.0)
+            taught.demo_loss, taught.lr, taught.lr_end) == (300, 3000, 3000, 0.5, 1.0, 5e-4, 5e-5)
+    before = load_config("taught", ABLATION_DIR / "no-lr-decay.toml")
+    assert before == dataclasses.replace(runs, lr_end=0.0)
 
 
 def test_extends_chains_and_a_loop_is_an_error(tmp_path, monkeypatch):
