@@ -188,7 +188,12 @@ class QEnsemble(nn.Module):
 def network_of(cfg: TrainConfig) -> QNetwork | QEnsemble:
     """The network a training configuration trains and flies: a `QNetwork`, or for
     `cfg.networks` > 1 a `QEnsemble` of that many (its tensors named `members.K.*`)."""
-    nets = [QNetwork.of(cfg) for _ in range(cfg.networks)]
+    return as_one([QNetwork.of(cfg) for _ in range(cfg.networks)])
+
+
+def as_one(nets: list[QNetwork]) -> QNetwork | QEnsemble:
+    """These networks flying as one: the network itself if there is one, else their
+    `QEnsemble`."""
     return nets[0] if len(nets) == 1 else QEnsemble(nets)
 
 
@@ -225,7 +230,7 @@ def flying(*weights: Mapping[str, np.ndarray]) -> QNetwork | QEnsemble:
         net = QNetwork.like(w).eval()
         load_named_arrays(net, dict(w))
         nets.append(net)
-    return nets[0] if len(nets) == 1 else QEnsemble(nets).eval()
+    return as_one(nets).eval()
 
 
 def takes_flight_state(tensors: Mapping[str, Any]) -> bool:

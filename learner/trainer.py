@@ -48,6 +48,7 @@ from common.network import (
     PRECISIONS,
     QEnsemble,
     QNetwork,
+    as_one,
     initialise,
     members_of,
     named_arrays,
@@ -233,9 +234,8 @@ class Trainer:
 
     def _draw(self) -> QNetwork | QEnsemble:
         """Fresh networks of the configuration, drawn from torch's RNG (`weight_init`)."""
-        nets = [initialise(QNetwork.of(self.cfg), self.cfg.weight_init)
-                for _ in range(self.cfg.networks)]
-        return nets[0] if len(nets) == 1 else QEnsemble(nets)
+        return as_one([initialise(QNetwork.of(self.cfg), self.cfg.weight_init)
+                       for _ in range(self.cfg.networks)])
 
     def _train(self, ready: _Ready, next_q: Callable[[int], NextQ] | None) -> dict[str, Any]:
         with self.lock, self._precision():
