@@ -40,8 +40,9 @@ import torch
 
 from common.config import TrainConfig
 from common.contracts import Closeable, Transport
+from common.ensemble import network_of
 from common.metrics import Metric, counter, gauge
-from common.network import greedy_actions, load_named_arrays, network_of
+from common.network import greedy_actions, load_named_arrays
 from common.protocol import routes, wire
 from common.runtime import RateLimitedLog
 from common.schedule import Pacer, actor_epsilon, cluster_epsilon

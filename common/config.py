@@ -107,7 +107,7 @@ class TrainConfig:
     """How many value networks the learner trains, each with its own first weights and target
     network, all on the same batches (`learner.trainer.Trainer`); the actors, the evaluator
     and a policy file fly them as one, each action the argmax of the mean of their Q-values
-    (`common.network.QEnsemble`). A prioritized batch's new priorities are the mean of the
+    (`common.ensemble.QEnsemble`). A prioritized batch's new priorities are the mean of the
     networks' TD errors' magnitudes. 1 (the paper): one network. Our choice."""
     flight_state: bool = False
     """The network also takes the flight state beside the frames (`common.spec.FLIGHT_STATE`:

@@ -1,4 +1,6 @@
-"""The Q-network of paper §III-B (docs/design.md §2.1), and its wire helpers.
+"""The Q-network of paper §III-B (docs/design.md §2.1): its first weights and resets, its
+weights as wire arrays, its greedy actions and its ONNX export (several flying as one:
+`common.ensemble`).
 
 Input: the 4-frame depth stack (B, 4, 80, 80), float in [0, 1] or the env's raw uint8.
 Three blocks conv (stride 2, TF "same" padding) -> ReLU -> max-pool (kernel 2, "same" padding);
@@ -43,6 +45,7 @@ from common.spec import (
 
 if TYPE_CHECKING:
     from common.config import TrainConfig
+    from common.ensemble import QEnsemble
 
 #: Flattened size after the three conv/pool blocks (paper §III-B: "1600 nodes").
 FLAT_FEATURES = 1600
@@ -164,75 +167,6 @@ class QNetwork(nn.Module):
                    layer_norm="norm.weight" in tensors)
 
 
-class QEnsemble(nn.Module):
-    """Several Q-networks acting as one: Q(s, .) is the mean of theirs (e.g. a run's last few
-    checkpoints, so that the greedy action does not hang on where the last update left one
-    network). They must all take the flight state, or none."""
-
-    def __init__(self, members: list[QNetwork]) -> None:
-        super().__init__()
-        if not members:
-            raise ValueError("an ensemble needs at least one network")
-        if len({m.flight_state for m in members}) > 1:
-            raise ValueError("an ensemble's networks must all take the flight state, or none")
-        self.members = nn.ModuleList(members)
-
-    @property
-    def flight_state(self) -> bool:
-        return self.members[0].flight_state
-
-    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
-        return torch.stack([m(x, state) for m in self.members]).mean(dim=0)
-
-
-def network_of(cfg: TrainConfig) -> QNetwork | QEnsemble:
-    """The network a training configuration trains and flies: a `QNetwork`, or for
-    `cfg.networks` > 1 a `QEnsemble` of that many (its tensors named `members.K.*`)."""
-    return as_one([QNetwork.of(cfg) for _ in range(cfg.networks)])
-
-
-def as_one(nets: list[QNetwork]) -> QNetwork | QEnsemble:
-    """These networks flying as one: the network itself if there is one, else their
-    `QEnsemble`."""
-    return nets[0] if len(nets) == 1 else QEnsemble(nets)
-
-
-def members_of(net: QNetwork | QEnsemble) -> list[QNetwork]:
-    """The networks `net` is made of, in order: itself for a `QNetwork`."""
-    return list(net.members) if isinstance(net, QEnsemble) else [net]
-
-
-MEMBER_PREFIX = "members."
-"""How a `QEnsemble`'s state dict names its networks' tensors: members.K.conv1.weight, ..."""
-
-
-def split_members(tensors: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """Named tensors (a state dict or wire arrays) per network, in order: those of a
-    `QEnsemble` split by their `members.K.` prefix; one network's as they are."""
-    if not tensors or not all(name.startswith(MEMBER_PREFIX) for name in tensors):
-        return [dict(tensors)]
-    members: dict[int, dict[str, Any]] = {}
-    for name, tensor in tensors.items():
-        index, _, rest = name[len(MEMBER_PREFIX):].partition(".")
-        if not index.isdigit() or not rest:
-            return [dict(tensors)]  # not an ensemble's names: checked as one network's
-        members.setdefault(int(index), {})[rest] = tensor
-    if sorted(members) != list(range(len(members))):
-        return [dict(tensors)]
-    return [members[k] for k in range(len(members))]
-
-
-def flying(*weights: Mapping[str, np.ndarray]) -> QNetwork | QEnsemble:
-    """A `QNetwork` in eval mode holding these named arrays; for several, a `QEnsemble` of
-    them (in the order given)."""
-    nets = []
-    for w in weights:
-        net = QNetwork.like(w).eval()
-        load_named_arrays(net, dict(w))
-        nets.append(net)
-    return as_one(nets).eval()
-
-
 def takes_flight_state(tensors: Mapping[str, Any]) -> bool:
     """Whether these named tensors' first FC layer takes more than the 1600 features."""
     fc1 = tensors.get("fc1.weight")
@@ -343,23 +277,6 @@ def load_named_arrays(model: nn.Module, arrays: dict[str, np.ndarray], *,
                 # One copy, straight into the parameter (state_dict tensors share their
                 # storage); numpy copies from a read-only array where torch would not.
                 np.copyto(ref.numpy(), a, casting="same_kind")
-
-
-DEVICES = ("auto", "cpu", "cuda")
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-"""The learner's `--precision` choices (`learner.trainer.resolve_precision`)."""
-
-
-def resolve_device(name: str) -> torch.device:
-    """`--device`: "auto" is CUDA when present, else the CPU; `ValueError` for "cuda" on a
-    machine without it."""
-    if name not in DEVICES:
-        raise ValueError(f"unknown device {name!r} (one of {', '.join(DEVICES)})")
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda, but torch sees no CUDA device here")
-    return torch.device(name)
 
 
 def q_values(model: nn.Module, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:

@@ -26,7 +26,7 @@ from typing import Any
 from tqdm import tqdm
 
 from common.config import load_config
-from common.network import PRECISIONS
+from common.devices import PRECISIONS
 from common.protocol import checkpoint as ckpt
 from common.runtime import free_port, python_module, stop_processes
 from evaluator.metrics import Evaluation

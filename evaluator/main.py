@@ -30,7 +30,7 @@ from pathlib import Path
 
 from common import cli
 from common.contracts import run_role
-from common.network import DEVICES, resolve_device
+from common.devices import DEVICES, resolve_device
 from common.protocol.checkpoint import (
     CheckpointError,
     checkpoint_dir,

@@ -9,7 +9,7 @@ naming it, instead of as a traceback from a worker.
 
 An ensemble (`from_checkpoint` of several files, or a policy file of several networks) is
 networks of one run flying as one: each action is the argmax of the mean of their Q-values
-(`common.network.QEnsemble`); it keeps the last checkpoint's name, with ``#ensemble-K`` when
+(`common.ensemble.QEnsemble`); it keeps the last checkpoint's name, with ``#ensemble-K`` when
 it is made here, and its training counts.
 
 Baselines (docs/design.md §4): `navigator` takes action 12 ("go forward": DQN turn 0, level)
@@ -27,12 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.network import (
-    QNetwork,
-    flying,
-    named_arrays,
-    q_values,
-)
+from common.ensemble import flying
+from common.network import QNetwork, named_arrays, q_values
 from common.protocol import routes
 from common.protocol.checkpoint import PolicyCheckpoint, combine, load_policy
 from common.spec import FORWARD, TURN_DEG, PolicyEnv

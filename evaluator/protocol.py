@@ -71,7 +71,7 @@ class FlightSettings:
     seed: int = 0
     """Flight i is seeded from (seed, i) only."""
     device: str = "cpu"
-    """Where the network computes its actions (`common.network.resolve_device`'s result)."""
+    """Where the network computes its actions (`common.devices.resolve_device`'s result)."""
     depth_noise: float = 0.0
     """Depth noise of the camera, relative (`QuadNavEnv`'s `depth_noise`); 0: clean frames."""
     dropout: float = 0.0

@@ -16,7 +16,7 @@ import torch
 
 from common import cli
 from common.contracts import run_role
-from common.network import DEVICES, PRECISIONS, resolve_device
+from common.devices import DEVICES, PRECISIONS, resolve_device
 from common.protocol.checkpoint import CheckpointError
 from common.runtime import DirectoryInUse
 from learner.service import Learner

@@ -6,7 +6,7 @@ so a checkpoint taken from another thread sees them between two updates, never d
 
 Where and how it computes (`--device`, `--precision`, docs/design.md §2.3):
 
-- the device: the CPU, or CUDA (`common.network.resolve_device`); batches go there from
+- the device: the CPU, or CUDA (`common.devices.resolve_device`); batches go there from
   pinned memory without blocking;
 - the pipeline (`pipeline=True`): a helper thread draws the next batch while the current one
   trains (what keeps a GPU fed). On a CPU it also computes, alongside the update, the
@@ -44,17 +44,9 @@ import numpy as np
 import torch
 
 from common.config import TrainConfig
-from common.network import (
-    PRECISIONS,
-    QEnsemble,
-    QNetwork,
-    as_one,
-    initialise,
-    members_of,
-    named_arrays,
-    network_of,
-    shrink_perturb,
-)
+from common.devices import PRECISIONS
+from common.ensemble import QEnsemble, as_one, members_of, network_of
+from common.network import QNetwork, initialise, named_arrays, shrink_perturb
 from learner.augment import random_mirror, random_shift
 from learner.losses import NextQ, next_q_values, train_step
 from learner.replay import Batch, TorchBatch

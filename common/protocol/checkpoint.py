@@ -41,14 +41,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.network import (
-    QEnsemble,
-    QNetwork,
-    flying,
-    named_arrays,
-    split_members,
-    takes_flight_state,
-)
+from common.ensemble import QEnsemble, flying, split_members
+from common.network import QNetwork, named_arrays, takes_flight_state
 from common.runtime import atomic_file, atomic_write
 from common.spec import PolicyEnv, policy_card
 

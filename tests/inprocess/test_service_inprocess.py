@@ -96,7 +96,7 @@ def test_a_flight_state_cluster_trains_and_its_policy_flies_with_the_flight_stat
 
 
 def test_a_cluster_of_several_networks_flies_them_as_one_in_training_and_evaluation(tmp_path):
-    from common.network import QEnsemble, members_of
+    from common.ensemble import QEnsemble, members_of
     from evaluator.policy import from_checkpoint
     from evaluator.protocol import FlightSettings, run_flights
 

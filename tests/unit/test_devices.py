@@ -12,7 +12,7 @@ import torch
 from support.waits import wait_for
 
 from common.config import load_config
-from common.network import resolve_device
+from common.devices import resolve_device
 from learner import trainer as trainer_module
 from learner.replay import Batch
 from learner.trainer import Trainer, resolve_precision

@@ -259,7 +259,7 @@ def test_several_networks_train_apart_on_the_same_batches_and_fly_as_one(cfg, tm
     """`networks`: each network starts from its own draw (the first is a single network's) and
     learns from the batch as a run of its own would; a checkpoint flies them as one, their
     mean Q-value, and so does a policy file of two such checkpoints, each network once."""
-    from common.network import QEnsemble, split_members
+    from common.ensemble import QEnsemble, split_members
 
     three = dataclasses.replace(cfg, networks=3)
     trainer, single = Trainer(three, seed=0), Trainer(cfg, seed=0)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from common.ensemble import QEnsemble
 from common.network import (
     FLAT_FEATURES,
     NUM_ACTIONS,
-    QEnsemble,
     QNetwork,
     greedy_actions,
     load_named_arrays,
