@@ -1,12 +1,13 @@
 """The shipped checkpoint: it loads, keeps its training settings, and still flies.
 
 It is the `taught` preset's median seed of ten at 300 flights (`improved` with the planner
-teaching in training, its pre-training updates and its decaying learning rate; it flies from
-its frames alone), chosen by the rule of docs/results.md. docs/results.md has its full
-1,000-flight evaluation (4.1 % collisions, 95.9 % successes); here its first 100 test flights,
-the same flights (none collided when it was shipped, on an AMD EPYC of the Zen 5 generation),
-as a regression guard with room for the sampling error of 100 flights at the 1,000 flights'
-rate (about 2 points for either rate) and for another CPU's rounding.
+teaching in training, its pre-training updates, its decaying learning rate and three value
+networks flying as one; it flies from its frames alone), chosen by the rule of
+docs/results.md. docs/results.md has its full 1,000-flight evaluation (2.8 % collisions,
+97.2 % successes); here its first 100 test flights, the same flights (2 collided when it was
+shipped, on an AMD EPYC of the Zen 5 generation), as a regression guard with room for the
+sampling error of 100 flights at the 1,000 flights' rate (two standard errors, about 3 points
+for either rate) and for another CPU's rounding.
 """
 from __future__ import annotations
 
@@ -29,8 +30,11 @@ def test_the_shipped_checkpoint_is_the_taught_preset_at_300_flights():
     assert (policy.env.camera, policy.env.max_steps) == ("wide", 150)
     assert not load_policy(SHIPPED).flight_state  # its frames alone: the ONNX file's one input
     # trained with the taught preset; options added since are at their defaults (off)
-    assert TrainConfig.from_dict(load_checkpoint(SHIPPED)["config"]) == load_config("taught")
-    assert SHIPPED.stat().st_size < 5_000_000
+    config = TrainConfig.from_dict(load_checkpoint(SHIPPED)["config"])
+    assert config == load_config("taught")
+    # its three networks fly as one; the file holds them alone (no target copies, no Adam)
+    assert load_policy(SHIPPED).networks == config.networks == 3
+    assert SHIPPED.stat().st_size < 4_000_000 * config.networks
 
 
 @pytest.mark.slow
@@ -38,5 +42,5 @@ def test_the_shipped_checkpoint_avoids_obstacles_on_unseen_places():
     policy = from_checkpoint(SHIPPED)
     settings = FlightSettings(split="test", env=policy.env)
     metrics = compute_metrics(run_flights(policy, settings, 100, workers=2, progress=False))
-    assert metrics["collision_rate"] <= 0.08
-    assert metrics["success_rate"] >= 0.92
+    assert metrics["collision_rate"] <= 0.06
+    assert metrics["success_rate"] >= 0.94

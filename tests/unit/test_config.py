@@ -14,25 +14,30 @@ ABLATION_DIR = config.PRESET_DIR.parents[1] / "docs" / "ablations"
 
 def test_quickstart_is_taught_for_200_flights():
     quick, taught = load_config("quickstart"), load_config("taught")
-    assert (quick.flights, quick.checkpoint_every) == (200, 100)
-    assert {**quick.to_dict(), "flights": taught.flights,
-            "checkpoint_every": taught.checkpoint_every} == taught.to_dict()
+    assert (quick.flights, quick.checkpoint_every, quick.networks) == (200, 100, 1)
+    assert {**quick.to_dict(), "flights": taught.flights, "checkpoint_every":
+            taught.checkpoint_every, "networks": taught.networks} == taught.to_dict()
 
 
 def test_taught_is_improved_with_the_planner_teaching_as_its_runs_were():
-    """The `taught` preset's figures are the ten runs of `demo-pretrain` with `demo-updates` and
-    `lr-decay` on top (docs/results.md): it must stay the configuration they trained with, and
-    `no-lr-decay` gives back the one before the decay, the reference of those ten."""
+    """The `taught` preset's figures are the ten runs of `demo-pretrain` with `demo-updates`,
+    `lr-decay` and `networks-3` on top (docs/results.md): it must stay the configuration they
+    trained with; `one-network` gives back the one before the three networks, the reference of
+    those ten, and `no-lr-decay` the one before the decay, the reference of that one's ten."""
     taught = load_config("taught")
     updates = load_config("improved", ABLATION_DIR / "demo-updates.toml").demo_updates
     lr_end = load_config("improved", ABLATION_DIR / "lr-decay.toml").lr_end
+    networks = load_config("improved", ABLATION_DIR / "networks-3.toml").networks
     runs = dataclasses.replace(load_config("improved", ABLATION_DIR / "demo-pretrain.toml"),
-                               demo_updates=updates, lr_end=lr_end)
-    assert taught == runs == load_config("taught", ABLATION_DIR / "lr-decay.toml")
+                               demo_updates=updates, lr_end=lr_end, networks=networks)
+    assert taught == runs == load_config("taught", ABLATION_DIR / "networks-3.toml")
     assert (taught.flights, taught.demo_steps, taught.demo_updates, taught.demo_fraction,
-            taught.demo_loss, taught.lr, taught.lr_end) == (300, 3000, 3000, 0.5, 1.0, 5e-4, 5e-5)
+            taught.demo_loss, taught.lr, taught.lr_end, taught.networks) == (
+                300, 3000, 3000, 0.5, 1.0, 5e-4, 5e-5, 3)
+    one = load_config("taught", ABLATION_DIR / "one-network.toml")
+    assert one == dataclasses.replace(runs, networks=1)
     before = load_config("taught", ABLATION_DIR / "no-lr-decay.toml")
-    assert before == dataclasses.replace(runs, lr_end=0.0)
+    assert before == dataclasses.replace(one, lr_end=0.0)
 
 
 def test_extends_chains_and_a_loop_is_an_error(tmp_path, monkeypatch):
