@@ -44,8 +44,8 @@ command goes on with the next. Ctrl-C stops at once (the seed under way is taken
 
 Writes OUT/sweep.json and OUT/sweep.md (`deploy.sweep_summary`): each seed's training time
 and rates, and over the seeds each rate's mean with its 95 % bootstrap interval and its
-interquartile mean (`evaluator.intervals`). The median seed, by collision rate on the first split, is named:
-the rule, fixed before the runs, for the run a document shows or ships.
+interquartile mean (`evaluator.intervals`). The median seed, by collision rate on the first
+split, is named: the rule, fixed before the runs, for the run a document shows or ships.
 """
 
 from __future__ import annotations
