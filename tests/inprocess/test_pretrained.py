@@ -28,12 +28,13 @@ def test_the_shipped_checkpoint_is_the_taught_preset_at_300_flights():
     policy = from_checkpoint(SHIPPED)
     assert policy.flights_trained == 300 and policy.env.navigator_climb == 0.0
     assert (policy.env.camera, policy.env.max_steps) == ("wide", 150)
-    assert not load_policy(SHIPPED).flight_state  # its frames alone: the ONNX file's one input
+    shipped = load_policy(SHIPPED)
+    assert not shipped.flight_state  # its frames alone: the ONNX file's one input
     # trained with the taught preset; options added since are at their defaults (off)
     config = TrainConfig.from_dict(load_checkpoint(SHIPPED)["config"])
     assert config == load_config("taught")
     # its three networks fly as one; the file holds them alone (no target copies, no Adam)
-    assert load_policy(SHIPPED).networks == config.networks == 3
+    assert shipped.networks == config.networks == 3
     assert SHIPPED.stat().st_size < 4_000_000 * config.networks
 
 
