@@ -109,6 +109,12 @@ class TrainConfig:
     and a policy file fly them as one, each action the argmax of the mean of their Q-values
     (`common.ensemble.QEnsemble`). A prioritized batch's new priorities are the mean of the
     networks' TD errors' magnitudes. 1 (the paper): one network. Our choice."""
+    bootstrap: float = 1.0
+    """With `networks` > 1, the share of the transitions each network trains on (Bootstrapped
+    DQN's masks, Osband et al. 2016): transition i counts for network k with this probability,
+    drawn once for the pair (`learner.losses.bootstrap_masks`), and weighs 1 / `bootstrap` in
+    that network's loss where it counts, so the networks learn from different data. 1.0: every
+    network on every transition. Our choice."""
     flight_state: bool = False
     """The network also takes the flight state beside the frames (`common.spec.FLIGHT_STATE`:
     the goal's height above the drone, the distance to it, the range straight down), which
@@ -269,6 +275,8 @@ class TrainConfig:
         for name in ("target_tau", "policy_ema"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0.0 < self.bootstrap <= 1.0:
+            raise ValueError(f"bootstrap must be in (0, 1], got {self.bootstrap}")
         if self.init_seed < -1:
             raise ValueError(f"init_seed must be -1 (the run's seed) or >= 0, got {self.init_seed}")
         check_weight_init(self.weight_init)

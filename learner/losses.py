@@ -6,7 +6,9 @@ DQN targets (van Hasselt et al. 2016), the Huber loss, n-step returns (the disco
 gamma^k per sample, k the steps actually summed, so the replay computes it and the loss just
 uses it). DQfD's large-margin loss (Hester et al. 2018) on the transitions that carry an
 expert's action (demonstrations and labelled steps). Advantage learning's targets (Bellemare et
-al. 2016), which widen the gap between the best action's value and the others'.
+al. 2016), which widen the gap between the best action's value and the others'. Bootstrapped
+DQN's masks (Osband et al. 2016), which give each of several value networks its own share of
+the transitions.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import functools
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -118,6 +121,32 @@ def margin_loss(q_values: torch.Tensor, experts: torch.Tensor,
     per_sample = (q_values + bonus).max(dim=1).values - q_expert
     has = has.to(per_sample.dtype)
     return (per_sample * has).sum() / has.sum().clamp(min=1.0)
+
+
+def bootstrap_masks(stamps: np.ndarray, networks: int, share: float, seed: int) -> np.ndarray:
+    """Which network trains on which transition, (networks, B) bool: transition i counts for
+    network k with probability `share`, the same every time it is drawn. The draw is a hash
+    (SplitMix64's finaliser) of the transition's stamp (its first frame's sequence number,
+    unique in a run's replay), k and `seed`, so nothing needs storing beside the replay."""
+    z = (np.asarray(stamps, np.uint64)[None, :] * np.uint64(0x9E3779B97F4A7C15)
+         + np.arange(1, networks + 1, dtype=np.uint64)[:, None] * np.uint64(0xD1B54A32D192ED03)
+         + np.uint64(seed % 2**64))
+    for shift, factor in ((30, 0xBF58476D1CE4E5B9), (27, 0x94D049BB133111EB)):
+        z = (z ^ (z >> np.uint64(shift))) * np.uint64(factor)
+    z ^= z >> np.uint64(31)
+    return (z >> np.uint64(11)).astype(np.float64) * 2.0**-53 < share
+
+
+def masked_batch(batch: TorchBatch, mask: torch.Tensor, share: float) -> TorchBatch:
+    """`batch` as one network with bootstrap `mask` (B,) sees it: the transitions it counts
+    weigh 1 / `share` (times their importance weights), the others 0 and without an expert's
+    action, so the TD loss keeps its expected scale and the margin loss skips them."""
+    keep = mask.to(batch.rewards.device)
+    scale = keep.to(batch.rewards.dtype) / share
+    weights = scale if batch.weights is None else batch.weights * scale
+    experts = (None if batch.experts is None
+               else torch.where(keep, batch.experts, torch.full_like(batch.experts, -1)))
+    return batch._replace(weights=weights, experts=experts)
 
 
 NextQ = tuple[torch.Tensor, torch.Tensor | None]

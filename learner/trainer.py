@@ -48,7 +48,7 @@ from common.devices import PRECISIONS
 from common.ensemble import QEnsemble, as_one, members_of, network_of
 from common.network import QNetwork, initialise, named_arrays, shrink_perturb
 from learner.augment import random_mirror, random_shift
-from learner.losses import NextQ, next_q_values, train_step
+from learner.losses import NextQ, bootstrap_masks, masked_batch, next_q_values, train_step
 from learner.replay import Batch, TorchBatch
 
 log = logging.getLogger("quadnav.learner")
@@ -232,9 +232,13 @@ class Trainer:
     def _train(self, ready: _Ready, next_q: Callable[[int], NextQ] | None) -> dict[str, Any]:
         with self.lock, self._precision():
             pairs = zip(members_of(self.online), members_of(self.target), strict=True)
-            outs = [train_step(online, target, self.optimizer, ready.tensors, self.cfg,
+            batches = self._per_network(ready)
+            outs = [train_step(online, target, self.optimizer, batches[k], self.cfg,
                                self.scaler, _of_network(next_q, k))
                     for k, (online, target) in enumerate(pairs)]
+            if ready.batch.weights is None:  # a bootstrap's weights are no priorities
+                for o in outs:
+                    o.pop("td_errors", None)
             out = outs[0] if len(outs) == 1 else _mean_of(outs)
             self.updates += 1
             if self.cfg.target_tau:
@@ -245,6 +249,19 @@ class Trainer:
                                          list(self.online.parameters()), self.cfg.policy_ema)
         self.loss, self.q_mean = out["loss"], out["q_mean"]
         return out
+
+    def _per_network(self, ready: _Ready) -> list[TorchBatch]:
+        """The batch as each network trains on it: the same, or with `bootstrap` < 1 each
+        network's share of it (`masked_batch`). A batch without stamps (made by hand, not
+        drawn from a replay) is masked by its positions."""
+        k, share = self.cfg.networks, self.cfg.bootstrap
+        if k == 1 or share >= 1.0:
+            return [ready.tensors] * k
+        stamps = ready.batch.stamps
+        if stamps is None:
+            stamps = np.arange(len(ready.batch.actions))
+        masks = torch.from_numpy(bootstrap_masks(stamps, k, share, self._init_seed))
+        return [masked_batch(ready.tensors, m, share) for m in masks]
 
     @contextlib.contextmanager
     def _precision(self) -> Iterator[None]:

@@ -294,6 +294,28 @@ def test_several_networks_train_apart_on_the_same_batches_and_fly_as_one(cfg, tm
         dataclasses.replace(cfg, networks=0)
 
 
+def test_with_bootstrap_masks_each_network_learns_from_its_own_share_alone(cfg):
+    """A network whose share holds none of a batch's transitions is not moved by it; the
+    others are, and a uniform batch still reports no priorities."""
+    from common.ensemble import split_members
+    from learner.losses import bootstrap_masks
+
+    two = dataclasses.replace(cfg, networks=2, bootstrap=0.5)
+    trainer = Trainer(two, seed=3)
+    stamps = np.arange(4000)
+    masks = bootstrap_masks(stamps, 2, 0.5, seed=3)
+    only_second = stamps[~masks[0] & masks[1]][:8]
+    assert only_second.size == 8
+    before = split_members(trainer.weights())
+    out = trainer.update(a_batch()._replace(stamps=only_second))
+    after = split_members(trainer.weights())
+    assert all(np.array_equal(after[0][k], a) for k, a in before[0].items())
+    assert not np.array_equal(after[1]["fc2.bias"], before[1]["fc2.bias"])
+    assert np.isfinite(out["loss"]) and "td_errors" not in out
+    with pytest.raises(ValueError, match="bootstrap must be in"):
+        dataclasses.replace(cfg, bootstrap=0.0)
+
+
 def test_several_networks_weights_fit_one_weights_message(cfg):
     """The actors get every network in one weights message, within the wire's limit."""
     from common.config import MAX_NETWORKS

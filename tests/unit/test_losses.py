@@ -12,12 +12,14 @@ from common.config import TrainConfig
 from common.network import QNetwork
 from learner.losses import (
     advantage_learning_targets,
+    bootstrap_masks,
     margin_loss,
+    masked_batch,
     td_loss,
     td_targets,
     train_step,
 )
-from learner.replay import Batch
+from learner.replay import Batch, TorchBatch
 
 # Two samples, three actions.
 Q = torch.tensor([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
@@ -130,6 +132,39 @@ def test_margin_loss_is_dqfds_on_the_expert_actions_alone() -> None:
     assert q.grad.tolist() == [[0.0, 0.0, 0.0], [-1.0, 0.0, 1.0]]
     with pytest.raises(ValueError, match="experts"):
         margin_loss(Q, torch.zeros(3))
+
+
+def test_bootstrap_masks_give_each_network_its_own_fixed_share() -> None:
+    stamps = np.arange(0, 400_000, 4)  # first frames' sequence numbers, 100,000 transitions
+    masks = bootstrap_masks(stamps, 3, 0.5, seed=7)
+    assert masks.shape == (3, stamps.size) and masks.dtype == bool
+    assert np.allclose(masks.mean(axis=1), 0.5, atol=0.01)
+    # the networks' shares are drawn apart: two agree on about half the transitions
+    assert abs((masks[0] == masks[1]).mean() - 0.5) < 0.01
+    assert abs((masks[1] == masks[2]).mean() - 0.5) < 0.01
+    # the same transition, drawn again (alone or among others), counts for the same networks
+    assert np.array_equal(bootstrap_masks(stamps[5:9], 3, 0.5, seed=7), masks[:, 5:9])
+    assert not np.array_equal(bootstrap_masks(stamps, 3, 0.5, seed=8), masks)
+    assert np.allclose(bootstrap_masks(stamps, 2, 0.25, seed=7).mean(axis=1), 0.25, atol=0.01)
+    assert bootstrap_masks(stamps, 2, 1.0, seed=7).all()
+
+
+def test_a_masked_batch_weighs_its_share_up_and_drops_the_rest() -> None:
+    batch = TorchBatch(obs=torch.zeros(4, 1), actions=torch.tensor([0, 1, 2, 0]),
+                       rewards=torch.zeros(4), next_obs=torch.zeros(4, 1),
+                       dones=torch.zeros(4), discounts=torch.full((4,), 0.9),
+                       experts=torch.tensor([1, 2, -1, 0]))
+    mask = torch.tensor([True, False, True, False])
+    seen = masked_batch(batch, mask, 0.5)
+    assert seen.weights.tolist() == [2.0, 0.0, 2.0, 0.0]
+    assert seen.experts.tolist() == [1, -1, -1, -1]
+    prioritized = masked_batch(batch._replace(weights=torch.tensor([0.5, 1.0, 0.25, 1.0])),
+                               mask, 0.5)
+    assert prioritized.weights.tolist() == [1.0, 0.0, 0.5, 0.0]
+    # the TD loss over the batch is its share's mean, in expectation the whole batch's
+    q, targets = torch.tensor([[1.0, 0, 0], [0, 5.0, 0], [0, 0, 3.0], [2.0, 0, 0]]), torch.zeros(4)
+    loss = td_loss(q, batch.actions, targets, weights=seen.weights)
+    assert loss.item() == pytest.approx((2 * 1.0 + 2 * 9.0) / 4)
 
 
 class _Linear(torch.nn.Module):
