@@ -25,22 +25,32 @@ if TYPE_CHECKING:
 class QEnsemble(nn.Module):
     """Several Q-networks acting as one: Q(s, .) is the mean of theirs (e.g. a run's last few
     checkpoints, so that the greedy action does not hang on where the last update left one
-    network). They must all take the flight state, or none."""
+    network). They must all take the flight state, or none.
 
-    def __init__(self, members: list[QNetwork]) -> None:
+    With `pessimism` k > 0 it is the mean less k times their spread (the standard deviation
+    over the networks, per action): the greedy action is then one they agree is good, an
+    uncertainty-averse choice. 0: the mean."""
+
+    def __init__(self, members: list[QNetwork], pessimism: float = 0.0) -> None:
         super().__init__()
         if not members:
             raise ValueError("an ensemble needs at least one network")
         if len({m.flight_state for m in members}) > 1:
             raise ValueError("an ensemble's networks must all take the flight state, or none")
+        if not (pessimism >= 0.0 and np.isfinite(pessimism)):
+            raise ValueError(f"pessimism must be a finite number >= 0, got {pessimism}")
         self.members = nn.ModuleList(members)
+        self.pessimism = float(pessimism)
 
     @property
     def flight_state(self) -> bool:
         return self.members[0].flight_state
 
     def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
-        return torch.stack([m(x, state) for m in self.members]).mean(dim=0)
+        q = torch.stack([m(x, state) for m in self.members])
+        if not self.pessimism:
+            return q.mean(dim=0)
+        return q.mean(dim=0) - self.pessimism * q.std(dim=0, correction=0)
 
 
 def network_of(cfg: TrainConfig) -> QNetwork | QEnsemble:
@@ -80,12 +90,14 @@ def split_members(tensors: Mapping[str, Any]) -> list[dict[str, Any]]:
     return [members[k] for k in range(len(members))]
 
 
-def flying(*weights: Mapping[str, np.ndarray]) -> QNetwork | QEnsemble:
+def flying(*weights: Mapping[str, np.ndarray], pessimism: float = 0.0) -> QNetwork | QEnsemble:
     """A `QNetwork` in eval mode holding these named arrays; for several, a `QEnsemble` of
-    them (in the order given)."""
+    them (in the order given), with `pessimism`."""
     nets = []
     for w in weights:
         net = QNetwork.like(w).eval()
         load_named_arrays(net, dict(w))
         nets.append(net)
-    return as_one(nets).eval()
+    if len(nets) == 1:
+        return nets[0]
+    return QEnsemble(nets, pessimism).eval()

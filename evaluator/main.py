@@ -8,13 +8,15 @@
     evaluator --policy-service tcp/127.0.0.1:7447            # actions from quadnav serve
 
 Each checkpoint flies --flights test flights (paper §IV-A: 1000) on places never used in
-training, greedy (ε = 0), with the camera, step limit and navigator climb it was trained
-with. With --ensemble K, each checkpoint flies together with the K-1 networks saved before it
-in its run (checkpoints, and the policy snapshots of `policy_every`), as one network: the
-argmax of the mean of their Q-values. Writes report.json (with why
-flights failed: what collisions hit, where timeouts ended), report.md, fig3_collision.png
-and fig4_reward_per_step.png to --out (default RUN_DIR/eval, RUN_DIR/eval-ensembleK for an
-ensemble; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
+training, greedy (ε = 0), with the camera, step limit and navigator climb it was trained with.
+With --ensemble K, each checkpoint flies together with the K-1 networks saved before it in its
+run (checkpoints, and the policy snapshots of `policy_every`), as one network: the argmax of
+the mean of their Q-values; --pessimism K flies several networks (an ensemble, or a run's
+`networks`) by the mean less K standard deviations of their Q-values instead, so that each
+action is one they agree on. Writes report.json (with why flights failed: what collisions hit,
+where timeouts ended), report.md, fig3_collision.png and fig4_reward_per_step.png to --out
+(default RUN_DIR/eval, RUN_DIR/eval-ensembleK for an ensemble, RUN_DIR/eval-pessimismK with
+--pessimism; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
 baseline; ./eval/policy-service for a service) and prints a table. A missing, corrupt or
 mismatched checkpoint exits 2 with one line.
 """
@@ -22,6 +24,7 @@ mismatched checkpoint exits 2 with one line.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import sys
@@ -45,7 +48,7 @@ from common.spec import CAMERA_MODES, MAX_STEPS, check_sensor
 from evaluator import report
 from evaluator.evaluate import EvalOptions, evaluate
 from evaluator.metrics import Evaluation
-from evaluator.policy import BASELINES, baseline, from_policy, from_service
+from evaluator.policy import BASELINES, Policy, baseline, from_policy, from_service
 from evaluator.protocol import EvaluationInterrupted
 
 log = logging.getLogger("quadnav.evaluator")
@@ -70,6 +73,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                              "network, the mean of their Q-values (a run "
                              "directory: each checkpoint that has K-1 before it; default 1: "
                              "each alone)")
+    parser.add_argument("--pessimism", type=cli.positive_float, default=0.0, metavar="K",
+                        help="fly several networks by the mean of their Q-values less K "
+                             "standard deviations of them (default 0: the mean)")
     parser.add_argument("--flights", type=cli.positive_int, default=1000,
                         help="test flights per checkpoint (default 1000, paper §IV-A)")
     parser.add_argument("--workers", type=cli.positive_int, default=len(os.sched_getaffinity(0)),
@@ -115,6 +121,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--run-dir goes with --follow (to evaluate a run once: --ckpt DIR)")
     if args.ensemble > 1 and args.ckpt is None:
         parser.error("--ensemble goes with --ckpt")
+    if args.pessimism > 0 and args.ckpt is None:
+        parser.error("--pessimism goes with --ckpt")
     if args.poll_interval <= 0:
         parser.error("--poll-interval must be > 0")
     try:
@@ -134,7 +142,8 @@ def default_out(args: argparse.Namespace) -> Path:
                       f"-noise{args.depth_noise:g}" if args.depth_noise > 0 else "",
                       f"-dropout{args.dropout:g}" if args.dropout > 0 else "",
                       f"-{Path(args.scene).stem}" if args.scene else "",
-                      f"-ensemble{args.ensemble}" if args.ensemble > 1 else ""])
+                      f"-ensemble{args.ensemble}" if args.ensemble > 1 else "",
+                      f"-pessimism{args.pessimism:g}" if args.pessimism > 0 else ""])
     if args.baseline:
         return Path("eval") / f"baseline-{args.baseline}{suffix}"
     if args.policy_service:
@@ -224,6 +233,8 @@ def main(argv: list[str] | None = None) -> None:
                 policies = [from_policy([loaded[p] for p in group]) for group in groups]
             except (CheckpointError, ValueError) as e:
                 raise cli.UserError(str(e)) from None
+            if args.pessimism > 0:
+                policies = [_pessimistic(p, args.pessimism) for p in policies]
         _make_folder(out)  # only now: a refused checkpoint leaves nothing behind
         evaluations: list[Evaluation] = []
         for policy in policies:
@@ -237,6 +248,14 @@ def main(argv: list[str] | None = None) -> None:
         return 0
 
     cli.run_main("evaluator", body)
+
+
+def _pessimistic(policy: Policy, k: float) -> Policy:
+    """`policy` flying its networks by mean - k std (`--pessimism`), named so."""
+    if not policy.ensemble_with:
+        raise cli.UserError(f"--pessimism needs several networks: {policy.name} has one "
+                            "(a run trained with networks > 1, or --ensemble K)")
+    return dataclasses.replace(policy, pessimism=k, name=f"{policy.name}#pessimism-{k:g}")
 
 
 def _follow(args: argparse.Namespace, options: EvalOptions, out: Path,

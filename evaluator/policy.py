@@ -57,11 +57,16 @@ class Policy:
     ensemble_with: tuple[dict[str, np.ndarray], ...] = ()
     """Further networks whose Q-values are averaged with `weights`'s (`ensemble`); empty:
     `weights` alone."""
+    pessimism: float = 0.0
+    """An ensemble's actions: the argmax of the mean less this many standard deviations of
+    its networks' Q-values (`common.ensemble.QEnsemble`); 0: of the mean."""
 
     def network(self) -> nn.Module | None:
         """A `QNetwork` (a `QEnsemble` of them for an ensemble) in eval mode holding the
         weights; None without weights."""
-        return None if self.weights is None else flying(*self.ensemble_with, self.weights)
+        if self.weights is None:
+            return None
+        return flying(*self.ensemble_with, self.weights, pessimism=self.pessimism)
 
     def pilot(self, device: str = "cpu") -> Pilot:
         """What chooses the actions, in this process; a network computes on `device`."""

@@ -233,6 +233,18 @@ def test_an_ensemble_is_a_checkpoint_and_those_before_it_flying_as_one(smoke_run
     assert data["checkpoint"] == both.name and data["flights"] == 3
     assert data["flights_trained"] == b.flights_trained and data["camera"] == "fast"
 
+    # flown by mean - k std: named so; one network has no spread to be averse to
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main.main(["--ckpt", str(last), "--ensemble", "2", "--pessimism", "1", "--flights",
+                       "2", "--workers", "1", "--out", str(tmp_path / "p"), "--no-progress"])
+    assert exit_info.value.code == 0
+    data = json.loads((tmp_path / "p" / "report.json").read_text())
+    assert data["checkpoint"] == f"{both.name}#pessimism-1" and data["flights"] == 2
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main.main(["--ckpt", str(last), "--pessimism", "1", "--flights", "2",
+                       "--out", str(tmp_path / "one"), "--no-progress"])
+    assert exit_info.value.code == 2 and not (tmp_path / "one").exists()
+
 
 def test_an_ensemble_takes_the_policy_snapshots_before_its_checkpoint(tmp_path):
     """With `policy_every`, a checkpoint's ensemble is made of it and the networks saved just

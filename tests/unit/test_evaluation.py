@@ -75,7 +75,10 @@ def test_flight_seeds_depend_on_seed_and_index_only():
                                   ["--ckpt", "x", "--baseline", "navigator"],
                                   ["--ckpt", "x", "--run-dir", "y"],
                                   ["--baseline", "navigator", "--ensemble", "2"],
-                                  ["--ckpt", "x", "--ensemble", "0"]])
+                                  ["--ckpt", "x", "--ensemble", "0"],
+                                  ["--baseline", "navigator", "--pessimism", "1"],
+                                  ["--ckpt", "x", "--pessimism", "0"],
+                                  ["--ckpt", "x", "--pessimism", "-1"]])
 def test_bad_flags_exit_2(argv):
     with pytest.raises(SystemExit) as exit_info:
         cli_main.parse_args(argv)
@@ -92,6 +95,8 @@ def test_default_out_dirs(tmp_path):
     assert out(cli_main.parse_args(["--ckpt", ckpt])) == run / "eval"
     assert out(cli_main.parse_args(["--ckpt", ckpt, "--epsilon", "0.001"])) == run / "eval-eps0.001"
     assert out(cli_main.parse_args(["--ckpt", ckpt, "--ensemble", "4"])) == run / "eval-ensemble4"
+    assert out(cli_main.parse_args(["--ckpt", ckpt, "--split", "test-hard", "--pessimism", "1"])
+               ) == run / "eval-test-hard-pessimism1"
     assert out(cli_main.parse_args(["--ckpt", "x.pt"])).as_posix() == "eval"
     assert out(cli_main.parse_args(["--baseline", "navigator"])).as_posix() == \
         "eval/baseline-navigator"

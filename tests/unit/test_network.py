@@ -273,6 +273,33 @@ def test_an_ensemble_acts_on_the_mean_of_its_networks_q_values() -> None:
         QEnsemble([])
 
 
+class _Fixed(torch.nn.Module):
+    """A network whose Q-values are these, whatever it sees."""
+
+    flight_state = False
+
+    def __init__(self, q: list[float]) -> None:
+        super().__init__()
+        self.q = torch.tensor([q])
+
+    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        return self.q.expand(len(x), -1)
+
+
+def test_a_pessimistic_ensemble_takes_the_action_its_networks_agree_on() -> None:
+    # action 0: both say 5 (mean 5, spread 0); action 1: 8 and 3 (mean 5.5, spread 2.5)
+    nets = [_Fixed([5.0, 8.0]), _Fixed([5.0, 3.0])]
+    x = torch.zeros(2, 4, 80, 80)
+    assert QEnsemble(nets)(x).argmax(dim=1).tolist() == [1, 1]
+    cautious = QEnsemble(nets, pessimism=1.0)(x)
+    torch.testing.assert_close(cautious, torch.tensor([[5.0, 3.0]] * 2))
+    assert cautious.argmax(dim=1).tolist() == [0, 0]
+    assert QEnsemble(nets, pessimism=0.1)(x).argmax(dim=1).tolist() == [1, 1]  # 5.25 > 5
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="pessimism"):
+            QEnsemble(nets, pessimism=bad)
+
+
 def greedy_actions_of_mean(a: QNetwork, b: QNetwork, obs: np.ndarray) -> np.ndarray:
     with torch.no_grad():
         x = torch.from_numpy(obs)
