@@ -12,6 +12,7 @@ import argparse
 import atexit
 import contextlib
 import logging
+import math
 import os
 import signal
 import sys
@@ -73,6 +74,14 @@ def positive_float(text: str) -> float:
     value = float(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def nonzero_float(text: str) -> float:
+    """An argparse type: a finite float other than 0."""
+    value = float(text)
+    if value == 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number other than 0, got {value}")
     return value
 
 

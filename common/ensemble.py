@@ -27,9 +27,10 @@ class QEnsemble(nn.Module):
     checkpoints, so that the greedy action does not hang on where the last update left one
     network). They must all take the flight state, or none.
 
-    With `pessimism` k > 0 it is the mean less k times their spread (the standard deviation
-    over the networks, per action): the greedy action is then one they agree is good, an
-    uncertainty-averse choice. 0: the mean."""
+    With `pessimism` k it is the mean less k times their spread (the standard deviation over
+    the networks, per action): with k > 0 the greedy action is one they agree is good, an
+    uncertainty-averse choice; with k < 0, one that some of them value highly, an optimistic
+    one. 0: the mean."""
 
     def __init__(self, members: list[QNetwork], pessimism: float = 0.0) -> None:
         super().__init__()
@@ -37,8 +38,8 @@ class QEnsemble(nn.Module):
             raise ValueError("an ensemble needs at least one network")
         if len({m.flight_state for m in members}) > 1:
             raise ValueError("an ensemble's networks must all take the flight state, or none")
-        if not (pessimism >= 0.0 and np.isfinite(pessimism)):
-            raise ValueError(f"pessimism must be a finite number >= 0, got {pessimism}")
+        if not np.isfinite(pessimism):
+            raise ValueError(f"pessimism must be a finite number, got {pessimism}")
         self.members = nn.ModuleList(members)
         self.pessimism = float(pessimism)
 

@@ -13,12 +13,12 @@ With --ensemble K, each checkpoint flies together with the K-1 networks saved be
 run (checkpoints, and the policy snapshots of `policy_every`), as one network: the argmax of
 the mean of their Q-values; --pessimism K flies several networks (an ensemble, or a run's
 `networks`) by the mean less K standard deviations of their Q-values instead, so that each
-action is one they agree on. Writes report.json (with why flights failed: what collisions hit,
-where timeouts ended), report.md, fig3_collision.png and fig4_reward_per_step.png to --out
-(default RUN_DIR/eval, RUN_DIR/eval-ensembleK for an ensemble, RUN_DIR/eval-pessimismK with
---pessimism; ./eval for a checkpoint outside a run directory; ./eval/baseline-NAME for a
-baseline; ./eval/policy-service for a service) and prints a table. A missing, corrupt or
-mismatched checkpoint exits 2 with one line.
+action is one they agree on (K < 0: one that some of them value highly). Writes report.json
+(with why flights failed: what collisions hit, where timeouts ended), report.md,
+fig3_collision.png and fig4_reward_per_step.png to --out (default RUN_DIR/eval, RUN_DIR/eval-
+ensembleK for an ensemble, RUN_DIR/eval-pessimismK with --pessimism; ./eval for a checkpoint
+outside a run directory; ./eval/baseline-NAME for a baseline; ./eval/policy-service for a
+service) and prints a table. A missing, corrupt or mismatched checkpoint exits 2 with one line.
 """
 
 from __future__ import annotations
@@ -73,9 +73,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                              "network, the mean of their Q-values (a run "
                              "directory: each checkpoint that has K-1 before it; default 1: "
                              "each alone)")
-    parser.add_argument("--pessimism", type=cli.positive_float, default=0.0, metavar="K",
+    parser.add_argument("--pessimism", type=cli.nonzero_float, default=0.0, metavar="K",
                         help="fly several networks by the mean of their Q-values less K "
-                             "standard deviations of them (default 0: the mean)")
+                             "standard deviations of them; K < 0 adds them (default 0: the "
+                             "mean)")
     parser.add_argument("--flights", type=cli.positive_int, default=1000,
                         help="test flights per checkpoint (default 1000, paper §IV-A)")
     parser.add_argument("--workers", type=cli.positive_int, default=len(os.sched_getaffinity(0)),
@@ -121,7 +122,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--run-dir goes with --follow (to evaluate a run once: --ckpt DIR)")
     if args.ensemble > 1 and args.ckpt is None:
         parser.error("--ensemble goes with --ckpt")
-    if args.pessimism > 0 and args.ckpt is None:
+    if args.pessimism and args.ckpt is None:
         parser.error("--pessimism goes with --ckpt")
     if args.poll_interval <= 0:
         parser.error("--poll-interval must be > 0")
@@ -143,7 +144,7 @@ def default_out(args: argparse.Namespace) -> Path:
                       f"-dropout{args.dropout:g}" if args.dropout > 0 else "",
                       f"-{Path(args.scene).stem}" if args.scene else "",
                       f"-ensemble{args.ensemble}" if args.ensemble > 1 else "",
-                      f"-pessimism{args.pessimism:g}" if args.pessimism > 0 else ""])
+                      f"-pessimism{args.pessimism:g}" if args.pessimism else ""])
     if args.baseline:
         return Path("eval") / f"baseline-{args.baseline}{suffix}"
     if args.policy_service:
@@ -233,7 +234,7 @@ def main(argv: list[str] | None = None) -> None:
                 policies = [from_policy([loaded[p] for p in group]) for group in groups]
             except (CheckpointError, ValueError) as e:
                 raise cli.UserError(str(e)) from None
-            if args.pessimism > 0:
+            if args.pessimism:
                 policies = [_pessimistic(p, args.pessimism) for p in policies]
         _make_folder(out)  # only now: a refused checkpoint leaves nothing behind
         evaluations: list[Evaluation] = []

@@ -78,7 +78,7 @@ def test_flight_seeds_depend_on_seed_and_index_only():
                                   ["--ckpt", "x", "--ensemble", "0"],
                                   ["--baseline", "navigator", "--pessimism", "1"],
                                   ["--ckpt", "x", "--pessimism", "0"],
-                                  ["--ckpt", "x", "--pessimism", "-1"]])
+                                  ["--ckpt", "x", "--pessimism", "nan"]])
 def test_bad_flags_exit_2(argv):
     with pytest.raises(SystemExit) as exit_info:
         cli_main.parse_args(argv)
@@ -97,6 +97,8 @@ def test_default_out_dirs(tmp_path):
     assert out(cli_main.parse_args(["--ckpt", ckpt, "--ensemble", "4"])) == run / "eval-ensemble4"
     assert out(cli_main.parse_args(["--ckpt", ckpt, "--split", "test-hard", "--pessimism", "1"])
                ) == run / "eval-test-hard-pessimism1"
+    optimistic = cli_main.parse_args(["--ckpt", ckpt, "--pessimism", "-1"])
+    assert out(optimistic) == run / "eval-pessimism-1"
     assert out(cli_main.parse_args(["--ckpt", "x.pt"])).as_posix() == "eval"
     assert out(cli_main.parse_args(["--baseline", "navigator"])).as_posix() == \
         "eval/baseline-navigator"

@@ -295,7 +295,12 @@ def test_a_pessimistic_ensemble_takes_the_action_its_networks_agree_on() -> None
     torch.testing.assert_close(cautious, torch.tensor([[5.0, 3.0]] * 2))
     assert cautious.argmax(dim=1).tolist() == [0, 0]
     assert QEnsemble(nets, pessimism=0.1)(x).argmax(dim=1).tolist() == [1, 1]  # 5.25 > 5
-    for bad in (-1.0, float("nan"), float("inf")):
+    # optimistic (k < 0): the action one of them values highly, by the mean plus the spread
+    nets = [_Fixed([6.0, 8.0]), _Fixed([6.0, 3.0])]  # action 0: mean 6, spread 0
+    assert QEnsemble(nets)(x).argmax(dim=1).tolist() == [0, 0]  # 6 > 5.5
+    torch.testing.assert_close(QEnsemble(nets, pessimism=-1.0)(x),
+                               torch.tensor([[6.0, 8.0]] * 2))
+    for bad in (float("nan"), float("inf")):
         with pytest.raises(ValueError, match="pessimism"):
             QEnsemble(nets, pessimism=bad)
 
