@@ -256,7 +256,7 @@ def _pessimistic(policy: Policy, k: float) -> Policy:
     if not policy.ensemble_with:
         raise cli.UserError(f"--pessimism needs several networks: {policy.name} has one "
                             "(a run trained with networks > 1, or --ensemble K)")
-    return dataclasses.replace(policy, pessimism=k, name=f"{policy.name}#pessimism-{k:g}")
+    return dataclasses.replace(policy, pessimism=k, name=f"{policy.name}#pessimism={k:g}")
 
 
 def _follow(args: argparse.Namespace, options: EvalOptions, out: Path,

@@ -239,7 +239,7 @@ def test_an_ensemble_is_a_checkpoint_and_those_before_it_flying_as_one(smoke_run
                        "2", "--workers", "1", "--out", str(tmp_path / "p"), "--no-progress"])
     assert exit_info.value.code == 0
     data = json.loads((tmp_path / "p" / "report.json").read_text())
-    assert data["checkpoint"] == f"{both.name}#pessimism-1" and data["flights"] == 2
+    assert data["checkpoint"] == f"{both.name}#pessimism=1" and data["flights"] == 2
     with pytest.raises(SystemExit) as exit_info:
         cli_main.main(["--ckpt", str(last), "--pessimism", "1", "--flights", "2",
                        "--out", str(tmp_path / "one"), "--no-progress"])
