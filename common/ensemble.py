@@ -60,10 +60,10 @@ def network_of(cfg: TrainConfig) -> QNetwork | QEnsemble:
     return as_one([QNetwork.of(cfg) for _ in range(cfg.networks)])
 
 
-def as_one(nets: list[QNetwork]) -> QNetwork | QEnsemble:
+def as_one(nets: list[QNetwork], pessimism: float = 0.0) -> QNetwork | QEnsemble:
     """These networks flying as one: the network itself if there is one, else their
-    `QEnsemble`."""
-    return nets[0] if len(nets) == 1 else QEnsemble(nets)
+    `QEnsemble` (with `pessimism`)."""
+    return nets[0] if len(nets) == 1 else QEnsemble(nets, pessimism)
 
 
 def members_of(net: QNetwork | QEnsemble) -> list[QNetwork]:
@@ -99,6 +99,4 @@ def flying(*weights: Mapping[str, np.ndarray], pessimism: float = 0.0) -> QNetwo
         net = QNetwork.like(w).eval()
         load_named_arrays(net, dict(w))
         nets.append(net)
-    if len(nets) == 1:
-        return nets[0]
-    return QEnsemble(nets, pessimism).eval()
+    return as_one(nets, pessimism).eval()
