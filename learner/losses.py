@@ -178,10 +178,10 @@ def train_step(
     the target network, on s).
     gamma and n_step are already in the batch (`discounts`), set by the replay buffer.
     Returns `loss`, `q_mean` (mean Q(s, a) of the taken actions, as CleanRL logs) and
-    `grad_norm` (before clipping); for a prioritized batch (with `weights`) also `td_errors`,
-    y - Q(s, a) per sample (a numpy array, the new priorities). Under `torch.autocast` the
-    networks compute in the lower precision, the targets and the loss in float32; `scaler`
-    (float16) scales the loss.
+    `grad_norm` (before clipping); with prioritized replay (`cfg.per_alpha` > 0) also
+    `td_errors`, y - Q(s, a) per sample (a numpy array, the new priorities). Under
+    `torch.autocast` the networks compute in the lower precision, the targets and the loss in
+    float32; `scaler` (float16) scales the loss.
 
     `next_q`, if given, returns the Q-values of s' (`NextQ`, from the networks as they are
     now) instead of this function computing them: it is called after the forward pass of s
@@ -228,6 +228,6 @@ def train_step(
         "q_mean": float(q_taken.mean().item()),
         "grad_norm": float(grad_norm.item()),
     }
-    if batch.weights is not None:
+    if cfg.per_alpha:  # a bootstrap mask's weights (`masked_batch`) are no priorities
         out["td_errors"] = (targets - q_taken).cpu().numpy()
     return out

@@ -236,9 +236,6 @@ class Trainer:
             outs = [train_step(online, target, self.optimizer, batches[k], self.cfg,
                                self.scaler, _of_network(next_q, k))
                     for k, (online, target) in enumerate(pairs)]
-            if ready.batch.weights is None:  # a bootstrap's weights are no priorities
-                for o in outs:
-                    o.pop("td_errors", None)
             out = outs[0] if len(outs) == 1 else _mean_of(outs)
             self.updates += 1
             if self.cfg.target_tau:

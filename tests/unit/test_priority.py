@@ -173,5 +173,5 @@ def test_train_step_returns_the_td_errors_of_a_prioritized_batch() -> None:
             next_q.gather(1, next_a).squeeze(1)
     out = train_step(online, target, opt, batch, cfg)
     assert np.allclose(out["td_errors"], (y - q).numpy(), atol=1e-5)
-    plain = batch._replace(weights=None)
-    assert "td_errors" not in train_step(online, target, opt, plain, cfg)
+    uniform = dataclasses.replace(cfg, per_alpha=0.0)  # weights alone (a bootstrap mask's)
+    assert "td_errors" not in train_step(online, target, opt, batch, uniform)
