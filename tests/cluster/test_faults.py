@@ -255,12 +255,12 @@ def test_learner_killed_repeatedly_resumes_and_checkpoints_stay_readable(process
     wait_for(lambda: (s := c.stats_of_current_learner()) and s["updates"] > before["updates"]
              and s["actors_alive"] == 2, 90, "the last resumed learner to train on")
     assert all(a.poll() is None for a in c.actors.values()), "an actor died"
+    for proc in (*c.actors.values(), c.learner):  # first: a running learner prunes old files
+        assert processes.stop(proc) == 0
     found = ckpt.list_checkpoints(c.run_dir)
     assert len(found) >= 10
     for path in found:  # none ever half-written (temp file + fsync + rename)
         assert ckpt.load_checkpoint(path)["flights"] == int(path.stem.split("-")[1])
-    for proc in (*c.actors.values(), c.learner):
-        assert processes.stop(proc) == 0
 
 
 def test_fuzzed_messages_on_every_topic_are_counted_and_dropped(processes, tmp_path):
