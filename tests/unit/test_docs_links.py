@@ -28,6 +28,7 @@ NAMING = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md")),
           *sorted(p for d in ("actors", "learner", "evaluator", "common", "deploy", "bench")
                   for p in (ROOT / d).rglob("*.py"))]
 FENCE = re.compile(r"^```.*?^```", re.S | re.M)
+HEADING = re.compile(r"^#{1,6} (.+)$", re.M)
 
 
 @cache
@@ -35,7 +36,7 @@ def anchors(page: Path) -> set[str]:
     """The anchors a page offers: its headings' GitHub slugs and its `<a id>` tags."""
     text = FENCE.sub("", page.read_text())
     found = set(re.findall(r'<a id="([^"]+)"', text))
-    for heading in re.findall(r"^#{1,6} (.+)$", text, re.M):
+    for heading in HEADING.findall(text):
         slug = re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
         found.add(slug)
     return found
@@ -49,7 +50,7 @@ def _words(text: str) -> str:
 def titles(page: Path) -> tuple[str, ...]:
     """A page's section titles: its headings and the bold text opening a paragraph."""
     text = FENCE.sub("", page.read_text())
-    found = re.findall(r"^#{1,6} (.+)$", text, re.M)
+    found = HEADING.findall(text)
     found += re.findall(r'^(?:<a id="[^"]+"></a>)?\*\*(.+?)\*\*', text, re.M | re.S)
     return tuple(_words(t) for t in found)
 
