@@ -189,20 +189,27 @@ UNREACHABLE_WARNING_S = (5.0, 30.0)
 
 
 def _warn_while_unreachable(transport: ZenohTransport, endpoints: list[str]) -> None:
-    """While the session has no peer, warn (naming the endpoints) that none was reached; the
-    session keeps retrying them."""
+    """While the session has no peer, warn (naming the endpoints) that none was reached, or,
+    once one had been, that every peer is gone (a learner that finished and left, a network
+    cut); the session keeps retrying them."""
     first, period = UNREACHABLE_WARNING_S
-    wait = first
+    wait, reached = first, False
     while not transport.closed_event.wait(wait):
         wait = period
         try:
             if transport.links():
+                reached = True
                 continue
         except Exception:  # the session closed meanwhile
             return
-        logging.getLogger("quadnav").warning(
-            "no Zenoh peer reached at %s yet (is the address right, is the learner up?); "
-            "still trying", ", ".join(endpoints))
+        named = ", ".join(endpoints)
+        if reached:
+            logging.getLogger("quadnav").warning(
+                "every Zenoh peer is gone (connected at %s); still trying", named)
+        else:
+            logging.getLogger("quadnav").warning(
+                "no Zenoh peer reached at %s yet (is the address right, is the learner up?); "
+                "still trying", named)
 
 
 def serve_metrics(args: argparse.Namespace,

@@ -1,15 +1,17 @@
-"""Process plumbing: the run directory's lock, endpoint checks, ranks from the learner's
-list of actors, a main whose output is read only in part."""
+"""Process plumbing: the run directory's lock, endpoint checks, the warning while no peer
+answers, ranks from the learner's list of actors, a main whose output is read only in part."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import threading
 
 import pytest
 
 from actors.actor import rank_of
+from common import cli
 from common.runtime import DirectoryInUse, DirectoryLock, python_module
 from common.schedule import actor_epsilon
 from common.transport import check_endpoint
@@ -34,6 +36,32 @@ def test_well_formed_endpoints_pass(endpoint):
 def test_malformed_endpoints_say_what_is_wrong(endpoint):
     with pytest.raises(ValueError, match="bad Zenoh endpoint"):
         check_endpoint(endpoint)
+
+
+class _Links:
+    """A session whose peers are `seen` in turn (one list per look), then closed (its last
+    look finds a peer, so that it adds no warning)."""
+
+    def __init__(self, seen: list[list[str]]) -> None:
+        self.closed_event, self._seen = threading.Event(), iter(seen)
+
+    def links(self) -> list[str]:
+        now = next(self._seen, None)
+        if now is None:
+            self.closed_event.set()
+            return ["peer"]
+        return now
+
+
+def test_the_warning_says_never_reached_then_gone_once_a_peer_had_answered(monkeypatch, caplog):
+    monkeypatch.setattr(cli, "UNREACHABLE_WARNING_S", (0.001, 0.001))
+    with caplog.at_level("WARNING", logger="quadnav"):
+        cli._warn_while_unreachable(_Links([[], ["peer"], [], ["peer"], ["peer"]]),
+                                    ["tcp/10.0.0.9:7447"])
+    said = [r.getMessage() for r in caplog.records]
+    assert len(said) == 2, said
+    assert said[0].startswith("no Zenoh peer reached at tcp/10.0.0.9:7447 yet")
+    assert said[1].startswith("every Zenoh peer is gone (connected at tcp/10.0.0.9:7447)")
 
 
 def test_ranks_are_the_ids_order_with_the_actor_itself_counted():
