@@ -56,8 +56,7 @@ class _Links:
 def test_the_warning_says_never_reached_then_gone_once_a_peer_had_answered(monkeypatch, caplog):
     monkeypatch.setattr(cli, "UNREACHABLE_WARNING_S", (0.001, 0.001))
     with caplog.at_level("WARNING", logger="quadnav"):
-        cli._warn_while_unreachable(_Links([[], ["peer"], [], ["peer"], ["peer"]]),
-                                    ["tcp/10.0.0.9:7447"])
+        cli._warn_while_unreachable(_Links([[], ["peer"], []]), ["tcp/10.0.0.9:7447"])
     said = [r.getMessage() for r in caplog.records]
     assert len(said) == 2, said
     assert said[0].startswith("no Zenoh peer reached at tcp/10.0.0.9:7447 yet")
