@@ -202,14 +202,10 @@ def _warn_while_unreachable(transport: ZenohTransport, endpoints: list[str]) -> 
                 continue
         except Exception:  # the session closed meanwhile
             return
-        named = ", ".join(endpoints)
-        if reached:
-            logging.getLogger("quadnav").warning(
-                "every Zenoh peer is gone (connected at %s); still trying", named)
-        else:
-            logging.getLogger("quadnav").warning(
-                "no Zenoh peer reached at %s yet (is the address right, is the learner up?); "
-                "still trying", named)
+        logging.getLogger("quadnav").warning(
+            "every Zenoh peer is gone (connected at %s); still trying" if reached else
+            ("no Zenoh peer reached at %s yet (is the address right, is the learner up?); "
+             "still trying"), ", ".join(endpoints))
 
 
 def serve_metrics(args: argparse.Namespace,
