@@ -84,8 +84,9 @@ def main(argv: list[str] | None = None) -> None:
                 run_role(learner, stop)
             stats = learner.stats()
         logging.getLogger("quadnav").info("learner done: %s", json.dumps(
-            {k: stats[k] for k in ("flights", "env_steps", "updates", "weights_version",
-                                   "transitions_received", "transitions_lost")}))
+            {"flights_asked": cfg.flights, "flights_ended": stats["flights"]}
+            | {k: stats[k] for k in ("env_steps", "updates", "weights_version",
+                                     "transitions_received", "transitions_lost")}))
         return 0
 
     cli.run_main("learner", body)

@@ -221,8 +221,9 @@ class Learner:
                 self.ledger.alive_ids() and time.monotonic() - began < FINISH_GRACE_S):
             time.sleep(0.05)
         left = self.ledger.alive_ids()
-        log.info("run finished: %d flights trained, announced on %s%s", flights,
-                 routes.FINISHED.key(self.ns),
+        log.info("run finished: the %d flights asked for are trained (%d ended by now: "
+                 "flights are counted until the actors leave), announced on %s%s",
+                 flights, c.flights, routes.FINISHED.key(self.ns),
                  f"; actors {list(left)} still alive" if left else "; every actor has left")
 
     # --- ingest (the ingest thread) ------------------------------------------------------
