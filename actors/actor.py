@@ -87,7 +87,8 @@ class Actor:
         self.env = QuadNavEnv(split="train", **asdict(cfg.policy_env),
                               depth_noise=cfg.depth_noise, dropout=cfg.dropout,
                               clearance_penalty=cfg.clearance_penalty,
-                              clearance_margin=cfg.clearance_margin)
+                              clearance_margin=cfg.clearance_margin,
+                              collision_penalty=cfg.collision_penalty)
         self.model = network_of(cfg).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()

@@ -17,6 +17,7 @@ from typing import Any
 
 from common.spec import (
     CAMERAS,
+    COLLISION_PENALTY,
     DEFAULT_CAMERA,
     FRAME_SHAPE,
     MAX_STEPS,
@@ -24,6 +25,7 @@ from common.spec import (
     PolicyEnv,
     check_camera,
     check_clearance,
+    check_collision_penalty,
     check_navigator_climb,
     check_sensor,
     check_turn,
@@ -249,6 +251,9 @@ class TrainConfig:
     evaluator always scores the paper's reward. Our choice."""
     clearance_margin: float = 1.0
     """Metres from a solid within which `clearance_penalty` applies. Our choice."""
+    collision_penalty: float = COLLISION_PENALTY
+    """Reward the actors' flights lose on a collision (`common.sim.env.QuadNavEnv`); 50 is the
+    paper's. The evaluator always scores the paper's reward. Our choice where it differs."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
@@ -301,6 +306,7 @@ class TrainConfig:
         check_navigator_climb(self.navigator_climb)
         check_turn(self.turn_deg)
         check_clearance(self.clearance_penalty, self.clearance_margin)
+        check_collision_penalty(self.collision_penalty)
 
     @property
     def policy_env(self) -> PolicyEnv:

@@ -85,6 +85,9 @@ class Action:
 
 TURN_DEG = 15.0
 """The DQN's wide turn (paper §III-C): its actions turn by ±`TURN_DEG` or a third of it (5°)."""
+COLLISION_PENALTY = 50.0
+"""What a collision costs in the reward (paper §III-E), unless a run's `collision_penalty` says
+otherwise (`common.sim.env`)."""
 MAX_TURN_DEG = 45.0
 """The widest turn a run may set (`check_turn`): half the default camera's field of view."""
 
@@ -241,6 +244,14 @@ def check_sensor(depth_noise: object, dropout: object) -> None:
     for name, value, top in (("depth_noise", depth_noise, math.inf), ("dropout", dropout, 1.0)):
         if not _is_number(value) or not 0.0 <= value < top:
             raise ValueError(f"{name} must be a number in [0, {top:g}), not {value!r}")
+
+
+def check_collision_penalty(penalty: object) -> float:
+    """`penalty` as a float, or `ValueError` unless it is a finite number > 0: the reward a
+    collision costs on top of the step's progress (`common.sim.env`; 50 in the paper)."""
+    if not _is_number(penalty) or not 0.0 < penalty < math.inf:
+        raise ValueError(f"collision_penalty must be a finite number in (0, inf), not {penalty!r}")
+    return float(penalty)
 
 
 def check_clearance(penalty: object, margin: object) -> None:

@@ -25,6 +25,7 @@ from common.sim.navigator import navigator_climb_m_s, navigator_turn_deg
 from common.sim.scene import Obstacle, Scene, check_split, load_scene
 from common.sim.solids import Solids
 from common.spec import (
+    COLLISION_PENALTY,
     DECISION_PERIOD,
     DEFAULT_CAMERA,
     GOAL_RADIUS,
@@ -36,14 +37,13 @@ from common.spec import (
     TURN_DEG,
     PolicyEnv,
     check_clearance,
+    check_collision_penalty,
     check_navigator_climb,
     check_sensor,
     check_turn,
     command,
 )
 
-COLLISION_PENALTY = 50.0
-"""Reward eq. (9)."""
 SUBSTEPS = round(DECISION_PERIOD * quad.PHYSICS_HZ)
 CONTROL_EVERY = quad.PHYSICS_HZ // quad.CONTROL_HZ
 CAMERA_OFFSET = quad.SPAN / 2 + 0.05
@@ -82,6 +82,7 @@ class QuadNavEnv(gym.Env):
     `clearance_penalty` (0: off, the paper) takes that much reward per metre that a step ends
     nearer than `clearance_margin` metres to a solid (horizontally, at the body's height;
     `solids.Solids`), so that passes close by cost something before they end in a collision.
+    `collision_penalty` is what a collision costs (the paper's 50 by default).
     `reset(options={"split": NAME})` changes the split from that flight on.
     """
 
@@ -92,13 +93,15 @@ class QuadNavEnv(gym.Env):
                  render_mode: str | None = None, depth_noise: float = 0.0,
                  dropout: float = 0.0, navigator_climb: float = 0.0,
                  clearance_penalty: float = 0.0, clearance_margin: float = 1.0,
-                 turn_deg: float = TURN_DEG) -> None:
+                 turn_deg: float = TURN_DEG,
+                 collision_penalty: float = COLLISION_PENALTY) -> None:
         check_split(split)
         self.turn_deg = check_turn(turn_deg)
         check_sensor(depth_noise, dropout)
         check_clearance(clearance_penalty, clearance_margin)
         self.clearance_penalty = float(clearance_penalty)
         self.clearance_margin = float(clearance_margin)
+        self.collision_penalty = check_collision_penalty(collision_penalty)
         self._solids: Solids | None = None
         self.navigator_climb = check_navigator_climb(navigator_climb)
         if render_mode not in (None, "rgb_array"):
@@ -233,10 +236,10 @@ class QuadNavEnv(gym.Env):
         return np.stack(self._frames)
 
     def _reward(self, last_distance: float) -> float:
-        """R = (D_last - D_now) - 50 * collision: the paper's text, not its misprinted eq. (9);
-        minus the clearance shaping where it is on."""
+        """R = (D_last - D_now) - 50 * collision: the paper's text, not its misprinted eq. (9)
+        (`collision_penalty` for the 50); minus the clearance shaping where it is on."""
         s = self.state
-        reward = last_distance - s.distance - COLLISION_PENALTY * s.collided
+        reward = last_distance - s.distance - self.collision_penalty * s.collided
         if self.clearance_penalty:
             short = self.clearance_margin - self.clearance()
             reward -= self.clearance_penalty * max(short, 0.0)

@@ -59,15 +59,21 @@ def test_extends_chains_and_a_loop_is_an_error(tmp_path, monkeypatch):
         load_config("lost")
 
 
-def test_the_clearance_shaping_is_off_by_default_and_checked(tmp_path):
-    assert load_config("improved").clearance_penalty == 0.0  # the paper's reward
+def test_the_reward_is_the_papers_by_default_and_its_changes_checked(tmp_path):
+    for preset in config.preset_names():
+        cfg = load_config(preset)
+        assert (cfg.clearance_penalty, cfg.collision_penalty) == (0.0, 50.0), preset
     good = tmp_path / "c.toml"
-    good.write_text("clearance_penalty = 2\nclearance_margin = 0.8\n")
+    good.write_text("clearance_penalty = 2\nclearance_margin = 0.8\ncollision_penalty = 100\n")
     cfg = load_config("improved", good)
-    assert (cfg.clearance_penalty, cfg.clearance_margin) == (2.0, 0.8)
-    for text in ("clearance_penalty = -1.0\n", "clearance_margin = 0.0\n"):
+    assert (cfg.clearance_penalty, cfg.clearance_margin, cfg.collision_penalty) == (2.0, 0.8,
+                                                                                    100.0)
+    for text, name in (("clearance_penalty = -1.0\n", "clearance_penalty"),
+                       ("clearance_margin = 0.0\n", "clearance_margin"),
+                       ("collision_penalty = 0.0\n", "collision_penalty"),
+                       ("collision_penalty = inf\n", "collision_penalty")):
         (tmp_path / "bad.toml").write_text(text)
-        with pytest.raises(ValueError, match="clearance_"):
+        with pytest.raises(ValueError, match=name):
             load_config("improved", tmp_path / "bad.toml")
 
 

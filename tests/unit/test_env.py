@@ -188,6 +188,24 @@ def test_flying_into_an_obstacle_collides_and_terminates(make_env, obstacle):
                                          - COLLISION_PENALTY, abs=1e-6)
 
 
+def test_the_collision_penalty_is_what_the_last_step_loses(make_env):
+    """The same flight into a column with the penalty doubled: every reward as the paper's but
+    the collision's, which loses 50 more."""
+    column = [Obstacle("column", (12.0, 0.0), radius=0.4)]
+    paper, harsh = (make_env(scene=open_street(obstacles=column), **kw)
+                    for kw in ({}, {"collision_penalty": 100.0}))
+    paper.reset(seed=0)
+    harsh.reset(seed=0)
+    paper_rewards, infos, terminated, _ = fly(paper)
+    harsh_rewards, harsh_infos, _, _ = fly(harsh)
+    assert terminated and harsh_infos[-1]["hit"] == infos[-1]["hit"] == "column"
+    np.testing.assert_allclose(harsh_rewards[:-1], paper_rewards[:-1], atol=1e-9)
+    assert harsh_rewards[-1] == pytest.approx(paper_rewards[-1] - 50.0, abs=1e-6)
+    for bad in (0.0, -1.0, math.inf, True):
+        with pytest.raises(ValueError, match="collision_penalty"):
+            QuadNavEnv(collision_penalty=bad)
+
+
 @pytest.mark.parametrize(("altitude", "hit"), [(Altitude.DOWN, "ground"),
                                                (Altitude.UP, "ceiling")])
 def test_a_collision_says_what_it_hit(make_env, altitude, hit):
