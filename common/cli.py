@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import contextlib
+import difflib
 import logging
 import math
 import os
@@ -42,12 +43,37 @@ class Parser(argparse.ArgumentParser):
     """Every command's parser: its help keeps the docstring's layout, and it takes an option
     only as spelled in full. argparse's default would take `quadnav up --actor 3` as
     `--actors 3`, and an option added later that begins alike would change what an old
-    command line means."""
+    command line means. An option it does not know is refused by the subcommand it was given
+    to, with that subcommand's usage and the option closest to it (`quadnav up --presett x`:
+    "did you mean --preset?"); argparse's own refusal shows the top command's usage."""
 
     def __init__(self, *args: object, **kwargs: object) -> None:
         kwargs.setdefault("allow_abbrev", False)
         kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
         super().__init__(*args, **kwargs)
+
+    def parse_args(self, args: object = None,  # type: ignore[override]
+                   namespace: argparse.Namespace | None = None) -> argparse.Namespace:
+        parsed, unknown = self.parse_known_args(args, namespace)  # type: ignore[arg-type]
+        if unknown:
+            parser: argparse.ArgumentParser = self
+            while (chosen := _chosen_subcommand(parser, parsed)) is not None:
+                parser = chosen
+            known = [s for action in parser._actions for s in action.option_strings]
+            near = [m for word in unknown if word.startswith("-")
+                    for m in difflib.get_close_matches(word.split("=", 1)[0], known, n=1)]
+            parser.error(f"unrecognized arguments: {' '.join(unknown)}"
+                         + (f" (did you mean {', '.join(near)}?)" if near else ""))
+        return parsed
+
+
+def _chosen_subcommand(parser: argparse.ArgumentParser,
+                       parsed: argparse.Namespace) -> argparse.ArgumentParser | None:
+    """The subcommand's parser that `parsed` names under `parser`, if any."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices.get(getattr(parsed, action.dest, None))
+    return None
 
 
 _stop_event: threading.Event | None = None

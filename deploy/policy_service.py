@@ -26,6 +26,7 @@ import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 import torch
@@ -172,7 +173,7 @@ class PolicyServer:
         return stack
 
 
-def main(args: argparse.Namespace) -> None:
+def main(args: argparse.Namespace) -> NoReturn:
     """`quadnav serve`: serve until SIGINT/SIGTERM."""
     cli.setup_logging(args.log_level, "serve")
 

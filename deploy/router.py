@@ -25,7 +25,7 @@ import logging
 import threading
 import time
 from collections.abc import Iterable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 from common import cli
 from common.metrics import Metric, gauge
@@ -90,7 +90,7 @@ class Router:
                 return
 
 
-def main(args: argparse.Namespace) -> None:
+def main(args: argparse.Namespace) -> NoReturn:
     """`quadnav router`: route until SIGINT/SIGTERM."""
     cli.setup_logging(args.log_level, "router")
 

@@ -23,5 +23,20 @@ def test_an_abbreviated_option_is_refused(parse, argv, abbreviated, capsys):
     assert f"unrecognized arguments: {abbreviated}" in capsys.readouterr().err
 
 
+def test_an_unknown_option_is_refused_by_its_subcommand_naming_the_nearest(capsys):
+    """The refusal shows `quadnav up`'s usage, whose options the user needs, not the top
+    command's, and the option meant."""
+    with pytest.raises(SystemExit) as stopped:
+        cli.build_parser().parse_args(["up", "--presett", "smoke"])
+    assert stopped.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: quadnav up ") and "--eval-flights" in err
+    assert err.rstrip().endswith(
+        "quadnav up: error: unrecognized arguments: --presett smoke (did you mean --preset?)")
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["up", "--zzz"])
+    assert capsys.readouterr().err.rstrip().endswith("unrecognized arguments: --zzz")
+
+
 def test_the_options_in_full_still_parse():
     assert learner_main.parse_args(["--run-dir", "r", "--preset", "smoke"]).preset == "smoke"
