@@ -35,8 +35,10 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.wrappers import StickyAction
 
 from common.config import TrainConfig
 from common.contracts import Closeable, Transport
@@ -89,6 +91,9 @@ class Actor:
                               clearance_penalty=cfg.clearance_penalty,
                               clearance_margin=cfg.clearance_margin,
                               collision_penalty=cfg.collision_penalty)
+        self.stepper: gym.Env = (StickyAction(self.env, cfg.sticky_actions)
+                                 if cfg.sticky_actions else self.env)
+        """What the flights step: `env`, or `env` repeating an action (`sticky_actions`)."""
         self.model = network_of(cfg).eval()
         self.shapes = {n: tuple(t.shape) for n, t in self.model.state_dict().items()}
         self.stats = ActorStats()
@@ -135,7 +140,7 @@ class Actor:
         `max_episodes` flights are flown; then send what is pending."""
         if not self.wait_for_weights(stop):
             return
-        obs, info = self.env.reset(seed=self._env_seed, options=self._next_flight())
+        obs, info = self.stepper.reset(seed=self._env_seed, options=self._next_flight())
         self._begin_episode(obs, info)
         episode_return, steps = 0.0, 0
         while not (stop.is_set() or self._finished.is_set()):
@@ -145,7 +150,7 @@ class Actor:
             if self.cfg.pace_actors and not self._pace(stop):
                 break
             action, expert = self._act(obs, info)
-            obs, reward, terminated, truncated, info = self.env.step(action)
+            obs, reward, terminated, truncated, info = self.stepper.step(action)
             episode_return, steps = episode_return + reward, steps + 1
             self.stats.env_steps += 1
             self._batch.append((obs[-1], info["flight_state"], action, reward, terminated,
@@ -157,7 +162,7 @@ class Actor:
                 self._summarise(steps, episode_return, info, truncated)
                 if self.max_episodes is not None and self.stats.episodes >= self.max_episodes:
                     break
-                obs, info = self.env.reset(options=self._next_flight())
+                obs, info = self.stepper.reset(options=self._next_flight())
                 self._begin_episode(obs, info)
                 episode_return, steps = 0.0, 0
         self._flush()

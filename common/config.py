@@ -254,6 +254,11 @@ class TrainConfig:
     collision_penalty: float = COLLISION_PENALTY
     """Reward the actors' flights lose on a collision (`common.sim.env.QuadNavEnv`); 50 is the
     paper's. The evaluator always scores the paper's reward. Our choice where it differs."""
+    sticky_actions: float = 0.0
+    """Probability that an actor's step repeats the previous action instead of the one chosen
+    (Gymnasium's `StickyAction`; Machado et al. 2018 use 0.25), so that an answer left to the
+    last decision may come a step late; the transition keeps the action chosen. 0 (the paper)
+    repeats none; the evaluator never does. Our choice."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
@@ -297,6 +302,8 @@ class TrainConfig:
         for name in ("hard_fraction", "demo_fraction", "demo_hard_fraction", "expert_labels"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0.0 <= self.sticky_actions < 1.0:
+            raise ValueError(f"sticky_actions must be in [0, 1), got {self.sticky_actions}")
         check_camera(self.camera)
         if self.augment_mirror and CAMERAS[self.camera].image_px != FRAME_SHAPE:
             direct = ", ".join(m for m, c in CAMERAS.items() if c.image_px == FRAME_SHAPE)

@@ -545,6 +545,51 @@ def test_the_actors_env_takes_the_clearance_shaping_of_the_config():
         actor.close()
 
 
+@pytest.mark.parametrize("sticky", [0.0, 0.5])
+def test_sticky_actions_repeat_the_last_action_flown_on_a_share_of_the_steps(sticky):
+    """With ε 1 the actor chooses uniformly; its env flies each step's choice, or, with
+    `sticky_actions`, on about that share of the steps (never a flight's first) the action
+    it flew last."""
+    cfg = dataclasses.replace(load_config("smoke"), sticky_actions=sticky)
+    actor = Actor(cfg, InMemoryTransport(InMemoryBus()), 0, namespace="s", max_episodes=25)
+    chosen: list[int] = []
+    flown: list[int | None] = []  # None: a reset
+    act, step, reset = actor._act, actor.env.step, actor.env.reset
+
+    def record_act(obs, info):
+        chosen.append(act(obs, info)[0])
+        return chosen[-1], NO_ACTION
+
+    def record_step(action):
+        flown.append(action)
+        return step(action)
+
+    def record_reset(**kw):
+        flown.append(None)
+        return reset(**kw)
+
+    actor._act, actor.env.step, actor.env.reset = record_act, record_step, record_reset
+    try:
+        with InMemoryTransport(actor.transport.bus) as learner_side:
+            actor.start()
+            learner_side.publish(routes.WEIGHTS.key("s"), wire.encode(wire.Weights(
+                version=1, tensors=named_arrays(QNetwork()), env_steps=0, epsilon=1.0)))
+        actor.run(threading.Event())
+    finally:
+        actor.close()
+    steps = [(a, flown[i - 1]) for i, a in enumerate(flown) if a is not None]
+    assert len(steps) == len(chosen) >= 60 and len(set(chosen)) >= 10
+    repeated = [c != a for c, (a, _) in zip(chosen, steps, strict=True)]
+    if not sticky:
+        assert not any(repeated)
+        return
+    for c, (a, before) in zip(chosen, steps, strict=True):
+        assert a == c or a == before  # the choice, or the action flown last in this flight
+    # half the steps but each flight's first, where the last action flown was another (12/13)
+    expected = sticky * (1 - flown.count(None) / len(steps)) * 12 / 13
+    assert np.mean(repeated) == pytest.approx(expected, abs=0.1)  # its SD: 0.023
+
+
 @pytest.mark.parametrize("random_warmup", [False, True])
 def test_random_warmup_flies_uniform_actions_until_learning_starts(tmp_path, random_warmup):
     """With ε 0 in the schedule, the untrained network alone flies without the warm-up; with

@@ -97,6 +97,17 @@ def test_each_ablation_file_sets_known_fields_on_improved_and_is_documented(path
     assert f"`{path.stem}`" in pages or path.name in pages
 
 
+def test_sticky_actions_are_off_by_default_and_a_probability_below_1(tmp_path):
+    assert all(load_config(preset).sticky_actions == 0.0 for preset in config.preset_names())
+    for value, ok in ((0.25, True), (0.0, True), (1.0, False), (-0.1, False)):
+        (tmp_path / "s.toml").write_text(f"sticky_actions = {value}\n")
+        if ok:
+            assert load_config("improved", tmp_path / "s.toml").sticky_actions == value
+        else:
+            with pytest.raises(ValueError, match="sticky_actions must be in"):
+                load_config("improved", tmp_path / "s.toml")
+
+
 @pytest.mark.parametrize("name", ["hard_fraction", "demo_fraction", "demo_hard_fraction"])
 def test_a_share_of_the_flights_is_off_by_default_and_within_0_and_1(tmp_path, name):
     assert getattr(load_config("improved"), name) == 0.0
